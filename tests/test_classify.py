@@ -1,0 +1,152 @@
+"""Probe classification against geometry whose inside and outside are known by construction."""
+
+import numpy as np
+import pytest
+
+from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID
+from worker.classify import classify_probes, local_spacing
+from worker.tracer import Tracer
+
+# A unit cube's 12 triangles, counter-clockwise seen from outside (outward normals).
+CUBE_VERTICES = np.array(
+    [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float
+)
+CUBE_FACES = np.array(
+    [
+        [0, 2, 1], [0, 3, 2],  # z = 0
+        [4, 5, 6], [4, 6, 7],  # z = 1
+        [0, 1, 5], [0, 5, 4],  # y = 0
+        [3, 7, 6], [3, 6, 2],  # y = 1
+        [0, 4, 7], [0, 7, 3],  # x = 0
+        [1, 2, 6], [1, 6, 5],  # x = 1
+    ]
+)  # fmt: skip
+
+
+def box(lo, hi, inward=False):
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    faces = CUBE_FACES[:, ::-1] if inward else CUBE_FACES
+    return lo + CUBE_VERTICES * (hi - lo), faces.copy()
+
+
+def merge(*meshes):
+    vertices, faces, base = [], [], 0
+    for v, f in meshes:
+        vertices.append(v)
+        faces.append(f + base)
+        base += len(v)
+    return np.concatenate(vertices), np.concatenate(faces)
+
+
+def room_with_block(scale=1.0):
+    """A 10-unit room (normals inward) holding a closed block (normals outward), clear of the floor."""
+    v, f = merge(box([0, 0, 0], [10, 10, 10], inward=True), box([3.5, 0.5, 3.5], [6.5, 3.5, 6.5]))
+    return Tracer(v * scale, f)
+
+
+def test_probe_inside_a_closed_box_is_inside_and_invalid():
+    tracer = room_with_block()
+    result = classify_probes(tracer, np.array([[5.0, 2.0, 5.0]]), spacing=np.array([1.0]))
+    assert result.flags[0] == FLAG_INSIDE
+    assert result.counts == {"valid": 0, "inside": 1, "relocated": 0, "invalid": 1, "too_close": 0}
+    assert np.array_equal(result.positions, [[5.0, 2.0, 5.0]])
+
+
+def test_probe_in_open_room_is_valid_and_untouched():
+    tracer = room_with_block()
+    p = np.array([[2.0, 5.0, 2.0], [8.0, 3.0, 7.0]])
+    result = classify_probes(tracer, p, spacing=np.full(2, 1.0))
+    assert list(result.flags) == [FLAG_VALID, FLAG_VALID]
+    assert np.array_equal(result.positions, p)
+
+
+def test_probe_1e4_from_a_wall_is_not_inside():
+    tracer = room_with_block()
+    p = np.array([[1e-4, 5.0, 5.0], [3.5 - 1e-4, 2.0, 5.0]])  # room wall; block face from outside
+    result = classify_probes(tracer, p, spacing=np.full(2, 1.0))
+    assert result.counts["inside"] == 0 and result.counts["too_close"] == 2
+    assert all(f & FLAG_VALID for f in result.flags)
+
+
+def test_too_close_probe_is_moved_off_the_surface_to_twice_the_clearance():
+    tracer = room_with_block()
+    result = classify_probes(tracer, np.array([[1e-4, 5.0, 5.0]]), spacing=np.array([1.0]), clearance=0.05)
+    assert result.flags[0] == FLAG_VALID | FLAG_RELOCATED
+    assert result.positions[0] == pytest.approx([0.1, 5.0, 5.0], abs=1e-6)
+
+
+def test_probe_exactly_on_a_wall_ends_on_the_open_side():
+    tracer = room_with_block()
+    result = classify_probes(tracer, np.array([[3.5, 2.0, 5.0]]), spacing=np.array([1.0]))
+    assert result.flags[0] == FLAG_VALID | FLAG_RELOCATED
+    assert result.positions[0, 0] < 3.5
+
+
+def test_probe_slightly_inside_a_wall_is_relocated_out_and_then_outside():
+    tracer = room_with_block()
+    start = np.array([[3.55, 2.0, 5.0]])  # 0.05 inside the block's x = 3.5 face
+    result = classify_probes(tracer, start, spacing=np.array([1.0]))
+    assert result.flags[0] == FLAG_VALID | FLAG_RELOCATED
+    assert result.counts == {"valid": 1, "inside": 1, "relocated": 1, "invalid": 0, "too_close": 0}
+    moved = result.positions[0]
+    assert moved[0] < 3.5 and np.linalg.norm(moved - start[0]) <= 0.5
+    again = classify_probes(tracer, result.positions, spacing=np.array([1.0]))
+    assert again.flags[0] == FLAG_VALID and again.counts["too_close"] == 0
+
+
+def test_relocation_is_limited_by_the_local_spacing():
+    tracer = room_with_block()
+    start = np.array([[3.8, 2.0, 5.0]])  # 0.3 inside: farther than half of a 0.4 spacing
+    result = classify_probes(tracer, start, spacing=np.array([0.4]))
+    assert result.flags[0] == FLAG_INSIDE
+    assert np.array_equal(result.positions, start)
+    wide = classify_probes(tracer, start, spacing=np.array([1.0]))
+    assert wide.flags[0] == FLAG_VALID | FLAG_RELOCATED
+
+
+def test_corner_probe_is_moved_off_all_three_walls():
+    tracer = room_with_block()
+    result = classify_probes(tracer, np.array([[0.0, 0.0, 0.0]]), spacing=np.array([1.0]))
+    assert result.flags[0] & FLAG_VALID and result.flags[0] & FLAG_RELOCATED
+    assert np.all(result.positions[0] >= 0.05 - 1e-9)
+
+
+def test_probe_outside_a_room_sees_the_back_of_its_walls():
+    tracer = room_with_block()
+    result = classify_probes(tracer, np.array([[5.0, 5.0, -3.0]]), spacing=np.array([1.0]))
+    assert result.counts["inside"] == 1
+
+
+def test_no_geometry_leaves_every_probe_valid():
+    tracer = Tracer(np.zeros((0, 3)), np.zeros((0, 3), int))
+    result = classify_probes(tracer, np.array([[0.0, 0, 0], [1, 0, 0]]))
+    assert list(result.flags) == [FLAG_VALID, FLAG_VALID]
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1e4])
+def test_classification_is_scale_invariant(scale):
+    grid = np.stack(np.meshgrid(*[np.linspace(0.0, 10.0, 6)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    extra = np.array([[3.55, 2.0, 5.0], [5.0, 2.0, 5.0], [1e-4, 5.0, 5.0]])
+    p = np.concatenate([grid, extra])
+    base = classify_probes(room_with_block(), p)
+    scaled = classify_probes(room_with_block(scale), p * scale)
+    assert np.array_equal(base.flags, scaled.flags)
+    # (whether a probe exactly on a room corner first reads as inside or as too close is up to float32
+    # rounding at the vertex; either way it ends at the same place, which is what is checked)
+    for key in ("valid", "relocated", "invalid"):
+        assert base.counts[key] == scaled.counts[key]
+    assert np.allclose(scaled.positions / scale, base.positions, rtol=0, atol=1e-5 * 10)
+
+
+def test_local_spacing_is_the_nearest_neighbour_distance():
+    p = np.array([[0.0, 0, 0], [1, 0, 0], [3, 0, 0]])
+    assert np.allclose(local_spacing(p, fallback=7.0), [1, 1, 2])
+    assert np.allclose(local_spacing(p[:1], fallback=7.0), [7.0])
+
+
+def test_bad_positions_are_refused_with_the_field_named():
+    tracer = room_with_block()
+    with pytest.raises(ValueError, match="positions"):
+        classify_probes(tracer, np.array([[np.nan, 0, 0]]))
+    with pytest.raises(ValueError, match="positions"):
+        classify_probes(tracer, np.zeros((2, 2)))

@@ -1,0 +1,221 @@
+"""Probe classification: inside geometry, too close to a surface, and relocation (DESIGN §6 "prepare").
+
+Each probe casts the same fixed set of spherical Fibonacci rays. A ray that first meets a face from its
+back (dot(direction, face normal) > 0) counts as a back-face hit; a probe whose share of back-face hits
+is above `inside_share` is inside geometry. Sidedness of materials is ignored here on purpose: it
+shapes light transport, not topology, and OBJ carries none (its loader marks every material double
+sided) — the authored winding of closed meshes is outward in every format we load, so the winding is
+what tells inside from outside.
+
+Distances are measured against the probe's local spacing (its nearest-neighbour distance in the
+layout), so the result does not depend on the scene's units. A probe is *too close* when its nearest
+hit is nearer than `clearance` × spacing.
+
+Relocation, for inside and too-close probes, in at most `RELOCATION_ROUNDS` rounds:
+- inside: move through the nearest back face to its front side;
+- too close: move away from the nearest surface seen from its front, along its normal;
+in both cases to twice the clearance from that surface (so a re-check does not sit on the threshold),
+and only while the total move stays within `max_move` × spacing. A probe that ends outside is flagged
+relocated; one that is still inside returns to its layout position and is flagged inside and not valid;
+a too-close probe whose move would put it inside stays where it was.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID
+from worker.sampling import spherical_fibonacci
+from worker.tracer import Tracer
+
+#: Rays per probe: at 128 the back-face share is resolved to under 1%, and the angular gap between rays
+#: (about 18°) still finds a wall near a probe at a small fraction of the spacing.
+CLASSIFY_RAYS = 128
+INSIDE_SHARE = 0.25
+CLEARANCE = 0.05
+MAX_MOVE = 0.5
+#: A probe in a room corner is near three surfaces; each round moves it off one.
+RELOCATION_ROUNDS = 3
+#: Classification rays start this fraction of the tracer's ray offset behind the probe (see `_trace`).
+BACK_OFF = 0.1
+
+
+@dataclass
+class Classification:
+    """positions : float64 (N, 3) after relocation (layout order, never reordered)
+    flags     : uint8 (N,) FLAG_VALID | FLAG_INSIDE | FLAG_RELOCATED
+    spacing   : float64 (N,) the local spacing each probe was judged by
+    counts    : valid, inside (found inside before relocation), relocated, invalid (inside and could
+                not be moved out), too_close (outside but nearer than the clearance, before relocation)
+    rays_traced : rays cast
+    """
+
+    positions: np.ndarray
+    flags: np.ndarray
+    spacing: np.ndarray
+    counts: dict[str, int]
+    rays_traced: int
+
+
+@dataclass
+class _Probe:
+    """One classification pass over n probes (parallel arrays)."""
+
+    inside: np.ndarray  # bool (n,)
+    nearest_t: np.ndarray  # float64 (n,) nearest hit of any side, inf if nothing hit
+    front_t: np.ndarray  # float64 (n,) nearest front-face hit, inf if none
+    front_dir: np.ndarray  # float64 (n, 3)
+    front_normal: np.ndarray  # float64 (n, 3) its face's front normal
+    back_t: np.ndarray  # float64 (n,), inf if no back-face hit
+    back_dir: np.ndarray  # float64 (n, 3)
+    back_normal: np.ndarray  # float64 (n, 3)
+
+
+def local_spacing(positions: np.ndarray, fallback: float) -> np.ndarray:
+    """Each probe's distance to its nearest other probe, float64 (N,); `fallback` for a lone probe."""
+    positions = np.asarray(positions, dtype=np.float64)
+    n = len(positions)
+    if n < 2:
+        return np.full(n, float(fallback))
+    k = min(n, 3)
+    dist, _ = cKDTree(positions).query(positions, k=k)
+    # a duplicate point has a zero nearest distance: take the next one, else the fallback
+    spacing = dist[:, 1]
+    if k > 2:
+        spacing = np.where(spacing > 0, spacing, dist[:, 2])
+    return np.where(spacing > 0, spacing, float(fallback))
+
+
+def classify_probes(
+    tracer: Tracer,
+    positions: np.ndarray,
+    spacing: np.ndarray | None = None,
+    *,
+    rays: int = CLASSIFY_RAYS,
+    inside_share: float = INSIDE_SHARE,
+    clearance: float = CLEARANCE,
+    max_move: float = MAX_MOVE,
+) -> Classification:
+    """Classify, relocate or invalidate probes (see the module docstring for the rules).
+
+    positions : float (N, 3) world positions in layout order.
+    spacing   : float (N,) local spacing; default the nearest-neighbour distance in `positions`.
+    """
+    positions = np.ascontiguousarray(positions, dtype=np.float64)
+    if positions.ndim != 2 or positions.shape[1] != 3:
+        raise ValueError(f"positions: expected shape (N, 3), got {positions.shape}")
+    if not np.isfinite(positions).all():
+        raise ValueError("positions: non-finite coordinates")
+    if spacing is None:
+        spacing = local_spacing(positions, fallback=tracer.extent)
+    spacing = np.asarray(spacing, dtype=np.float64)
+    if not 0.0 < inside_share < 1.0:
+        raise ValueError(f"inside_share: must be in (0, 1), got {inside_share}")
+    if rays < 1:
+        raise ValueError(f"rays: must be positive, got {rays}")
+    start_rays = tracer.rays_traced
+    directions = spherical_fibonacci(rays)
+    n = len(positions)
+    pos = positions.copy()
+    clear = clearance * spacing
+    max_dist = max_move * spacing
+
+    first = _trace(tracer, pos, directions, inside_share)
+    inside0 = first.inside
+    too_close0 = ~inside0 & (first.nearest_t < clear)
+    state_inside = inside0.copy()
+    state_close = too_close0.copy()
+    work = np.flatnonzero(inside0 | too_close0)
+    work_state = _subset(first, work)
+    for _round in range(RELOCATION_ROUNDS):
+        if len(work) == 0:
+            break
+        target = _relocation_target(pos[work], work_state, clear[work])
+        fits = np.linalg.norm(target - positions[work], axis=1) <= max_dist[work]
+        work, target = work[fits], target[fits]
+        pos[work] = target
+        work_state = _trace(tracer, pos[work], directions, inside_share)
+        state_inside[work] = work_state.inside
+        state_close[work] = ~work_state.inside & (work_state.nearest_t < clear[work])
+        keep = state_inside[work] | state_close[work]
+        work = work[keep]
+        work_state = _subset(work_state, keep)
+
+    # a probe still inside goes back to its layout position; inside from the start means invalid
+    ended_inside = state_inside
+    pos[ended_inside] = positions[ended_inside]
+    invalid = ended_inside & inside0
+    moved = np.any(pos != positions, axis=1)
+    flags = np.zeros(n, dtype=np.uint8)
+    flags[~invalid] |= FLAG_VALID
+    flags[invalid] |= FLAG_INSIDE
+    flags[moved] |= FLAG_RELOCATED
+    counts = {
+        "valid": int((~invalid).sum()),
+        "inside": int(inside0.sum()),
+        "relocated": int(moved.sum()),
+        "invalid": int(invalid.sum()),
+        "too_close": int(too_close0.sum()),
+    }
+    return Classification(pos, flags, spacing, counts, tracer.rays_traced - start_rays)
+
+
+def _trace(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float) -> _Probe:
+    n, k = len(pos), len(directions)
+    d = np.broadcast_to(directions, (n, k, 3)).reshape(-1, 3)
+    # start a hair behind the probe so a surface through the probe itself is hit (at t = 0) from both
+    # sides, instead of depending on how float32 rounds a ray that starts on the plane; a tenth of the
+    # tracer's offset is still 16 float32 steps of the scene's extent
+    back_off = BACK_OFF * tracer.epsilon
+    origins = np.repeat(pos, k, axis=0) - back_off * d
+    hits = tracer.intersect(origins, d)
+    t = np.maximum(hits.t - back_off, 0.0).reshape(n, k)
+    normal = np.zeros((n * k, 3))
+    normal[hits.hit] = tracer.face_normals[hits.prim[hits.hit]]
+    normal = normal.reshape(n, k, 3)
+    facing = np.einsum("nkj,kj->nk", normal, directions)
+    back = np.isfinite(t) & (facing > 0.0)
+    inside = back.mean(axis=1) > inside_share
+
+    rows = np.arange(n)
+    t_front = np.where(facing < 0.0, t, np.inf)
+    near_front = np.argmin(t_front, axis=1)
+    t_back = np.where(back, t, np.inf)
+    near_back = np.argmin(t_back, axis=1)
+    return _Probe(
+        inside=inside,
+        nearest_t=t.min(axis=1),
+        front_t=t_front[rows, near_front],
+        front_dir=directions[near_front],
+        front_normal=normal[rows, near_front],
+        back_t=t_back[rows, near_back],
+        back_dir=directions[near_back],
+        back_normal=normal[rows, near_back],
+    )
+
+
+def _subset(state: _Probe, index: np.ndarray) -> _Probe:
+    return _Probe(*(getattr(state, f)[index] for f in _Probe.__dataclass_fields__))
+
+
+def _relocation_target(pos: np.ndarray, state: _Probe, clear: np.ndarray) -> np.ndarray:
+    """Where each probe would go: out through its nearest back face if inside, else off its nearest
+    surface; float64 (n, 3). A probe with nothing to move along gets a target it cannot reach (inf)."""
+    target = np.full_like(pos, np.inf)
+    ins = state.inside & np.isfinite(state.back_t)
+    # through the back face: to the hit point, then out along the front normal
+    target[ins] = (
+        pos[ins]
+        + state.back_dir[ins] * state.back_t[ins, None]
+        + state.back_normal[ins] * (2.0 * clear[ins, None])
+    )
+    # off the nearest surface seen from the front: a back face near an outside probe is the far side
+    # of an edge or corner it sits on, and moving away from that would move it out of the room
+    out = ~state.inside & (state.front_t < clear)
+    n = state.front_normal[out]
+    height = state.front_t[out] * -np.einsum("ij,ij->i", state.front_dir[out], n)
+    target[out] = pos[out] + (2.0 * clear[out] - height)[:, None] * n
+    return target
