@@ -1,0 +1,234 @@
+"""The SDK's parts that need no service: SSE parsing, the event cursor, problem mapping, models,
+scene packing, download bookkeeping, the public surface."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+
+import httpx
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import client
+from client import _errors
+from client._base import EventCursor, PartialFile, is_idempotent, layout_body, quality_body, strip_etag
+from client._models import BakeState, BakeStatus, parse_event, parse_manifest
+from client._sse import ServerSentEvent, SSEParser
+from client._upload import obj_dependencies, scene_payload
+
+STREAM = (
+    b": ping\n\n"
+    b"id: 1\nevent: state\ndata: {\"status\": \"queued\"}\n\n"
+    b"retry: 1500\n"
+    b"id: 2\r\nevent: progress\r\ndata: {\"stage\": \"irradiance\",\r\ndata:  \"done\": 1, \"total\": 4}\r\n\r\n"
+    b"id: 3\revent: done\rdata: {\"status\": \"succeeded\", \"note\": \"\xc3\xa9t\xc3\xa9\"}\r\r"
+)
+
+
+def parse_all(chunks):
+    parser = SSEParser()
+    return [event for chunk in chunks for event in parser.feed(chunk)]
+
+
+def test_sse_parser_reads_ids_events_multiline_data_and_every_line_ending():
+    events = parse_all([STREAM])
+    assert [(e.id, e.event) for e in events] == [("1", "state"), ("2", "progress"), ("3", "done")]
+    assert json.loads(events[1].data) == {"stage": "irradiance", "done": 1, "total": 4}
+    assert json.loads(events[2].data)["note"] == "été"
+    assert events[0].retry is None and events[2].retry == 1500
+
+
+@given(st.lists(st.integers(0, len(STREAM)), max_size=12))
+def test_sse_parser_gives_the_same_events_however_the_bytes_are_split(cuts):
+    cuts = sorted(set(cuts))
+    pieces = [STREAM[a:b] for a, b in zip([0, *cuts], [*cuts, len(STREAM)], strict=True)]
+    assert parse_all(pieces) == parse_all([STREAM])
+
+
+def test_sse_parser_never_yields_an_event_cut_off_before_its_blank_line():
+    events = parse_all([b"id: 1\ndata: {}\n\nid: 2\ndata: {\"half\": "])
+    assert [e.id for e in events] == ["1"]
+
+
+def test_sse_parser_ignores_comments_and_events_without_data_but_keeps_their_id():
+    parser = SSEParser()
+    assert list(parser.feed(b":keepalive\n\nid: 7\n\n")) == []
+    assert parser.last_event_id == "7"
+    assert list(parser.feed(b"data: x\n\n")) == [ServerSentEvent(data="x", id="7")]
+
+
+def test_event_cursor_drops_replayed_ids_and_stops_at_done():
+    cursor = EventCursor()
+    seen = []
+    for sse in parse_all([STREAM, STREAM.replace(b"id: 3", b"id: 2")]):
+        event = cursor.accept(sse)
+        if event is not None:
+            seen.append(event.id)
+    assert seen == [1, 2, 3]
+    assert cursor.finished and cursor.retry_ms == 1500
+    assert cursor.headers()["Last-Event-ID"] == "3"
+
+
+def test_event_cursor_resumed_after_an_id_sends_it_and_skips_older_events():
+    cursor = EventCursor(last_id=2)
+    assert cursor.headers()["Last-Event-ID"] == "2"
+    kept = [cursor.accept(sse) for sse in parse_all([STREAM])]
+    assert [e.id for e in kept if e is not None] == [3]
+
+
+def test_events_expose_status_stage_and_counts():
+    event = parse_event("progress", '{"stage": "depth", "done": 2, "total": 5}', "9")
+    assert (event.id, event.stage, event.done, event.total, event.status) == (9, "depth", 2, 5, None)
+    assert parse_event("done", '{"status": "failed", "error": "boom"}', "10").status is BakeStatus.FAILED
+
+
+def problem_response(status, kind=None, **members):
+    body = dict(members)
+    if kind is not None:
+        body["type"] = _errors.TYPE_BASE + kind
+    return httpx.Response(status, json=body, headers={"content-type": "application/problem+json"})
+
+
+@pytest.mark.parametrize(("status", "kind", "cls"), [
+    (422, "validation", client.InvalidFieldError),
+    (400, "malformed-body", client.MalformedBodyError),
+    (422, "invalid-scene", client.InvalidSceneError),
+    (422, "invalid-layout", client.InvalidLayoutError),
+    (422, "invalid-quality", client.InvalidQualityError),
+    (422, "unknown-reference", client.UnknownReferenceError),
+    (401, "unauthorized", client.AuthenticationError),
+    (404, "not-found", client.NotFoundError),
+    (409, "conflict", client.ConflictError),
+    (422, "idempotency-key-reused", client.IdempotencyKeyReusedError),
+    (409, "bake-not-finished", client.BakeNotFinishedError),
+    (422, "limit-exceeded", client.LimitExceededError),
+    (413, "payload-too-large", client.PayloadTooLargeError),
+    (429, "too-many-bakes", client.TooManyBakesError),
+    (500, "internal", client.ServerError),
+    (503, None, client.ServerError),
+    (418, "a-kind-from-the-future", client.ProblemError),
+])
+def test_each_problem_kind_raises_its_own_exception(status, kind, cls):
+    error = _errors.problem_error(problem_response(status, kind, title="T", detail="D"))
+    assert type(error) is cls
+    assert error.status == status and error.title == "T" and error.detail == "D"
+
+
+def test_problem_error_carries_field_detail_and_limit():
+    error = _errors.problem_error(problem_response(
+        422, "limit-exceeded", title="A configured limit was exceeded", detail="rays_per_probe above 65536",
+        field="quality.rays_per_probe", limit="max_rays_per_probe", maximum=65536))
+    assert error.field == "quality.rays_per_probe"
+    assert (error.limit, error.maximum) == ("max_rays_per_probe", 65536)
+    assert "rays_per_probe above 65536" in str(error)
+
+
+def test_problem_error_takes_the_field_from_the_errors_list_when_not_given_at_top_level():
+    error = _errors.problem_error(problem_response(
+        422, "validation", errors=[{"field": "grid.min[0]", "reason": "not finite"}]))
+    assert error.field == "grid.min[0]"
+
+
+def test_an_error_body_that_is_not_json_still_gives_the_status_and_text():
+    error = _errors.problem_error(httpx.Response(502, text="Bad gateway from proxy"))
+    assert isinstance(error, client.ServerError)
+    assert error.detail == "Bad gateway from proxy"
+
+
+def test_only_gets_and_keyed_posts_are_idempotent():
+    assert is_idempotent(httpx.Request("GET", "http://x/v1/bakes"))
+    assert not is_idempotent(httpx.Request("POST", "http://x/v1/scenes"))
+    assert is_idempotent(httpx.Request("POST", "http://x/v1/bakes", headers={"Idempotency-Key": "k"}))
+
+
+def test_bake_state_parses_the_status_monitor():
+    state = BakeState.model_validate({
+        "id": "b1", "status": "running", "stages": [{"name": "prepare", "done": 1, "total": 1}],
+        "progress": 0.25, "created": "2026-01-01T00:00:00Z", "started": None, "finished": None,
+        "error": None, "something_new": 1})
+    assert state.status is BakeStatus.RUNNING and not state.status.terminal
+    assert state.stages[0].name == "prepare"
+    assert BakeStatus.CANCELLED.terminal
+
+
+def test_texture_manifest_parses_in_either_shape():
+    entry = {"name": "lpv_t_probe_data", "width": 4, "height": 2, "depth": 1, "format": "RGBAFormat",
+             "type": "FloatType", "byte_length": 128, "sha256": "0" * 64}
+    assert parse_manifest({"textures": [entry]})[0].name == "lpv_t_probe_data"
+    assert parse_manifest({"lpv_t_probe_data": {k: v for k, v in entry.items() if k != "name"}})[0].width == 4
+
+
+def test_quality_and_layout_bodies():
+    assert quality_body("draft", {"seed": 3, "rays_per_probe": None}) == {"preset": "draft", "seed": 3}
+    assert quality_body(None, {}) == {}
+    import numpy as np
+    body = layout_body({"min": np.zeros(3), "max": (1, 2, 3), "spacing": 0.5, "resolution": None},
+                       [[0.5, 0.5, 0.5]], [0])
+    assert body == {"grid": {"min": [0.0, 0.0, 0.0], "max": [1, 2, 3], "spacing": 0.5},
+                    "points": [[0.5, 0.5, 0.5]], "remove": [0]}
+    with pytest.raises(ValueError, match="layout"):
+        layout_body(None, None, [1])
+
+
+def test_strong_etags_give_the_sha256_and_weak_ones_nothing():
+    digest = hashlib.sha256(b"x").hexdigest()
+    assert strip_etag(f'"{digest}"') == digest
+    assert strip_etag(f'"sha256:{digest}"') == digest
+    assert strip_etag(f'W/"{digest}"') is None
+
+
+def test_obj_upload_zips_the_obj_with_its_mtl_and_textures_only(tmp_path):
+    (tmp_path / "tex").mkdir()
+    (tmp_path / "room.obj").write_text("mtllib room.mtl\nmtllib ../outside.mtl\nv 0 0 0\n")
+    (tmp_path / "room.mtl").write_text("newmtl wall\nKd 1 1 1\nmap_Kd -s 1 1 1 tex/wall.png\n"
+                                       "bump missing.png\n")
+    (tmp_path / "tex" / "wall.png").write_bytes(b"png")
+    (tmp_path / "unrelated.txt").write_text("not part of the scene")
+    name, data = scene_payload(tmp_path / "room.obj")
+    assert name == "room.zip"
+    with zipfile.ZipFile(io.BytesIO(data)) as archive:
+        assert sorted(archive.namelist()) == ["room.mtl", "room.obj", "tex/wall.png"]
+        assert archive.read("tex/wall.png") == b"png"
+    assert [p.name for p in obj_dependencies(tmp_path / "room.obj")] == ["room.obj", "room.mtl", "wall.png"]
+    assert scene_payload(tmp_path / "room.obj")[1] == data, "the same files give the same bytes"
+
+
+def test_raw_bytes_need_a_filename_unless_their_format_is_recognisable():
+    assert scene_payload(b"glTF\x02\x00\x00\x00")[0] == "scene.glb"
+    assert scene_payload(b"v 0 0 0", filename="a.obj") == ("a.obj", b"v 0 0 0")
+    with pytest.raises(ValueError, match="filename"):
+        scene_payload(b"v 0 0 0")
+    with pytest.raises(FileNotFoundError, match="scene"):
+        scene_payload("/no/such/scene.glb")
+
+
+def test_partial_file_resumes_from_the_bytes_on_disk_and_refuses_a_wrong_sha256(tmp_path):
+    content = bytes(range(256)) * 40
+    digest = hashlib.sha256(content).hexdigest()
+    target = tmp_path / "v.lpv"
+    (tmp_path / "v.lpv.part").write_bytes(content[:1000])
+    part = PartialFile(target, digest)
+    assert part.request_headers() == {"Range": "bytes=1000-"}
+    part.start(httpx.Response(206, headers={"content-range": f"bytes 1000-{len(content) - 1}/{len(content)}",
+                                            "etag": f'"{digest}"'}))
+    part.write(content[1000:])
+    assert part.finish().read_bytes() == content
+    assert not (tmp_path / "v.lpv.part").exists()
+
+    (tmp_path / "w.lpv.part").write_bytes(b"corrupt")
+    bad = PartialFile(tmp_path / "w.lpv", digest)
+    bad.start(httpx.Response(206, headers={"content-range": f"bytes 7-9/{len(content)}"}))
+    bad.write(b"abc")
+    with pytest.raises(client.IntegrityError, match="sha256"):
+        bad.finish()
+    assert not (tmp_path / "w.lpv").exists() and not (tmp_path / "w.lpv.part").exists()
+
+
+def test_public_names_are_sorted_and_all_importable():
+    assert client.__all__ == sorted(client.__all__)
+    for name in client.__all__:
+        assert getattr(client, name) is not None
