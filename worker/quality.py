@@ -1,20 +1,109 @@
-"""Bake quality: presets are measured points on the speed/accuracy curve (DESIGN §5)."""
+"""Bake quality: presets are measured points on the speed/accuracy curve (DESIGN §5).
+
+`bench/accuracy.py` draws that curve (rays vs RMS irradiance error vs time on the Cornell box against
+an independent Mitsuba reference); the presets below are read off it.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import asdict, dataclass, fields, replace
+
+#: Caps that keep one request from asking for an unbounded amount of work or memory.
+MAX_RAYS_PER_PROBE = 1 << 22
+MAX_BOUNCES = 256
+MAX_ROUNDS = 4096
+MAX_DEPTH_RESOLUTION = 64
+
+
+class QualityError(ValueError):
+    """A quality field is invalid. `field` names it (e.g. ``"quality.rays_per_probe"``)."""
+
+    def __init__(self, field: str, reason: str):
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
 
 
 @dataclass(frozen=True)
 class Quality:
     """rays_per_probe: camera rays per probe (the cap when target_error is set).
     max_bounces: surface interactions whose scattered light counts; 0 = emitters and sky seen directly,
-    1 = direct lighting of visible surfaces (the `preview` preset), more = indirect bounces.
+    1 = direct lighting of visible surfaces (the `preview` preset), more = indirect bounces. A white
+    furnace (albedo a, emission Le everywhere) gives radiance Le·Σ_{k=0..max_bounces} a^k.
+    depth_resolution: R of the R×R octahedral depth map per probe.
     target_error: relative standard error of irradiance at which adaptive sampling stops, or None.
+    seed: bake seed; each probe's random numbers are a hash of (seed, probe index).
+    min_bounces_rr: paths are never terminated by Russian roulette before this many bounces.
+    rounds: the rays are traced in this many independent rounds of rays_per_probe // rounds rays; the
+    spread between rounds is the error estimate. With target_error a probe stops after any round from
+    the 8th on once its estimate is under the target.
     """
 
     rays_per_probe: int = 4096
-    max_bounces: int = 8
+    max_bounces: int = 64
     depth_resolution: int = 12
     target_error: float | None = None
     seed: int = 0
+    min_bounces_rr: int = 3
+    rounds: int = 16
+
+    @classmethod
+    def from_request(cls, preset: str | None = None, **overrides) -> Quality:
+        """A preset (default `production`) with explicit fields overriding it, validated.
+
+        Raises QualityError naming the field (``quality.<name>``) for an unknown preset or field, a wrong
+        type, a non-finite number or a value out of range.
+        """
+        name = "production" if preset is None else preset
+        if not isinstance(name, str) or name not in PRESETS:
+            raise QualityError("quality.preset", f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+        known = {f.name for f in fields(cls)}
+        for key in overrides:
+            if key not in known:
+                raise QualityError(f"quality.{key}", f"unknown field; known fields are {sorted(known)}")
+        values = {k: v for k, v in overrides.items() if not (v is None and k != "target_error")}
+        quality = replace(PRESETS[name], **values)
+        quality.validate()
+        return quality
+
+    def validate(self) -> None:
+        """Raise QualityError for the first invalid field."""
+        ints = {
+            "rays_per_probe": (1, MAX_RAYS_PER_PROBE),
+            "max_bounces": (0, MAX_BOUNCES),
+            "depth_resolution": (1, MAX_DEPTH_RESOLUTION),
+            "min_bounces_rr": (1, MAX_BOUNCES),
+            "rounds": (2, MAX_ROUNDS),
+            "seed": (0, 2**63 - 1),
+        }
+        for key, (lo, hi) in ints.items():
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise QualityError(f"quality.{key}", f"must be an integer, got {value!r}")
+            if not lo <= value <= hi:
+                raise QualityError(f"quality.{key}", f"must be in [{lo}, {hi}], got {value}")
+        if self.rays_per_probe < self.rounds:
+            raise QualityError(
+                "quality.rays_per_probe",
+                f"must be at least rounds ({self.rounds}), got {self.rays_per_probe}",
+            )
+        t = self.target_error
+        if t is not None:
+            if isinstance(t, bool) or not isinstance(t, int | float):
+                raise QualityError("quality.target_error", f"must be a number or null, got {t!r}")
+            if not math.isfinite(t) or not 0 < t < 1:
+                raise QualityError("quality.target_error", f"must be in (0, 1), got {t}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+#: Named points on the measured trade-off curve (see the module docstring). `preview` is meep's GPU cube
+#: alternative: direct light and sky only, on the same code path.
+PRESETS: dict[str, Quality] = {
+    "preview": Quality(rays_per_probe=256, max_bounces=1, rounds=8),
+    "draft": Quality(rays_per_probe=1024, rounds=8),
+    "production": Quality(),
+    "reference": Quality(rays_per_probe=65536, rounds=64),
+}

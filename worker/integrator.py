@@ -1,0 +1,483 @@
+"""The wavefront path tracer that turns probe positions into radiance SH (DESIGN §2) and an error estimate.
+
+Estimator, per probe and per independent round of n camera rays:
+
+    c_i = Σ_rays Y_i(ω) L(ω) / (n p_dir)  +  Σ_light-samples Y_i(ω) Le V / (n p_dir + m p_light(ω))
+          + Σ_lights E V Y_i(s)                                     (punctual lights and suns: exact deltas)
+
+Camera rays are a spherical Fibonacci set (p_dir = 1/4π) under a random rotation per (probe, round);
+m light samples per round pick an emissive triangle by the power the probe receives from it and a point
+on it by area. Both techniques see direct emission, combined by the balance heuristic (Veach 1997 §9.2),
+so direct emission in a camera ray's L carries the weight n p_dir / (n p_dir + m p_light). L(ω) is a
+path traced with cosine-weighted continuation, next-event estimation at every vertex (punctual lights,
+suns — a disc sampled as a cone —, and one emissive triangle chosen by power, balance-weighted against
+the continuation that may hit it), Russian roulette after `min_bounces_rr` and a hard `max_bounces`.
+
+Surfaces are Lambertian. A single-sided material's back face is black: a ray that reaches it ends there.
+
+All paths of a batch advance one bounce per embree call; a shrinking `live` index keeps the work
+vectorised. Randomness is a counter-based hash of (bake seed, probe index, ray, use), so a batch split
+never changes a bit. Accumulation is float64.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from lightprobes.sh import A_HAT, sh_basis
+from worker.lighting import (
+    LUMINANCE,
+    DirectionalLights,
+    EmitterTable,
+    PunctualLights,
+    probe_emitter_pmf,
+    punctual_lights,
+)
+from worker.quality import Quality
+from worker.sampling import (
+    discrete_cdf,
+    hash_uniforms,
+    probe_keys,
+    random_rotation,
+    sample_cosine_hemisphere,
+    sample_discrete,
+    sample_triangle,
+    sample_uniform_cone,
+    spherical_fibonacci,
+    to_world,
+)
+from worker.scene import Scene
+from worker.sky import sky_radiance
+from worker.tracer import Tracer
+
+#: Adaptive sampling looks at its error estimate only after this many rounds: fewer make the
+#: variance across rounds too noisy to stop on.
+MIN_ROUNDS = 8
+#: Number of normals the irradiance error is measured over (a fixed spherical Fibonacci set).
+ERROR_NORMALS = 64
+#: Probe light samples per camera ray, when the scene has emissive triangles.
+LIGHT_SAMPLE_RATIO = 0.5
+#: Cone samples per round for a sun with a disc (a delta sun needs one).
+SUN_DISC_SAMPLES = 4
+
+# Hash streams: each use of random numbers gets its own, so no two uses share uniforms.
+_S_ROTATION = 1
+_S_PROBE_LIGHT = 2
+_S_PROBE_SUN = 3
+_S_BOUNCE = 16  # + bounce: continuation, roulette, emitter choice, sun cone
+
+
+@dataclass
+class BakeContext:
+    """Everything the integrator needs about one scene, built once per process and reused across batches.
+
+    tracer            : the embree scene
+    face_albedo       : float64 (F, 3) diffuse reflectance per face
+    face_emission     : float64 (F, 3) emitted radiance per face
+    face_double_sided : bool (F,)
+    emitters          : emissive triangles (`EmitterTable`)
+    punctual          : point and spot lights; directional : directional lights and suns
+    sky               : radiance of escaping directions, (n, 3) unit → (n, 3) float64
+    sky_is_black      : skip sky lookups entirely
+    """
+
+    tracer: Tracer
+    face_albedo: np.ndarray
+    face_emission: np.ndarray
+    face_double_sided: np.ndarray
+    emitters: EmitterTable
+    punctual: PunctualLights
+    directional: DirectionalLights
+    sky: Callable[[np.ndarray], np.ndarray]
+    sky_is_black: bool
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> BakeContext:
+        vertices = np.asarray(scene.vertices, dtype=np.float64)
+        faces = np.asarray(scene.faces, dtype=np.int64).reshape(-1, 3)
+        fm = np.asarray(scene.face_material, dtype=np.int64).reshape(-1)
+        tracer = Tracer(vertices, faces)
+        if scene.materials:
+            albedo = np.array([np.asarray(m.albedo, np.float64) for m in scene.materials]).reshape(-1, 3)
+            emission = np.array([np.asarray(m.emission, np.float64) for m in scene.materials]).reshape(-1, 3)
+            double = np.array([bool(m.double_sided) for m in scene.materials])
+        else:
+            albedo, emission, double = np.zeros((1, 3)), np.zeros((1, 3)), np.ones(1, bool)
+        fm = fm if len(fm) == len(faces) else np.zeros(len(faces), np.int64)
+        face_albedo = np.clip(np.nan_to_num(albedo[fm]), 0.0, 1.0)
+        face_emission = np.maximum(np.nan_to_num(emission[fm], posinf=0.0), 0.0)
+        face_double = double[fm]
+        # Degenerate faces (zero area) can neither scatter nor emit: their normal is undefined.
+        degenerate = tracer.face_areas <= 0
+        face_albedo[degenerate] = 0.0
+        face_emission[degenerate] = 0.0
+        emitters = EmitterTable.build(
+            vertices, faces, tracer.face_normals, tracer.face_areas, face_emission, face_double
+        )
+        punctual, directional = punctual_lights(scene)
+        sky = scene.sky
+        return cls(
+            tracer=tracer,
+            face_albedo=face_albedo,
+            face_emission=face_emission,
+            face_double_sided=face_double,
+            emitters=emitters,
+            punctual=punctual,
+            directional=directional,
+            sky=lambda dirs: sky_radiance(sky, dirs),
+            sky_is_black=sky.type == "black",
+        )
+
+
+def trace_probes(
+    ctx: BakeContext, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality
+) -> tuple[np.ndarray, np.ndarray]:
+    """Radiance SH and irradiance error estimate of a batch of probes.
+
+    positions     : float (B, 3) world positions
+    probe_indices : int (B,) the probes' indices in the layout (they seed each probe's random numbers)
+    quality       : rays, bounces, rounds, target error, seed
+    Returns sh float64 (B, 9, 3) (DESIGN §2: c_i = ∫ L Y_i dω, meep order) and error float64 (B,), the
+    estimated relative standard error of the probe's irradiance over `ERROR_NORMALS` normals.
+    """
+    positions = np.ascontiguousarray(positions, dtype=np.float64)
+    probe_indices = np.asarray(probe_indices)
+    if positions.ndim != 2 or positions.shape[1] != 3:
+        raise ValueError(f"positions: expected shape (B, 3), got {positions.shape}")
+    if probe_indices.shape != (positions.shape[0],):
+        raise ValueError(f"probe_indices: expected shape ({positions.shape[0]},), got {probe_indices.shape}")
+    if not np.isfinite(positions).all():
+        raise ValueError("positions: must be finite")
+    b = positions.shape[0]
+    if b == 0:
+        return np.zeros((0, 9, 3)), np.zeros(0)
+
+    keys = probe_keys(quality.seed, probe_indices)
+    total_rounds = quality.rounds
+    n = max(1, quality.rays_per_probe // total_rounds)
+    rounds_sh = np.zeros((b, total_rounds, 9, 3))
+    done = np.zeros(b, dtype=np.int64)
+
+    if quality.target_error is None:
+        rounds_sh[:] = _trace_rounds(ctx, positions, keys, np.arange(total_rounds), n, quality)
+        done[:] = total_rounds
+    else:
+        first = min(MIN_ROUNDS, total_rounds)
+        rounds_sh[:, :first] = _trace_rounds(ctx, positions, keys, np.arange(first), n, quality)
+        done[:] = first
+        # Every live probe has done the same number of rounds, so the schedule depends on the probe alone.
+        for _step in range(total_rounds):
+            err = _round_error(rounds_sh, done)
+            live = np.flatnonzero((done < total_rounds) & (err > quality.target_error))
+            if len(live) == 0:
+                break
+            start = int(done[live[0]])
+            stop = min(total_rounds, start + max(1, start // 4))
+            rounds_sh[live, start:stop] = _trace_rounds(
+                ctx, positions[live], keys[live], np.arange(start, stop), n, quality
+            )
+            done[live] = stop
+
+    mask = np.arange(total_rounds)[None, :] < done[:, None]
+    sh = (rounds_sh * mask[:, :, None, None]).sum(axis=1) / done[:, None, None]
+    error = _round_error(rounds_sh, done)
+    if not (np.isfinite(sh).all() and np.isfinite(error).all()):
+        raise FloatingPointError("integrator produced a non-finite value")
+    return sh, error
+
+
+def _error_matrix() -> np.ndarray:
+    """(9, M): SH coefficients → luminance-free irradiance at the fixed error normals."""
+    return (sh_basis(spherical_fibonacci(ERROR_NORMALS)) * A_HAT[None, :]).T
+
+
+_ERROR_MATRIX = _error_matrix()
+
+
+def _round_error(rounds_sh: np.ndarray, done: np.ndarray) -> np.ndarray:
+    """Relative standard error of the mean irradiance (luminance), RMS over the error normals, from the
+    spread of the first done[p] rounds of each probe. rounds_sh (B, R, 9, 3) → (B,)."""
+    e = np.einsum("bric,im,c->brm", rounds_sh, _ERROR_MATRIX, LUMINANCE)  # (B, R, M)
+    mask = (np.arange(e.shape[1])[None, :] < done[:, None])[:, :, None]
+    k = done[:, None].astype(np.float64)
+    mean = (e * mask).sum(1) / k
+    var = (((e - mean[:, None, :]) ** 2) * mask).sum(1) / np.maximum(k - 1.0, 1.0)
+    se2 = var / k
+    # Normals facing away from every light have near-zero irradiance; a floor keeps their ratio finite.
+    floor = np.maximum(1e-3 * np.abs(mean).max(axis=1, keepdims=True), 1e-300)
+    rel2 = se2 / np.maximum(np.abs(mean), floor) ** 2
+    return np.sqrt(rel2.mean(axis=1))
+
+
+def _trace_rounds(
+    ctx: BakeContext, positions: np.ndarray, keys: np.ndarray, rounds: np.ndarray, n: int, quality: Quality
+) -> np.ndarray:
+    """SH estimates (B, len(rounds), 9, 3) of the given rounds (each n camera rays) for B probes."""
+    b, r = positions.shape[0], len(rounds)
+    q = b * r  # (probe, round) groups, probe-major
+    group_probe = np.repeat(np.arange(b), r)
+    group_round = np.tile(np.asarray(rounds, np.int64), b)
+    group_key = keys[group_probe]
+    sh = np.zeros((q, 9, 3))
+
+    # Camera rays: a spherical Fibonacci set under one random rotation per (probe, round).
+    rot = random_rotation(hash_uniforms(group_key, group_round, _S_ROTATION, 3))  # (q, 3, 3)
+    dirs = np.einsum("qij,nj->qni", rot, spherical_fibonacci(n)).reshape(-1, 3)
+    ray_group = np.repeat(np.arange(q), n)
+    ray_key = group_key[ray_group]
+    ray_counter = (group_round[ray_group] * n + np.tile(np.arange(n), q)).astype(np.uint64)
+    n_pdf = n / (4.0 * np.pi)  # n · p_dir
+
+    probe_pmf = None
+    m = 0
+    if ctx.emitters.count:
+        probe_pmf = probe_emitter_pmf(ctx.emitters, positions)  # (B, E)
+        m = max(1, int(round(n * LIGHT_SAMPLE_RATIO)))
+
+    radiance = _trace_paths(
+        ctx,
+        positions[group_probe][ray_group],
+        dirs,
+        ray_key,
+        ray_counter,
+        group_probe[ray_group],
+        probe_pmf,
+        n_pdf,
+        m,
+        quality,
+    )  # (q·n, 3)
+    sh += np.einsum("qni,qnc->qic", sh_basis(dirs).reshape(q, n, 9), radiance.reshape(q, n, 3)) / n_pdf
+
+    if m:
+        sh += _probe_light_samples(ctx, positions, group_probe, group_round, group_key, probe_pmf, n_pdf, m)
+    if ctx.punctual.count or ctx.directional.count:
+        sh += _probe_punctual(ctx, positions, group_probe, group_round, group_key)
+    return sh.reshape(b, r, 9, 3)
+
+
+def _probe_light_samples(ctx, positions, group_probe, group_round, group_key, probe_pmf, n_pdf, m):
+    """The light-sampling technique at the probe: m emitter samples per (probe, round) group. → (q, 9, 3)"""
+    em, tracer = ctx.emitters, ctx.tracer
+    q = len(group_probe)
+    sample_group = np.repeat(np.arange(q), m)
+    probe = group_probe[sample_group]
+    counter = (group_round[sample_group] * m + np.tile(np.arange(m), q)).astype(np.uint64)
+    u = hash_uniforms(group_key[sample_group], counter, _S_PROBE_LIGHT, 3)
+    has_light = probe_pmf.sum(axis=1) > 0
+    ok = has_light[probe]
+    j = np.zeros(len(u), dtype=np.int64)
+    j[ok] = sample_discrete(u[ok, 0], discrete_cdf(probe_pmf), rows=probe[ok])
+    tri = em.vertices[j]
+    y = sample_triangle(u[:, 1:], tri[:, 0], tri[:, 1], tri[:, 2])
+    origin = positions[probe]
+    to = y - origin
+    d2 = (to * to).sum(1)
+    dist = np.sqrt(d2)
+    ok &= dist > 0
+    w = to / np.where(ok, dist, 1.0)[:, None]
+    cos_l = -(w * em.normal[j]).sum(1)
+    ok &= (cos_l > 0) | (em.double_sided[j] & (cos_l != 0))
+    p_light = probe_pmf[probe, j] * d2 / (em.area[j] * np.where(ok, np.abs(cos_l), 1.0))
+    ok &= p_light > 0
+    idx = np.flatnonzero(ok)
+    visible = ~tracer.occluded(origin[idx], w[idx], dist[idx] - tracer.shadow_shorten)
+    idx = idx[visible]
+    value = em.radiance[j[idx]] / (n_pdf + m * p_light[idx])[:, None]  # (k, 3)
+    out = np.zeros((q, 9, 3))
+    contrib = sh_basis(w[idx])[:, :, None] * value[:, None, :]
+    np.add.at(out, sample_group[idx], contrib)
+    return out
+
+
+def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
+    """Point, spot and directional lights seen from the probe, as exact deltas (a sun's disc is
+    sampled as a cone). → (q, 9, 3)"""
+    tracer, pl, dl = ctx.tracer, ctx.punctual, ctx.directional
+    q = len(group_probe)
+    out = np.zeros((q, 9, 3))
+    origin = positions[group_probe]
+    for light in range(pl.count):
+        to = pl.position[light][None] - origin
+        dist = np.linalg.norm(to, axis=1)
+        ok = dist > 0
+        w = to / np.where(ok, dist, 1.0)[:, None]
+        inten = pl.radiant_intensity(light, -w, dist)
+        e = inten / np.where(ok, dist * dist, 1.0)[:, None] * ok[:, None]
+        vis = ~tracer.occluded(origin, w, np.maximum(dist - tracer.shadow_shorten, 0.0))
+        out += sh_basis(w)[:, :, None] * (e * vis[:, None])[:, None, :]
+    for s in range(dl.count):
+        cos_half = dl.cos_half[s]
+        k = 1 if cos_half >= 1.0 else SUN_DISC_SAMPLES
+        grp = np.repeat(np.arange(q), k)
+        if k == 1:
+            w = np.broadcast_to(dl.to_light[s], (q, 3)).copy()
+        else:
+            counter = (group_round[grp] * k + np.tile(np.arange(k), q)).astype(np.uint64)
+            u = hash_uniforms(group_key[grp], counter, _S_PROBE_SUN + 8 * s, 2)
+            w = to_world(sample_uniform_cone(u, cos_half), np.broadcast_to(dl.to_light[s], (len(grp), 3)))
+        vis = ~tracer.occluded(origin[grp], w, np.inf)
+        contrib = sh_basis(w) * (vis / k)[:, None]  # (q·k, 9)
+        out += contrib.reshape(q, k, 9).sum(1)[:, :, None] * dl.irradiance[s][None, None, :]
+    return out
+
+
+def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf, n_pdf, m, quality):
+    """Radiance (N, 3) arriving along each camera ray, direct emission MIS-weighted against the probe's
+    light samples (m per n camera rays; n_pdf = n · p_dir)."""
+    tracer, em = ctx.tracer, ctx.emitters
+    total = origins.shape[0]
+    radiance = np.zeros((total, 3))
+
+    # Camera rays: emission and sky seen directly.
+    hits = tracer.intersect(origins, dirs)
+    hit = hits.hit
+    if not ctx.sky_is_black:
+        miss = np.flatnonzero(~hit)
+        radiance[miss] += ctx.sky(dirs[miss])
+    live = np.flatnonzero(hit)
+    face = hits.prim[live]
+    t = hits.t[live]
+    wo = dirs[live]
+    normal = tracer.face_normals[face]
+    cos_in = -(normal * wo).sum(1)
+    keep = (cos_in > 0) | ctx.face_double_sided[face]
+    emission = ctx.face_emission[face]
+    lit = np.flatnonzero(keep & (emission.max(1) > 0))
+    if len(lit):
+        weight = np.ones(len(lit))
+        if m:
+            j = em.of_face[face[lit]]
+            p_light = probe_pmf[ray_probe[live[lit]], j] * t[lit] ** 2 / (em.area[j] * np.abs(cos_in[lit]))
+            weight = n_pdf / (n_pdf + m * p_light)
+        radiance[live[lit]] += emission[lit] * weight[:, None]
+
+    live, face, cos_in = live[keep], face[keep], cos_in[keep]
+    point = tracer.hit_points(hits, hits.hit)[keep] if len(live) else np.zeros((0, 3))
+    # Shading normal on the side the ray arrived from.
+    shade_n = tracer.face_normals[face] * np.where(cos_in > 0, 1.0, -1.0)[:, None]
+    beta = np.ones((len(live), 3))
+
+    for bounce in range(1, quality.max_bounces + 1):
+        if len(live) == 0:
+            break
+        albedo = ctx.face_albedo[face]
+        u = hash_uniforms(ray_key[live], ray_counter[live], _S_BOUNCE + bounce, 8)
+        f_beta = beta * albedo / np.pi  # throughput × BRDF
+
+        # Next-event estimation: punctual lights, suns, one emissive triangle by power.
+        _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u[:, 3:8])
+
+        # Continue the path: cosine-weighted direction about the shading normal.
+        local = sample_cosine_hemisphere(u[:, :2])
+        wi = to_world(local, shade_n)
+        pdf_bsdf = local[:, 2] / np.pi
+        beta = beta * albedo
+
+        # Possibly terminate the path with Russian roulette (survivors reweighted: unbiased).
+        alive = beta.max(1) > 0
+        if bounce >= quality.min_bounces_rr:
+            survive = np.minimum(beta.max(1), 1.0)
+            alive &= u[:, 2] < survive
+            beta = beta / np.where(alive, survive, 1.0)[:, None]
+        alive &= pdf_bsdf > 0
+        sel = np.flatnonzero(alive)
+        live, face, point, shade_n = live[sel], face[sel], point[sel], shade_n[sel]
+        beta, wi, pdf_bsdf = beta[sel], wi[sel], pdf_bsdf[sel]
+        if len(live) == 0:
+            break
+
+        origin = tracer.offset_origins(point, tracer.face_normals[face], wi)
+        hits = tracer.intersect(origin, wi)
+        hit = hits.hit
+        if not ctx.sky_is_black:
+            miss = np.flatnonzero(~hit)
+            radiance[live[miss]] += beta[miss] * ctx.sky(wi[miss])
+        h = np.flatnonzero(hit)
+        nface = hits.prim[h]
+        normal = tracer.face_normals[nface]
+        cos_in = -(normal * wi[h]).sum(1)
+        keep = (cos_in > 0) | ctx.face_double_sided[nface]
+        emission = ctx.face_emission[nface]
+        lit = np.flatnonzero(keep & (emission.max(1) > 0))
+        if len(lit):
+            # Emission found by the continuation, balance-weighted against the emitter NEE at the vertex.
+            j = em.of_face[nface[lit]]
+            p_light = em.power_pmf[j] * hits.t[h[lit]] ** 2 / (em.area[j] * np.abs(cos_in[lit]))
+            weight = pdf_bsdf[h[lit]] / (pdf_bsdf[h[lit]] + p_light)
+            radiance[live[h[lit]]] += beta[h[lit]] * emission[lit] * weight[:, None]
+        sel = h[keep]
+        point = tracer.hit_points(hits, hit)[keep]
+        live, beta = live[sel], beta[sel]
+        face, cos_in = nface[keep], cos_in[keep]
+        shade_n = tracer.face_normals[face] * np.where(cos_in > 0, 1.0, -1.0)[:, None]
+    return radiance
+
+
+def _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u):
+    """Add direct light at path vertices to `radiance[live]`. u (k, 5): sun cone (2), emitter (3)."""
+    tracer, pl, dl, em = ctx.tracer, ctx.punctual, ctx.directional, ctx.emitters
+    geo_n = tracer.face_normals[face]
+    groups = []  # (vertex indices, directions, tmax, contribution (k, 3))
+
+    for light in range(pl.count):
+        to = pl.position[light][None] - point
+        dist = np.linalg.norm(to, axis=1)
+        w = to / np.maximum(dist, 1e-300)[:, None]
+        cos_s = (w * shade_n).sum(1)
+        ok = np.flatnonzero((cos_s > 0) & (dist > 0))
+        inten = pl.radiant_intensity(light, -w[ok], dist[ok])
+        contrib = f_beta[ok] * inten * (cos_s[ok] / dist[ok] ** 2)[:, None]
+        groups.append((ok, w[ok], dist[ok] - tracer.shadow_shorten, contrib))
+
+    for s in range(dl.count):
+        if dl.cos_half[s] >= 1.0:
+            w = np.broadcast_to(dl.to_light[s], point.shape)
+        else:
+            axis = np.broadcast_to(dl.to_light[s], point.shape)
+            w = to_world(sample_uniform_cone(u[:, :2], dl.cos_half[s]), axis)
+        cos_s = (w * shade_n).sum(1)
+        ok = np.flatnonzero(cos_s > 0)
+        contrib = f_beta[ok] * dl.irradiance[s][None] * cos_s[ok, None]
+        groups.append((ok, np.ascontiguousarray(w[ok]), np.full(len(ok), np.inf), contrib))
+
+    if em.count:
+        j = sample_discrete(u[:, 2], em.power_cdf)
+        tri = em.vertices[j]
+        y = sample_triangle(u[:, 3:5], tri[:, 0], tri[:, 1], tri[:, 2])
+        to = y - point
+        d2 = (to * to).sum(1)
+        dist = np.sqrt(d2)
+        w = to / np.maximum(dist, 1e-300)[:, None]
+        cos_s = (w * shade_n).sum(1)
+        cos_l = -(w * em.normal[j]).sum(1)
+        ok = (
+            (cos_s > 0)
+            & (dist > 0)
+            & ((cos_l > 0) | (em.double_sided[j] & (cos_l != 0)))
+            & (em.faces[j] != face)
+        )
+        ok = np.flatnonzero(ok)
+        p_light = em.power_pmf[j[ok]] * d2[ok] / (em.area[j[ok]] * np.abs(cos_l[ok]))
+        pdf_bsdf = cos_s[ok] / np.pi
+        contrib = f_beta[ok] * em.radiance[j[ok]] * (cos_s[ok] / (p_light + pdf_bsdf))[:, None]
+        groups.append((ok, w[ok], dist[ok] - tracer.shadow_shorten, contrib))
+
+    if not groups:
+        return
+    sizes = [len(g[0]) for g in groups]
+    if sum(sizes) == 0:
+        return
+    idx = np.concatenate([g[0] for g in groups])
+    w = np.concatenate([g[1] for g in groups])
+    tmax = np.maximum(np.concatenate([g[2] for g in groups]), 0.0)
+    origin = tracer.offset_origins(point[idx], geo_n[idx], w)
+    occluded = tracer.occluded(origin, w, tmax)
+    start = 0
+    for (ok, _w, _t, contrib), size in zip(groups, sizes, strict=True):
+        vis = ~occluded[start : start + size]
+        # Each group names each vertex at most once, so this fancy-indexed add does not drop repeats.
+        radiance[live[ok[vis]]] += contrib[vis]
+        start += size
