@@ -1,0 +1,148 @@
+"""Small real task functions for testing the job graph apart from the path tracer.
+
+The "scene" is a JSON payload of knobs; the context is built from it once per worker. Irradiance and
+depth are deterministic numpy functions of (seed, probe index) only, so any batch split or worker
+count gives the same bits, and each probe can be made to take a set time, to raise, or to kill the
+worker process running it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import Delaunay
+
+from lightprobes.volume import FLAG_VALID, NO_NEIGHBOUR, Volume
+from worker.graph import BakeTasks
+
+BUILDS = {"count": 0}
+
+
+def write_scene(path: Path, **knobs) -> Path:
+    """knobs: seconds_per_probe, raise_at_probe, prepare_raises, kill_at_probe (every time),
+    kill_once_at_probe + marker (a file: the first worker to reach the probe creates it and dies)."""
+    path.write_bytes(json.dumps(knobs, sort_keys=True).encode())
+    return path
+
+
+def build_context(payload: bytes) -> dict:
+    BUILDS["count"] += 1
+    return {"knobs": json.loads(payload), "pid": os.getpid(), "builds": BUILDS["count"]}
+
+
+@dataclass
+class Setup:
+    positions: np.ndarray
+    flags: np.ndarray
+    depth_max: np.ndarray
+    counts: dict = field(default_factory=dict)
+
+
+def prepare(ctx, layout, quality) -> Setup:
+    if ctx["knobs"].get("prepare_raises"):
+        raise ValueError("scene has no triangles")
+    n = layout.probe_count
+    return Setup(np.asarray(layout.positions, np.float64), np.full(n, FLAG_VALID, np.uint8),
+                 np.full(n, 2.0), {"valid": n, "rays_traced": 10 * n})
+
+
+@dataclass
+class Irradiance:
+    sh: np.ndarray
+    error: np.ndarray
+    rays_traced: int
+
+
+@dataclass
+class Depth:
+    depth: np.ndarray
+    rays_traced: int
+
+
+def _per_probe(ctx, probe_indices, quality):
+    knobs = ctx["knobs"]
+    for i in probe_indices.tolist():
+        if i == knobs.get("raise_at_probe"):
+            raise RuntimeError(f"probe {i} diverged")
+        if i == knobs.get("kill_at_probe"):
+            os.kill(os.getpid(), signal.SIGKILL)
+        if i == knobs.get("kill_once_at_probe"):
+            try:
+                os.close(os.open(knobs["marker"], os.O_CREAT | os.O_EXCL))
+                os.kill(os.getpid(), signal.SIGKILL)
+            except FileExistsError:
+                pass
+        time.sleep(knobs.get("seconds_per_probe", 0.0))
+        yield i, np.random.default_rng([quality.seed, i])
+
+
+def irradiance(ctx, positions, probe_indices, quality) -> Irradiance:
+    sh = np.empty((len(probe_indices), 9, 3))
+    err = np.empty(len(probe_indices))
+    for k, (_i, rng) in enumerate(_per_probe(ctx, probe_indices, quality)):
+        sh[k] = rng.normal(size=(9, 3)) + positions[k].sum()
+        err[k] = rng.uniform(0.001, 0.1)
+    return Irradiance(sh, err, 100 * len(probe_indices))
+
+
+def depth(ctx, positions, probe_indices, depth_max, quality) -> Depth:
+    r = quality.depth_resolution
+    out = np.empty((len(probe_indices), r, r, 2), np.float32)
+    for k, (_i, rng) in enumerate(_per_probe(ctx, probe_indices, quality)):
+        mean = rng.uniform(0, depth_max[k], size=(r, r))
+        out[k, ..., 0] = mean
+        out[k, ..., 1] = mean * mean
+    return Depth(out, r * r * len(probe_indices))
+
+
+def assemble(setup, sh, error, depth, metadata) -> Volume:
+    tri = Delaunay(setup.positions)
+    vertices = tri.simplices.astype(np.int64)
+    neighbours = tri.neighbors.astype(np.int64)
+    p = setup.positions[vertices]
+    negative = np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) < 0
+    vertices[negative] = vertices[negative][:, [1, 0, 2, 3]]
+    neighbours[negative] = neighbours[negative][:, [1, 0, 2, 3]]
+    neighbours[neighbours < 0] = NO_NEIGHBOUR
+    lo, hi = setup.positions.min(0), setup.positions.max(0)
+    return Volume(
+        probe_positions=setup.positions.astype(np.float32),
+        probe_sh=sh.astype(np.float32),
+        probe_depth=depth.astype(np.float32),
+        probe_flags=setup.flags,
+        probe_error=error.astype(np.float32),
+        tet_vertices=vertices.astype(np.uint32),
+        tet_neighbours=neighbours.astype(np.uint32),
+        lookup=np.zeros((2, 2, 2), np.uint32),
+        lookup_min=lo,
+        lookup_max=hi,
+        metadata={"octahedral": "y-up-v1", "sh_basis": "meep-l2-cs", "depth_max": "per-probe",
+                  "lookup_min": json.dumps(lo.tolist()), "lookup_max": json.dumps(hi.tolist()), **metadata},
+    )
+
+
+TASKS = BakeTasks(build_context, prepare, irradiance, depth, assemble)
+
+
+def echo(ctx, value):
+    """An executor task: what the worker knows, and the value back."""
+    return {"pid": os.getpid(), "builds": ctx["builds"], "context_pid": ctx["pid"], "value": value}
+
+
+def sleep_then_echo(ctx, seconds, value):
+    time.sleep(seconds)
+    return echo(ctx, value)
+
+
+def fail(ctx, message):
+    raise KeyError(message)
+
+
+def die(ctx):
+    os.kill(os.getpid(), signal.SIGKILL)

@@ -1,0 +1,118 @@
+"""The local process pool: long-lived workers, one context per worker, faults reported per task."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from concurrent.futures import wait
+
+import graph_tasks
+import pytest
+
+from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost, make_executor
+from worker.executors.local import LocalExecutor
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture(scope="module")
+def pool():
+    with LocalExecutor(workers=2) as executor:
+        yield executor
+
+
+def _spec(tmp_path, **knobs) -> ContextSpec:
+    path = graph_tasks.write_scene(tmp_path / "scene.json", **knobs)
+    return ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a killed child stays a zombie until reaped; /proc tells a zombie from a live process
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().split(") ")[1][0] != "Z"
+
+
+def test_each_worker_builds_the_context_once_and_keeps_it_for_all_its_tasks(pool, tmp_path):
+    spec = _spec(tmp_path)
+    outcomes = [f.result() for f in [pool.submit(spec, graph_tasks.sleep_then_echo, 0.05, i) for i in range(12)]]
+    values = [o.value for o in outcomes]
+    assert [v["value"] for v in values] == list(range(12))
+    assert {v["pid"] for v in values} <= set(pool.worker_pids())
+    assert len({v["pid"] for v in values}) == 2  # both workers took part
+    assert all(v["builds"] == 1 and v["context_pid"] == v["pid"] for v in values)
+    assert all(o.seconds >= 0.05 for o in outcomes)
+
+
+def test_workers_run_in_separate_processes_from_the_caller(pool, tmp_path):
+    value = pool.submit(_spec(tmp_path), graph_tasks.echo, 1).result().value
+    assert value["pid"] != os.getpid()
+
+
+def test_a_task_that_raises_fails_its_future_with_type_message_and_traceback(pool, tmp_path):
+    spec = _spec(tmp_path)
+    future = pool.submit(spec, graph_tasks.fail, "no such probe")
+    with pytest.raises(TaskFailed) as info:
+        future.result()
+    assert info.value.error_type == "KeyError"
+    assert "no such probe" in info.value.message
+    assert "graph_tasks.py" in info.value.details
+    assert pool.submit(spec, graph_tasks.echo, 2).result().value["value"] == 2  # the worker survives
+
+
+def test_a_killed_worker_fails_only_its_own_task_and_is_replaced(pool, tmp_path):
+    spec = _spec(tmp_path)
+    before = set(pool.worker_pids())
+    slow = pool.submit(spec, graph_tasks.sleep_then_echo, 1.0, "survivor")
+    time.sleep(0.2)  # let the slow task start on one worker
+    doomed = pool.submit(spec, graph_tasks.die)
+    with pytest.raises(WorkerLost):
+        doomed.result()
+    assert slow.result().value["value"] == "survivor"
+    after = set(pool.worker_pids())
+    assert len(after) == 2 and after != before
+    assert pool.submit(spec, graph_tasks.echo, 3).result().value["value"] == 3
+
+
+def test_abort_kills_the_worker_of_a_running_task_and_drops_queued_ones(pool, tmp_path):
+    spec = _spec(tmp_path)
+    running = [pool.submit(spec, graph_tasks.sleep_then_echo, 60.0, i) for i in range(2)]
+    queued = pool.submit(spec, graph_tasks.echo, "queued")
+    deadline = time.monotonic() + 30
+    while len(pool.busy_pids()) < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    busy = pool.busy_pids()
+    pool.abort(running + [queued])
+    done, not_done = wait(running + [queued], timeout=10)
+    assert not not_done
+    for future in running + [queued]:
+        with pytest.raises(TaskAborted):
+            future.result()
+    assert not any(_alive(pid) for pid in busy)
+    assert pool.submit(spec, graph_tasks.echo, 4).result().value["value"] == 4
+
+
+def test_a_payload_whose_content_hash_differs_from_its_key_is_refused(pool, tmp_path):
+    spec = _spec(tmp_path)
+    forged = ContextSpec("0" * 64, spec.path, spec.build)
+    with pytest.raises(TaskFailed, match="does not match"):
+        pool.submit(forged, graph_tasks.echo, 5).result()
+
+
+def test_make_executor_names_the_bad_field():
+    with pytest.raises(ValueError, match="executor: must be 'local' or 'ray'"):
+        make_executor("threads")
+    with pytest.raises(ValueError, match="workers: must be a positive integer"):
+        make_executor("local", workers=0)
+
+
+def test_make_executor_local_defaults_to_one_worker_per_core():
+    executor = make_executor("local")
+    try:
+        assert executor.workers == os.cpu_count()
+    finally:
+        executor.close()

@@ -1,0 +1,104 @@
+"""Executors run the job graph's batches: a local process pool (the default) or a Ray cluster.
+
+The graph sees one interface and never knows which executor it talks to:
+
+    future = executor.submit(spec, fn, *args)   # concurrent.futures.Future of an Outcome
+    executor.abort(futures)                      # stop those tasks now (their workers are replaced)
+    executor.busy_pids()                         # process ids of workers running a task now
+    executor.workers                             # how many tasks run at once
+    executor.close()
+
+A worker calls ``fn(context, *args)``, where ``context = spec.build(payload)`` is built once per worker
+from the bytes of ``spec.path`` and kept, keyed by ``spec.key`` (the payload's content hash), for all
+later tasks of that key: the embree scene is built once per worker, not once per batch.
+
+A future fails with `WorkerLost` when the process or actor running the task died (the task may be
+retried elsewhere), with `TaskFailed` when the task itself raised (retrying would raise again), and
+with `TaskAborted` after `abort`.
+
+Exceptions::
+
+    ExecutorError
+     ├── WorkerLost
+     ├── TaskFailed
+     └── TaskAborted
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+
+class ExecutorError(RuntimeError):
+    """Base of the errors a task's future can fail with."""
+
+
+class WorkerLost(ExecutorError):
+    """The worker running the task died (killed, crashed, out of memory) before it answered."""
+
+
+class TaskFailed(ExecutorError):
+    """The task raised. `error_type` is the exception's class name, `details` its traceback text."""
+
+    def __init__(self, error_type: str, message: str, details: str = ""):
+        super().__init__(f"{error_type}: {message}")
+        self.error_type = error_type
+        self.message = message
+        self.details = details
+
+
+class TaskAborted(ExecutorError):
+    """The task was stopped by `abort`."""
+
+
+@dataclass(frozen=True)
+class ContextSpec:
+    """How a worker gets the context its tasks run in.
+
+    key   : content hash of the payload (the prepared scene's sha256)
+    path  : a file holding the payload bytes, readable by local workers
+    build : a module-level function ``build(payload: bytes) -> context``
+    """
+
+    key: str
+    path: Path
+    build: Callable[[bytes], Any]
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """A task's return value and the seconds `fn` itself ran (context building excluded)."""
+
+    value: Any
+    seconds: float
+
+
+def make_executor(kind: str = "local", workers: int | None = None, address: str | None = None):
+    """The executor named by configuration: ``"local"`` (process pool, `workers` processes, default one
+    per core) or ``"ray"`` (actors on the cluster at `address`: ``"auto"``, ``"ray://host:10001"``, or
+    None to start a local Ray; `workers` defaults to the cluster's CPUs)."""
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"workers: must be a positive integer, got {workers!r}")
+    if kind == "local":
+        from worker.executors.local import LocalExecutor
+
+        return LocalExecutor(workers=workers)
+    if kind == "ray":
+        from worker.executors.ray_executor import RayExecutor
+
+        return RayExecutor(workers=workers, address=address)
+    raise ValueError(f"executor: must be 'local' or 'ray', got {kind!r}")
+
+
+__all__ = [
+    "ContextSpec",
+    "ExecutorError",
+    "Outcome",
+    "TaskAborted",
+    "TaskFailed",
+    "WorkerLost",
+    "make_executor",
+]

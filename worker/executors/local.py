@@ -1,0 +1,239 @@
+"""The local executor: a pool of long-lived worker processes on this machine.
+
+Workers start with ``spawn`` (the service runs threads, and forking a threaded process can copy a held
+lock). Each worker owns a duplex pipe, so the pool always knows which task runs in which process: when a
+process dies, exactly its task fails with `WorkerLost`, a fresh process takes its slot, and the other
+workers' tasks go on. (concurrent.futures' pool instead breaks as a whole when one process dies.)
+"""
+
+from __future__ import annotations
+
+import itertools
+import multiprocessing
+import os
+import threading
+import traceback
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+
+from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
+from worker.executors._context import ContextCache, run_task
+
+#: The dispatcher thread wakes at least this often (seconds) to notice `close`.
+_POLL_S = 0.5
+
+
+def _worker_main(conn: Connection) -> None:
+    """A worker process: run tasks from `conn` until it closes or sends None."""
+    cache = ContextCache()
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        task_id, spec, fn, args = message
+        try:
+            outcome = run_task(cache, spec, lambda s=spec: Path(s.path).read_bytes(), fn, args)
+            reply = (task_id, True, outcome)
+            conn.send(reply)
+        except Exception as exc:  # the task's error goes back to the graph, which decides
+            error = (type(exc).__name__, str(exc), traceback.format_exc())
+            try:
+                conn.send((task_id, False, error))
+            except (OSError, EOFError):
+                return
+
+
+@dataclass
+class _Task:
+    task_id: int
+    spec: ContextSpec
+    fn: object
+    args: tuple
+    future: Future = field(default_factory=Future)
+
+
+@dataclass
+class _Slot:
+    process: multiprocessing.process.BaseProcess
+    conn: Connection
+    task: _Task | None = None
+
+
+class LocalExecutor:
+    """`workers` processes (default: one per core) started with `start_method`."""
+
+    def __init__(self, workers: int | None = None, start_method: str = "spawn"):
+        self.workers = workers or os.cpu_count() or 1
+        self._mp = multiprocessing.get_context(start_method)
+        self._lock = threading.Lock()
+        self._pending: deque[_Task] = deque()
+        self._slots: list[_Slot] = []
+        self._ids = itertools.count()
+        self._closed = False
+        self._wake_r, self._wake_w = os.pipe()
+        self._thread: threading.Thread | None = None
+
+    # -- the graph's side --------------------------------------------------------------------------
+
+    def submit(self, spec: ContextSpec, fn, *args) -> Future:
+        task = _Task(next(self._ids), spec, fn, args)
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("executor is closed")
+            self._pending.append(task)
+            if self._thread is None:
+                self._slots = [self._spawn() for _ in range(self.workers)]
+                self._thread = threading.Thread(target=self._dispatch, name="probebake-local-pool", daemon=True)
+                self._thread.start()
+        self._wake()
+        return task.future
+
+    def abort(self, futures) -> None:
+        """Fail `futures` with `TaskAborted`: queued ones are dropped, running ones' processes killed."""
+        targets = set(map(id, futures))
+        aborted = []
+        with self._lock:
+            for task in [t for t in self._pending if id(t.future) in targets]:
+                self._pending.remove(task)
+                aborted.append(task)
+            for i, slot in enumerate(self._slots):
+                if slot.task is not None and id(slot.task.future) in targets:
+                    aborted.append(slot.task)
+                    slot.task = None
+                    self._kill(slot)
+                    self._slots[i] = self._spawn()
+        for task in aborted:
+            _fail(task.future, TaskAborted("stopped by abort"))
+        self._wake()
+
+    def busy_pids(self) -> list[int]:
+        with self._lock:
+            return [s.process.pid for s in self._slots if s.task is not None]
+
+    def worker_pids(self) -> list[int]:
+        with self._lock:
+            return [s.process.pid for s in self._slots]
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            leftovers = list(self._pending) + [s.task for s in self._slots if s.task is not None]
+            self._pending.clear()
+            slots, self._slots = self._slots, []
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        for task in leftovers:
+            _fail(task.future, TaskAborted("executor closed"))
+        for slot in slots:
+            try:
+                slot.conn.send(None)
+            except OSError:
+                pass
+        for slot in slots:
+            slot.process.join(timeout=2.0)
+            if slot.process.is_alive():
+                self._kill(slot)
+            slot.conn.close()
+        os.close(self._wake_r)
+        os.close(self._wake_w)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- the dispatcher thread ---------------------------------------------------------------------
+
+    def _spawn(self) -> _Slot:
+        parent, child = self._mp.Pipe(duplex=True)
+        process = self._mp.Process(target=_worker_main, args=(child,), name="probebake-worker", daemon=True)
+        process.start()
+        child.close()
+        return _Slot(process, parent)
+
+    @staticmethod
+    def _kill(slot: _Slot) -> None:
+        slot.process.kill()
+        slot.process.join(timeout=5.0)
+        slot.conn.close()
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass  # closed: the thread is gone or going
+
+    def _dispatch(self) -> None:
+        while True:
+            with self._lock:
+                if self._closed:
+                    return
+                self._assign()
+                slots = list(self._slots)
+            ready = wait([self._wake_r] + [s.conn for s in slots] + [s.process.sentinel for s in slots], _POLL_S)
+            if self._wake_r in ready:
+                os.read(self._wake_r, 4096)
+            with self._lock:
+                if self._closed:
+                    return
+                for i, slot in enumerate(self._slots):
+                    if slot not in slots:
+                        continue  # replaced by abort meanwhile
+                    if slot.conn in ready:
+                        self._receive(slot)
+                    if slot.process.sentinel in ready or not slot.process.is_alive():
+                        self._replace_dead(i)
+
+    def _assign(self) -> None:
+        for slot in self._slots:
+            if not self._pending:
+                return
+            if slot.task is None and slot.process.is_alive():
+                task = self._pending.popleft()
+                if not task.future.set_running_or_notify_cancel():
+                    continue
+                slot.task = task
+                try:
+                    slot.conn.send((task.task_id, task.spec, task.fn, task.args))
+                except (OSError, EOFError):
+                    pass  # the process is dying; its sentinel reports it next round
+                except Exception as exc:  # the task's arguments do not pickle
+                    slot.task = None
+                    _fail(task.future, TaskFailed(type(exc).__name__, str(exc), traceback.format_exc()))
+
+    def _receive(self, slot: _Slot) -> None:
+        try:
+            task_id, ok, payload = slot.conn.recv()
+        except (EOFError, OSError):
+            return  # died; handled by the sentinel
+        task, slot.task = slot.task, None
+        if task is None or task.task_id != task_id:
+            return
+        if ok:
+            task.future.set_result(payload)
+        else:
+            _fail(task.future, TaskFailed(*payload))
+
+    def _replace_dead(self, i: int) -> None:
+        slot = self._slots[i]
+        if slot.task is not None:
+            code = slot.process.exitcode
+            _fail(slot.task.future, WorkerLost(f"worker process {slot.process.pid} died (exit code {code})"))
+            slot.task = None
+        slot.conn.close()
+        self._slots[i] = self._spawn()
+
+
+def _fail(future: Future, exc: BaseException) -> None:
+    if not future.done():
+        future.set_exception(exc)

@@ -1,0 +1,156 @@
+"""The Ray executor: the same batches on long-lived actors of a Ray cluster.
+
+Each actor takes one CPU and keeps its contexts (embree scenes) between tasks, like a local worker
+process. A context's payload is put in the object store once per executor and handed to actors as a
+reference inside a list, so Ray does not fetch it for every task: an actor reads it only the first time
+it sees the key. Actors are created with ``max_restarts=0``: when one dies its task fails with
+`WorkerLost` and the executor starts a fresh actor in its place; the graph decides whether to retry.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from concurrent.futures import Future
+from pathlib import Path
+
+from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
+from worker.executors._context import ContextCache, run_task
+
+
+class _BakeActor:
+    """One CPU's worth of batch work; keeps its contexts for all the tasks it runs."""
+
+    def __init__(self):
+        self._cache = ContextCache()
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def run(self, spec: ContextSpec, payload_ref: list, fn, args):
+        import ray
+
+        return run_task(self._cache, spec, lambda: ray.get(payload_ref[0]), fn, args)
+
+
+class RayExecutor:
+    """`workers` actors (default: the cluster's CPUs) on the Ray cluster at `address`.
+
+    address: ``"auto"`` (a cluster this machine belongs to), ``"ray://host:10001"`` (a remote one through
+    Ray Client) or None (connect to a running local Ray if initialised, else start one). When this executor
+    started Ray, `close` shuts it down.
+    """
+
+    def __init__(self, workers: int | None = None, address: str | None = None, **init_kwargs):
+        import ray
+
+        self._ray = ray
+        self._owns_ray = False
+        if not ray.is_initialized():
+            ray.init(address=address, **init_kwargs)
+            self._owns_ray = True
+        self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        self._actor_class = ray.remote(num_cpus=1, max_restarts=0)(_BakeActor)
+        self._lock = threading.Lock()
+        self._payloads: dict[str, object] = {}
+        self._actors = [self._new_actor() for _ in range(self.workers)]
+        self._running: dict[int, list[Future]] = {i: [] for i in range(self.workers)}
+
+    def _new_actor(self):
+        actor = self._actor_class.remote()
+        return actor, actor.pid.remote()  # resolved when asked: this may run on Ray's callback thread
+
+    def _payload(self, spec: ContextSpec):
+        ref = self._payloads.get(spec.key)
+        if ref is None:
+            ref = self._payloads[spec.key] = self._ray.put(Path(spec.path).read_bytes())
+        return ref
+
+    def submit(self, spec: ContextSpec, fn, *args) -> Future:
+        outer: Future = Future()
+        outer.set_running_or_notify_cancel()
+        with self._lock:
+            slot = min(self._running, key=lambda i: len(self._running[i]))
+            actor, _pid = self._actors[slot]
+            ref = actor.run.remote(spec, [self._payload(spec)], fn, args)
+            self._running[slot].append(outer)
+        ref.future().add_done_callback(lambda inner: self._settle(slot, actor, outer, inner))
+        return outer
+
+    def _settle(self, slot: int, actor, outer: Future, inner: Future) -> None:
+        ray_exc = self._ray.exceptions
+        with self._lock:
+            if outer in self._running[slot]:
+                self._running[slot].remove(outer)
+        if outer.done():
+            return  # aborted
+        try:
+            outer.set_result(inner.result())
+        except ray_exc.RayTaskError as exc:
+            cause = exc.cause if isinstance(exc.cause, BaseException) else exc
+            outer.set_exception(TaskFailed(type(cause).__name__, str(cause), str(exc)))
+        except (ray_exc.RayActorError, ray_exc.WorkerCrashedError, ray_exc.ObjectLostError) as exc:
+            self._replace(slot, actor)
+            outer.set_exception(WorkerLost(f"ray actor died: {type(exc).__name__}: {exc}"))
+        except ray_exc.RayError as exc:
+            outer.set_exception(WorkerLost(f"{type(exc).__name__}: {exc}"))
+
+    def _replace(self, slot: int, actor) -> None:
+        with self._lock:
+            if self._actors[slot][0] is not actor:
+                return  # already replaced
+            self._actors[slot] = self._new_actor()
+
+    def abort(self, futures) -> None:
+        """Fail `futures` with `TaskAborted`; actors running them are killed and replaced."""
+        targets = set(map(id, futures))
+        for slot in list(self._running):
+            with self._lock:
+                hit = [f for f in self._running[slot] if id(f) in targets]
+                actor = self._actors[slot][0]
+            if not hit:
+                continue
+            for f in hit:
+                if not f.done():
+                    f.set_exception(TaskAborted("stopped by abort"))
+            self._ray.kill(actor, no_restart=True)
+            self._replace(slot, actor)
+
+    def busy_pids(self) -> list[int]:
+        with self._lock:
+            refs = [self._actors[i][1] for i, fs in self._running.items() if fs]
+        return self._ray.get(refs)
+
+    def worker_pids(self) -> list[int]:
+        with self._lock:
+            refs = [pid for _actor, pid in self._actors]
+        return self._ray.get(refs)
+
+    def close(self) -> None:
+        with self._lock:
+            actors, self._actors = self._actors, []
+            pending = [f for fs in self._running.values() for f in fs]
+        for f in pending:
+            if not f.done():
+                f.set_exception(TaskAborted("executor closed"))
+        for actor, _pid in actors:
+            self._ray.kill(actor, no_restart=True)
+        if self._owns_ray:
+            self._ray.shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def run_worker(address: str, num_cpus: int | None = None) -> None:
+    """Join this machine to the Ray cluster at `address` (``host:6379``) and block: `probebake worker`.
+
+    Replaces the current process with ``ray start --block``, so the container's signals reach Ray."""
+    argv = [sys.executable, "-m", "ray.scripts.scripts", "start", f"--address={address}", "--block"]
+    if num_cpus is not None:
+        argv.append(f"--num-cpus={num_cpus}")
+    os.execv(sys.executable, argv)

@@ -1,0 +1,473 @@
+"""The bake as a task graph: prepare → irradiance → depth → assemble (DESIGN §6).
+
+`run_bake` drives one bake on any executor (`worker.executors`): prepare is one task, irradiance and
+depth are batches of consecutive probes, assemble runs here and reads only stored results. Every task
+result is written to the bake's `BatchStore` before it is reported done, so calling `run_bake` again on
+the same workdir after a crash traces only the probes that were not stored.
+
+Batches are sized from measurement: the first ones are small, and each finished batch updates the
+measured rate (probes per second of task time) from which the next size is chosen to take about
+`BatchSizing.target_seconds`. Sizing never changes results: randomness is per probe (the task functions
+seed from (bake seed, probe index)).
+
+Events go to one callback, in order, from the thread that called `run_bake`:
+``stage_started``, ``progress`` (a batch stored, or retried), ``stage_done`` per stage, then exactly one of
+``succeeded``, ``failed``, ``cancelled``. ``done``/``total`` count probes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, wait
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lightprobes.layout import Layout
+from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
+from worker.quality import Quality
+from worker.store import BatchStore, gaps, write_atomic
+
+STAGES = ("prepare", "irradiance", "depth", "assemble")
+EVENT_KINDS = ("stage_started", "progress", "stage_done", "succeeded", "failed", "cancelled")
+
+#: Bumped when stored batch results change meaning, so older ones are not resumed from.
+STORE_VERSION = 1
+#: How often (seconds) the graph looks at the cancel flag while tasks run.
+_POLL_S = 0.05
+
+
+@dataclass(frozen=True)
+class BakeRequest:
+    """scene_path holds `Scene.to_bytes()`; `metadata` is added to the volume's (e.g. the service's
+    ``created``; by default ``created`` is the time the bake first started, kept across resumes)."""
+
+    scene_path: Path
+    layout: Layout
+    quality: Quality
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Event:
+    """kind: one of EVENT_KINDS; stage: one of STAGES (None for a bake-level event); done/total in probes."""
+
+    kind: str
+    stage: str | None
+    done: int
+    total: int
+    message: str = ""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """A batch whose worker died is run again, up to `max_attempts` runs in all. A batch that raises is
+    never retried: the same inputs raise again."""
+
+    max_attempts: int = 3
+
+    def __post_init__(self):
+        if not isinstance(self.max_attempts, int) or self.max_attempts < 1:
+            raise ValueError(f"max_attempts: must be an integer >= 1, got {self.max_attempts!r}")
+
+
+@dataclass(frozen=True)
+class BatchSizing:
+    """target_seconds: task time one batch should take; first_batch: probes in the first batches of a
+    stage (before any rate is measured); max_growth: a batch is at most this many times the previous
+    size (one fast measurement must not make one huge batch); fixed: a constant size instead."""
+
+    target_seconds: float = 1.0
+    first_batch: int = 2
+    max_growth: float = 4.0
+    max_batch: int = 4096
+    fixed: int | None = None
+
+    def __post_init__(self):
+        if not (self.target_seconds > 0 and math.isfinite(self.target_seconds)):
+            raise ValueError(f"target_seconds: must be a positive number, got {self.target_seconds!r}")
+        for name in ("first_batch", "max_batch") + (("fixed",) if self.fixed is not None else ()):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
+
+
+@dataclass(frozen=True)
+class BakeTasks:
+    """The functions the graph runs (module-level, so they pickle to workers).
+
+    build_context(payload: bytes) -> context                       once per worker and scene
+    prepare(context, layout, quality) -> setup                     positions (N,3), flags (N,), depth_max (N,), counts
+    irradiance(context, positions, probe_indices, quality) -> obj  .sh (B,9,3) f64, .error (B,) f64, .rays_traced
+    depth(context, positions, probe_indices, depth_max, quality)   .depth (B,R,R,2) f32, .rays_traced
+    assemble(setup, sh, error, depth, metadata) -> Volume
+    """
+
+    build_context: Callable[[bytes], Any]
+    prepare: Callable
+    irradiance: Callable
+    depth: Callable
+    assemble: Callable
+
+
+def default_tasks() -> BakeTasks:
+    """The bake engine's tasks (`worker.tasks`)."""
+    from worker import tasks
+
+    return BakeTasks(_build_bake_context, tasks.prepare_probes, tasks.irradiance_batch, tasks.depth_batch,
+                     tasks.assemble_volume)
+
+
+def _build_bake_context(payload: bytes):
+    from worker.integrator import BakeContext
+    from worker.scene import Scene
+
+    return BakeContext.from_scene(Scene.from_bytes(payload))
+
+
+@dataclass
+class BakeResult:
+    """status: "succeeded" | "failed" | "cancelled". On success the paths and `report` are set; on failure
+    `error` is ``{"stage", "batch": [start, stop] or None, "message"}``."""
+
+    status: str
+    workdir: Path
+    volume_path: Path | None = None
+    volume_sha256: str | None = None
+    report: dict | None = None
+    error: dict | None = None
+
+
+class BakeFailed(Exception):
+    def __init__(self, stage: str, batch: tuple[int, int] | None, message: str):
+        where = f"{stage} batch {batch[0]}-{batch[1]}" if batch else stage
+        super().__init__(f"{where}: {message}")
+        self.stage, self.batch, self.message = stage, batch, message
+
+
+class _Cancelled(Exception):
+    pass
+
+
+# -- worker-side wrappers: plain arrays back, so the store and the pipe see only numpy ----------------
+
+
+def _prepare_task(context, tasks: BakeTasks, layout, quality):
+    return tasks.prepare(context, layout, quality)
+
+
+def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, quality) -> dict[str, np.ndarray]:
+    r = tasks.irradiance(context, positions, probe_indices, quality)
+    return {"sh": np.asarray(r.sh, np.float64), "error": np.asarray(r.error, np.float64),
+            "rays_traced": np.int64(r.rays_traced)}
+
+
+def _depth_task(context, tasks: BakeTasks, positions, probe_indices, depth_max, quality) -> dict[str, np.ndarray]:
+    r = tasks.depth(context, positions, probe_indices, depth_max, quality)
+    return {"depth": np.asarray(r.depth, np.float32), "rays_traced": np.int64(r.rays_traced)}
+
+
+def bake_key(scene_sha256: str, layout: Layout, quality: Quality) -> str:
+    """Hash of everything a bake's stored results depend on."""
+    h = hashlib.sha256()
+    h.update(f"probebake-store-v{STORE_VERSION}\0{scene_sha256}\0".encode())
+    positions = np.ascontiguousarray(layout.positions, dtype=np.float64)
+    h.update(repr((positions.shape, layout.grid_shape)).encode())
+    h.update(positions.tobytes())
+    for part in (layout.grid_min, layout.grid_max):
+        h.update(b"-" if part is None else np.ascontiguousarray(part, np.float64).tobytes())
+    h.update(json.dumps(dataclasses.asdict(quality), sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def run_bake(
+    request: BakeRequest,
+    workdir: Path,
+    executor,
+    on_event: Callable[[Event], None],
+    cancel: threading.Event,
+    *,
+    tasks: BakeTasks | None = None,
+    retry: RetryPolicy = RetryPolicy(),
+    sizing: BatchSizing = BatchSizing(),
+    cancel_grace_s: float = 0.5,
+) -> BakeResult:
+    """Run (or resume) the bake of `request` in `workdir` on `executor`.
+
+    workdir receives ``batches/`` (the stored task results), then ``volume.lpv``, ``textures/<name>.bin``,
+    ``textures/manifest.json`` and ``report.json``. Never raises for a failing task or a cancel: the result
+    and the last event say how the bake ended. On cancel, running tasks get `cancel_grace_s` to finish
+    before their workers are stopped, and the stored batches are removed.
+    """
+    bake = _Bake(request, Path(workdir), executor, on_event, cancel, tasks or default_tasks(), retry, sizing)
+    try:
+        bake.run()
+    except _Cancelled:
+        bake.stop_in_flight(cancel_grace_s)
+        bake.store.clear()
+        on_event(Event("cancelled", bake.stage, bake.done, bake.total, "cancelled"))
+        return BakeResult("cancelled", bake.workdir)
+    except BakeFailed as exc:
+        bake.stop_in_flight(0.0)
+        on_event(Event("failed", exc.stage, bake.done, bake.total, str(exc)))
+        return BakeResult("failed", bake.workdir, error={
+            "stage": exc.stage, "batch": list(exc.batch) if exc.batch else None, "message": exc.message})
+    except Exception as exc:  # a fault of the graph itself (disk full, bad scene file): still one ending
+        bake.stop_in_flight(0.0)
+        message = f"{type(exc).__name__}: {exc}"
+        on_event(Event("failed", bake.stage, bake.done, bake.total, f"{bake.stage}: {message}"))
+        return BakeResult("failed", bake.workdir, error={"stage": bake.stage, "batch": None, "message": message})
+    on_event(Event("succeeded", None, bake.total, bake.total, "succeeded"))
+    return BakeResult("succeeded", bake.workdir, bake.workdir / "volume.lpv", bake.volume_sha256, bake.report)
+
+
+class _Bake:
+    """The state of one `run_bake` call."""
+
+    def __init__(self, request, workdir, executor, on_event, cancel, tasks, retry, sizing):
+        self.request, self.workdir, self.executor = request, workdir, executor
+        self.on_event, self.cancel, self.tasks = on_event, cancel, tasks
+        self.retry, self.sizing = retry, sizing
+        self.stage = "prepare"
+        self.done = 0
+        self.total = request.layout.probe_count
+        self.in_flight: dict[Future, tuple[int, int, int]] = {}
+        self.retries = 0
+        self.volume_sha256 = None
+        self.report = None
+        payload = Path(request.scene_path).read_bytes()
+        scene_sha = hashlib.sha256(payload).hexdigest()
+        del payload
+        self.spec = ContextSpec(scene_sha, Path(request.scene_path), tasks.build_context)
+        self.store = BatchStore(workdir / "batches", bake_key(scene_sha, request.layout, request.quality))
+        self.scene_sha256 = scene_sha
+
+    def emit(self, kind: str, message: str = "") -> None:
+        self.on_event(Event(kind, self.stage, self.done, self.total, message))
+
+    def run(self) -> None:
+        timings = self.store.get_object("timings", {})
+        started = self.store.get_object("started")
+        if started is None:
+            started = datetime.now(UTC).isoformat(timespec="seconds")
+            self.store.put_object("started", started)
+
+        self.enter("prepare")
+        t0 = time.perf_counter()
+        setup = self.store.get_object("setup")
+        if setup is None:
+            setup = self.wait_one(self.executor.submit(self.spec, _prepare_task, self.tasks, self.request.layout,
+                                                       self.request.quality))
+            self.store.put_object("setup", setup)
+            timings["prepare"] = time.perf_counter() - t0
+            self.store.put_object("timings", timings)
+        self.finish_stage()
+
+        positions = np.asarray(setup.positions, np.float64)
+        depth_max = np.asarray(setup.depth_max, np.float64)
+        quality = self.request.quality
+
+        def irradiance_args(a, b):
+            return (_irradiance_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality)
+
+        def depth_args(a, b):
+            return (_depth_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), depth_max[a:b],
+                    quality)
+
+        for stage, args in (("irradiance", irradiance_args), ("depth", depth_args)):
+            self.enter(stage)
+            t0 = time.perf_counter()
+            ran = self.batched(stage, args)
+            if ran:
+                timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+                self.store.put_object("timings", timings)
+            self.finish_stage()
+
+        self.enter("assemble")
+        t0 = time.perf_counter()
+        self.assemble(setup, timings, started, t0)
+        self.finish_stage()
+
+    def enter(self, stage: str) -> None:
+        self.stage = stage
+        self.done = 0
+        self.emit("stage_started")
+
+    def finish_stage(self) -> None:
+        self.done = self.total
+        self.emit("stage_done")
+
+    # -- running tasks ---------------------------------------------------------------------------------
+
+    def check_cancel(self) -> None:
+        if self.cancel.is_set():
+            raise _Cancelled()
+
+    def wait_one(self, future: Future):
+        """The value of one task (prepare), watching the cancel flag."""
+        self.in_flight[future] = (0, self.total, 0)
+        while not future.done():
+            self.check_cancel()
+            wait([future], timeout=_POLL_S)
+        del self.in_flight[future]
+        try:
+            return future.result().value
+        except (TaskFailed, WorkerLost) as exc:
+            raise BakeFailed(self.stage, None, str(exc)) from exc
+
+    def stop_in_flight(self, grace_s: float) -> None:
+        """Give running tasks `grace_s` to finish (their results are dropped), then abort the rest."""
+        if not self.in_flight:
+            return
+        pending = wait(list(self.in_flight), timeout=grace_s)[1] if grace_s > 0 else set(self.in_flight)
+        if pending:
+            self.executor.abort(list(pending))
+        self.in_flight.clear()
+
+    def batched(self, stage: str, make_args) -> bool:
+        """Run `stage` over every probe without a stored result; False when all were stored already."""
+        mask, _ = self.store.covered(stage, self.total)
+        self.done = int(mask.sum())
+        if self.done:
+            self.emit("progress", f"resumed: {self.done} probes already stored")
+        todo = deque(gaps(mask))
+        if not todo:
+            return False
+        undispatched = sum(b - a for a, b in todo)
+        retry_queue: deque[tuple[int, int, int]] = deque()
+        size = self.sizing.fixed or self.sizing.first_batch
+        rate = None  # probes per second of task time, smoothed
+        workers = max(1, int(self.executor.workers))
+        while todo or retry_queue or self.in_flight:
+            self.check_cancel()
+            while len(self.in_flight) < workers and (retry_queue or todo):
+                if retry_queue:
+                    a, b, attempt = retry_queue.popleft()
+                else:
+                    a, stop = todo.popleft()
+                    n = size if rate is None else min(size, math.ceil(undispatched / workers))
+                    b = min(stop, a + max(1, n))
+                    if b < stop:
+                        todo.appendleft((b, stop))
+                    undispatched -= b - a
+                    attempt = 0
+                fn, *args = make_args(a, b)
+                self.in_flight[self.executor.submit(self.spec, fn, *args)] = (a, b, attempt)
+            finished, _ = wait(list(self.in_flight), timeout=_POLL_S, return_when=FIRST_COMPLETED)
+            for future in finished:
+                a, b, attempt = self.in_flight.pop(future)
+                try:
+                    outcome = future.result()
+                except WorkerLost as exc:
+                    if attempt + 1 >= self.retry.max_attempts:
+                        raise BakeFailed(stage, (a, b), f"worker lost {attempt + 1} times; last: {exc}") from exc
+                    self.retries += 1
+                    retry_queue.append((a, b, attempt + 1))
+                    self.emit("progress", f"batch {a}-{b} retried after {exc}")
+                    continue
+                except (TaskFailed, TaskAborted) as exc:
+                    raise BakeFailed(stage, (a, b), str(exc)) from exc
+                self.store.put_batch(stage, a, b, outcome.value)
+                self.done += b - a
+                measured = (b - a) / max(outcome.seconds, 1e-6)
+                rate = measured if rate is None else 0.5 * rate + 0.5 * measured
+                if not self.sizing.fixed:
+                    wanted = int(self.sizing.target_seconds * rate)
+                    size = max(1, min(wanted, int(size * self.sizing.max_growth), self.sizing.max_batch))
+                self.emit("progress")
+        return True
+
+    # -- assemble ----------------------------------------------------------------------------------------
+
+    def load_stage(self, stage: str) -> tuple[dict[str, np.ndarray], int]:
+        """Concatenated arrays of every stored batch of `stage`, in probe order, and the rays they cast."""
+        mask, batches = self.store.covered(stage, self.total)
+        if not mask.all():
+            missing = gaps(mask)[0]
+            raise BakeFailed(stage, missing, "stored results are missing for these probes")
+        parts = [self.store.load_batch(b) for b in batches]
+        rays = int(sum(int(p.pop("rays_traced")) for p in parts))
+        names = parts[0].keys() if parts else ()
+        return {k: np.concatenate([p[k] for p in parts]) for k in names}, rays
+
+    def assemble(self, setup, timings: dict, started: str, t0: float) -> None:
+        from lightprobes.textures import volume_textures
+        from lightprobes.volume import write_volume
+
+        irr, irr_rays = self.load_stage("irradiance")
+        dep, dep_rays = self.load_stage("depth")
+        quality = self.request.quality
+        metadata = {
+            "scene_sha256": self.scene_sha256,
+            "bake_params": json.dumps(dataclasses.asdict(quality), sort_keys=True),
+            "seed": str(quality.seed),
+            "created": started,
+            **self.request.metadata,
+        }
+        volume = self.tasks.assemble(setup, irr["sh"], irr["error"], dep["depth"], metadata)
+
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        volume_path = self.workdir / "volume.lpv"
+        tmp = self.workdir / ".volume.lpv.tmp"
+        self.volume_sha256 = write_volume(tmp, volume)
+        os.replace(tmp, volume_path)
+
+        textures_dir = self.workdir / "textures"
+        manifest = {}
+        for name, texture in volume_textures(volume).items():
+            write_atomic(textures_dir / f"{name}.bin", texture.data)
+            manifest[name] = texture.manifest_entry() if hasattr(texture, "manifest_entry") else {
+                "width": texture.width, "height": texture.height, "depth": texture.depth,
+                "format": texture.format, "type": texture.type, "byte_length": len(texture.data),
+                "sha256": hashlib.sha256(texture.data).hexdigest()}
+        write_atomic(textures_dir / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True).encode())
+
+        timings = {**timings, "assemble": time.perf_counter() - t0}
+        self.report = build_report(volume, setup, timings, irr_rays + dep_rays, self.executor.workers,
+                                   self.retries)
+        write_atomic(self.workdir / "report.json", json.dumps(self.report, indent=2).encode())
+
+
+def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: int, retries: int) -> dict:
+    """The quality report of DESIGN §4 ``/report``."""
+    from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID
+
+    flags = np.asarray(volume.probe_flags)
+    valid = (flags & FLAG_VALID) != 0
+    error = np.asarray(volume.probe_error, np.float64)[valid]
+    counts = dict(getattr(setup, "counts", {}) or {})
+    prepare_rays = int(counts.pop("rays_traced", 0) or getattr(setup, "rays_traced", 0) or 0)
+    stats = {k: None for k in ("min", "mean", "p50", "p95", "max")}
+    if error.size:
+        stats = {"min": float(error.min()), "mean": float(error.mean()), "p50": float(np.percentile(error, 50)),
+                 "p95": float(np.percentile(error, 95)), "max": float(error.max())}
+    return {
+        "probes": {
+            "total": int(flags.size),
+            "valid": int(valid.sum()),
+            "invalid": int((~valid).sum()),
+            "inside": int(((flags & FLAG_INSIDE) != 0).sum()),
+            "relocated": int(((flags & FLAG_RELOCATED) != 0).sum()),
+        },
+        "classification": {k: int(v) for k, v in counts.items()},
+        "error": stats,
+        "stage_seconds": {s: round(float(stage_seconds.get(s, 0.0)), 6) for s in STAGES},
+        "rays_traced": batch_rays + prepare_rays,
+        "workers": int(workers),
+        "retries": int(retries),
+        "tets": int(np.asarray(volume.tet_vertices).shape[0]),
+    }
