@@ -6,9 +6,19 @@ processes and into the content-addressed store, keyed by `Scene.sha256`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import hashlib
+import json
+from dataclasses import dataclass, field, fields
 
 import numpy as np
+
+#: Albedo is clamped to this per channel so that every bounce loses energy and paths terminate
+#: (a closed box of albedo 1 would trace until `max_bounces` without ever converging).
+ALBEDO_MAX = 0.999
+#: What a surface gets when its file names no material (a bare OBJ, a PLY, a glTF primitive without one).
+DEFAULT_ALBEDO = 0.8
+#: `Scene.to_bytes` writes a safetensors file whose one metadata key holds this format's JSON.
+SCENE_FORMAT = "probebake.scene/1"
 
 
 class SceneError(ValueError):
@@ -23,7 +33,7 @@ class SceneError(ValueError):
 @dataclass
 class Material:
     name: str
-    albedo: np.ndarray  # float64 (3,) diffuse reflectance in [0, 1)
+    albedo: np.ndarray  # float64 (3,) diffuse reflectance in [0, ALBEDO_MAX]
     emission: np.ndarray  # float64 (3,) radiance W/m²/sr, emitted from the front face (both if double_sided)
     double_sided: bool = True
 
@@ -58,7 +68,8 @@ class Sky:
 
     type: "black" | "uniform" | "gradient" | "equirect"
     uniform: radiance (3,); gradient: zenith, horizon, ground (3,) each;
-    equirect: image float32 (H, W, 3) (row 0 = +Y, longitude from +X towards +Z... see loader docs) × scale
+    equirect: image float32 (H, W, 3) × scale, lat-long: row 0 looks at +Y, the last row at −Y; the
+    image's centre column looks along +X and longitude grows towards +Z (`worker.sky` has the formula).
     """
 
     type: str = "black"
@@ -85,3 +96,128 @@ class Scene:
     lights: list[PointLight | SpotLight | DirectionalLight] = field(default_factory=list)
     sky: Sky = field(default_factory=Sky)
     warnings: list[str] = field(default_factory=list)
+
+    @property
+    def triangle_count(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def bounds(self) -> np.ndarray:
+        """float64 (2, 3): min and max corner of the vertices that faces use; zeros when there are none."""
+        if self.faces.shape[0] == 0:
+            return np.zeros((2, 3))
+        used = self.vertices[np.unique(self.faces)]
+        return np.stack([used.min(axis=0), used.max(axis=0)])
+
+    @property
+    def sha256(self) -> str:
+        """Hex digest of `to_bytes()` (computed on each access: the dataclass is mutable)."""
+        return hashlib.sha256(self.to_bytes()).hexdigest()
+
+    def to_bytes(self) -> bytes:
+        """The scene as a safetensors file: deterministic (same scene, same bytes), no pickle.
+
+        Tensors `vertices` F64 (V,3), `faces` I32 (F,3), `face_material` I32 (F,) and, for an
+        equirect sky, `sky_image` F32 (H,W,3); metadata key `probebake_scene` holds materials, lights,
+        sky parameters and warnings as JSON (floats written by `repr`, which round-trips exactly).
+        """
+        from safetensors.numpy import save
+
+        tensors = {
+            "vertices": np.ascontiguousarray(self.vertices, dtype="<f8"),
+            "faces": np.ascontiguousarray(self.faces, dtype="<i4"),
+            "face_material": np.ascontiguousarray(self.face_material, dtype="<i4"),
+        }
+        if self.sky.image is not None:
+            tensors["sky_image"] = np.ascontiguousarray(self.sky.image, dtype="<f4")
+        header = {
+            "format": SCENE_FORMAT,
+            "materials": [_fields_to_json(m) for m in self.materials],
+            "lights": [_light_to_json(light) for light in self.lights],
+            "sky": _fields_to_json(self.sky, skip=("image",)),
+            "warnings": list(self.warnings),
+        }
+        text = json.dumps(header, sort_keys=True, separators=(",", ":"), allow_nan=False)
+        return save(tensors, metadata={"probebake_scene": text})
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Scene:
+        """Inverse of `to_bytes`. Raises SceneError("scene", ...) for bytes that are not such a file."""
+        from safetensors import SafetensorError
+        from safetensors.numpy import load
+
+        try:
+            tensors = load(bytes(data))
+            header = json.loads(_safetensors_metadata(data)["probebake_scene"])
+        except (SafetensorError, ValueError, KeyError, TypeError) as exc:
+            raise SceneError("scene", f"not a probebake scene file ({exc})") from exc
+        if header.get("format") != SCENE_FORMAT:
+            raise SceneError(
+                "scene", f"unknown scene format {header.get('format')!r}, expected {SCENE_FORMAT}"
+            )
+        try:
+            vertices, faces, face_material = tensors["vertices"], tensors["faces"], tensors["face_material"]
+        except KeyError as exc:
+            raise SceneError("scene", f"missing tensor {exc}") from exc
+        if vertices.ndim != 2 or vertices.shape[1] != 3 or faces.ndim != 2 or faces.shape[1] != 3:
+            raise SceneError("scene", "vertices and faces must have shape (n, 3)")
+        if face_material.shape != (faces.shape[0],):
+            raise SceneError("scene", "face_material must have one entry per face")
+        image = tensors.get("sky_image")
+        sky = _fields_from_json(Sky, header["sky"], image=None if image is None else image.astype(np.float32))
+        return cls(
+            vertices=vertices.astype(np.float64),
+            faces=faces.astype(np.int32),
+            face_material=face_material.astype(np.int32),
+            materials=[_fields_from_json(Material, m) for m in header["materials"]],
+            lights=[_light_from_json(light) for light in header["lights"]],
+            sky=sky,
+            warnings=list(header["warnings"]),
+        )
+
+
+def _safetensors_metadata(data: bytes) -> dict:
+    n = int.from_bytes(data[:8], "little")
+    return json.loads(data[8 : 8 + n])["__metadata__"]
+
+
+_LIGHT_TYPES = {"point": PointLight, "spot": SpotLight, "directional": DirectionalLight}
+
+
+def _fields_to_json(obj, skip: tuple[str, ...] = ()) -> dict:
+    """A dataclass's fields as JSON values: arrays become lists of floats (repr round-trips float64)."""
+    out = {}
+    for f in fields(obj):
+        if f.name in skip:
+            continue
+        value = getattr(obj, f.name)
+        if isinstance(value, np.ndarray):
+            value = [float(x) for x in value.ravel()]
+        elif isinstance(value, (np.floating, np.integer)):
+            value = value.item()
+        out[f.name] = value
+    return out
+
+
+def _fields_from_json(cls, d: dict, **extra):
+    names = {f.name for f in fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise SceneError("scene", f"unknown {cls.__name__} fields {sorted(unknown)}")
+    values = {k: np.asarray(v, dtype=np.float64) if isinstance(v, list) else v for k, v in d.items()}
+    return cls(**values, **extra)
+
+
+def _light_to_json(light) -> dict:
+    kind = next((k for k, cls in _LIGHT_TYPES.items() if type(light) is cls), None)
+    if kind is None:
+        raise TypeError(f"not a light: {light!r}")
+    return {"type": kind, **_fields_to_json(light)}
+
+
+def _light_from_json(d: dict):
+    d = dict(d)
+    cls = _LIGHT_TYPES.get(d.pop("type", None))
+    if cls is None:
+        raise SceneError("scene", f"unknown light {d!r}")
+    return _fields_from_json(cls, d)

@@ -1,0 +1,898 @@
+"""Scene files → `Scene`: glTF 2.0 (.glb, .gltf), OBJ (+MTL), PLY, or a .zip holding one of them.
+
+glTF is read from its JSON and buffers here, not through trimesh: trimesh rounds baseColorFactor to
+8 bits and drops `KHR_materials_emissive_strength` and `KHR_lights_punctual`. OBJ has its own small
+parser too: trimesh 5.2 misplaces relative (negative) face indices across materials. PLY (no
+materials) goes through trimesh.
+
+Materials are diffuse: albedo = baseColorFactor × mean of the baseColorTexture (metallic and
+roughness are ignored), emission = emissiveFactor × mean of the emissiveTexture × emissive strength;
+texture means are taken after sRGB decoding. OBJ: albedo = Kd (× mean of map_Kd), emission = Ke.
+Albedo is clamped to `ALBEDO_MAX`. glTF light intensities (lux, candela) are taken one to one as
+W/m² and W/sr (DESIGN §2).
+
+Nothing outside the upload is read: glTF buffers and images must be `data:` URIs, or, inside a .zip,
+relative paths to files of the zip. Triangles of zero area are dropped with a warning that counts them.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+import json
+import math
+import posixpath
+import struct
+import urllib.parse
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from worker.scene import (
+    ALBEDO_MAX,
+    DEFAULT_ALBEDO,
+    DirectionalLight,
+    Material,
+    PointLight,
+    Scene,
+    SceneError,
+    SpotLight,
+)
+from worker.settings import (
+    apply_settings,
+    check_colour,
+    check_cones,
+    check_number,
+    check_vector,
+    parse_settings,
+)
+
+SCENE_SUFFIXES = (".glb", ".gltf", ".obj", ".ply")
+#: glTF extensions a file may list in `extensionsRequired`: those whose meaning survives the
+#: diffuse, mean-texture model (texture transforms and webp sources do not change a texture's mean).
+SUPPORTED_REQUIRED_EXTENSIONS = (
+    "KHR_lights_punctual",
+    "KHR_materials_emissive_strength",
+    "KHR_mesh_quantization",
+    "KHR_texture_transform",
+    "EXT_texture_webp",
+)
+#: A triangle counts as zero-area when twice its area is below this fraction of the squared scene
+#: diagonal: its sides are then under ~1e-7 of the scene, finer than float32 resolves after centring.
+DEGENERATE_AREA_REL = 1e-14
+#: Refuse zips that unpack to more than this (the upload limit is on the compressed size).
+MAX_UNZIPPED_BYTES = 1 << 30
+
+Resolver = Callable[[str], "bytes | None"]
+
+
+@dataclass
+class _Parts:
+    """What a format reader produces, before validation and clean-up."""
+
+    vertices: list[np.ndarray] = field(default_factory=list)  # float64 (k, 3) blocks
+    faces: list[np.ndarray] = field(default_factory=list)  # int64 (m, 3) blocks, indices into all vertices
+    face_material: list[np.ndarray] = field(default_factory=list)  # int64 (m,) blocks
+    materials: list[Material] = field(default_factory=list)
+    lights: list = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    vertex_count: int = 0
+
+    def add(self, vertices: np.ndarray, faces: np.ndarray, material: int | np.ndarray) -> None:
+        self.vertices.append(vertices)
+        self.faces.append(faces + self.vertex_count)
+        self.face_material.append(np.broadcast_to(np.asarray(material, dtype=np.int64), (len(faces),)))
+        self.vertex_count += len(vertices)
+
+
+def default_material(name: str = "default") -> Material:
+    return Material(name, np.full(3, DEFAULT_ALBEDO), np.zeros(3), double_sided=True)
+
+
+# --- entry points -------------------------------------------------------------------------------------
+
+
+def load_scene(data: bytes, filename: str, settings: dict | None = None) -> Scene:
+    """Read a scene upload. `filename` picks the format by its suffix (.glb .gltf .obj .ply .zip).
+
+    A .zip holds exactly one scene file plus what it refers to (MTL, textures, glTF buffers) and the
+    files `settings` names (an equirect sky's .hdr). Raises SceneError(field, reason).
+    """
+    suffix = Path(filename).suffix.lower()
+    if suffix == ".zip":
+        upload = _ZipUpload(data)
+        name = upload.scene_file()
+        return _load(
+            upload.read(name), name, upload.resolver(posixpath.dirname(name)), upload.resolver(""), settings
+        )
+    return _load(data, filename, None, None, settings)
+
+
+def load_scene_file(path: str | Path, settings: dict | None = None) -> Scene:
+    """Read a scene from disk; files it refers to (MTL, textures, sky images) are looked up beside it."""
+    path = Path(path)
+    data = path.read_bytes()
+    if path.suffix.lower() == ".zip":
+        return load_scene(data, path.name, settings)
+    resolver = _directory_resolver(path.parent)
+    return _load(data, path.name, resolver, resolver, settings)
+
+
+def _load(data: bytes, name: str, resolve: Resolver | None, resources: Resolver | None, settings) -> Scene:
+    parsed = parse_settings(settings, resources)
+    suffix = Path(name).suffix.lower()
+    if suffix == ".glb":
+        gltf, binary = _split_glb(data)
+        parts = _read_gltf(gltf, binary, resolve)
+    elif suffix == ".gltf":
+        parts = _read_gltf(_parse_json(data, "file"), None, resolve)
+    elif suffix == ".obj":
+        parts = _read_obj(data, Path(name).name, resolve)
+    elif suffix == ".ply":
+        parts = _read_ply(data)
+    else:
+        raise SceneError(
+            "file", f"unsupported file type {suffix or name!r}: expected .glb, .gltf, .obj, .ply or .zip"
+        )
+    scene = _finish(parts)
+    apply_settings(scene, parsed)
+    return scene
+
+
+def _finish(parts: _Parts) -> Scene:
+    """Check and clean what a reader produced: finite vertices, no zero-area faces, used parts only."""
+    warnings = list(parts.warnings)
+    if not parts.faces:
+        raise SceneError("file", "the scene has no triangles")
+    vertices = np.concatenate(parts.vertices) if parts.vertices else np.zeros((0, 3))
+    faces = np.concatenate(parts.faces).astype(np.int64)
+    face_material = np.concatenate(parts.face_material).astype(np.int64)
+    if len(faces) == 0:
+        raise SceneError("file", "the scene has no triangles")
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise SceneError("file", f"vertex {int(np.flatnonzero(bad)[0])} is not finite")
+    tri = vertices[faces]
+    used = vertices[np.unique(faces)]
+    diagonal = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
+    twice_area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    keep = twice_area > DEGENERATE_AREA_REL * diagonal * diagonal
+    dropped = int(len(faces) - keep.sum())
+    if dropped == len(faces):
+        raise SceneError(
+            "file", f"the scene has no triangles of non-zero area (all {dropped} are degenerate)"
+        )
+    if dropped:
+        warnings.append(f"dropped {dropped} zero-area triangle{'s' if dropped > 1 else ''}")
+        faces, face_material = faces[keep], face_material[keep]
+    # keep only the vertices and materials that faces use, in their original order
+    used_v, faces = np.unique(faces, return_inverse=True)
+    used_m, face_material = np.unique(face_material, return_inverse=True)
+    materials = [parts.materials[i] for i in used_m]
+    for m in materials:
+        m.albedo = np.minimum(np.asarray(m.albedo, dtype=np.float64), ALBEDO_MAX)
+        m.emission = np.asarray(m.emission, dtype=np.float64)
+    return Scene(
+        vertices=np.ascontiguousarray(vertices[used_v], dtype=np.float64),
+        faces=faces.reshape(-1, 3).astype(np.int32),
+        face_material=face_material.astype(np.int32),
+        materials=materials,
+        lights=list(parts.lights),
+        warnings=warnings,
+    )
+
+
+# --- uploads: zips and directories --------------------------------------------------------------------
+
+
+def _safe_join(base: str, name: str) -> str | None:
+    """`name` relative to `base` inside an upload, or None where it would leave it."""
+    name = name.replace("\\", "/")
+    if name.startswith("/") or (len(name) > 1 and name[1] == ":"):
+        return None
+    joined = posixpath.normpath(posixpath.join(base, name))
+    if joined.startswith("../") or joined == ".." or joined.startswith("/"):
+        return None
+    return joined
+
+
+class _ZipUpload:
+    def __init__(self, data: bytes):
+        try:
+            self.zip = zipfile.ZipFile(io.BytesIO(data))
+            infos = [
+                i for i in self.zip.infolist() if not i.is_dir() and not i.filename.startswith("__MACOSX/")
+            ]
+        except (zipfile.BadZipFile, ValueError) as exc:
+            raise SceneError("file", f"not a valid zip archive ({exc})") from exc
+        if sum(i.file_size for i in infos) > MAX_UNZIPPED_BYTES:
+            raise SceneError("file", f"the zip unpacks to more than {MAX_UNZIPPED_BYTES >> 20} MiB")
+        self.names = {posixpath.normpath(i.filename): i for i in infos}
+
+    def scene_file(self) -> str:
+        found = sorted(n for n in self.names if Path(n).suffix.lower() in SCENE_SUFFIXES)
+        if len(found) != 1:
+            what = "no scene file" if not found else f"{len(found)} scene files ({', '.join(found[:5])})"
+            raise SceneError(
+                "file", f"the zip must hold exactly one .glb, .gltf, .obj or .ply; it holds {what}"
+            )
+        return found[0]
+
+    def read(self, name: str) -> bytes:
+        try:
+            return self.zip.read(self.names[name])
+        except (zipfile.BadZipFile, OSError, KeyError) as exc:
+            raise SceneError(f"file:{name}", f"cannot be read from the zip ({exc})") from exc
+
+    def resolver(self, base: str) -> Resolver:
+        def resolve(name: str) -> bytes | None:
+            joined = _safe_join(base, name)
+            if joined is not None and joined in self.names:
+                return self.read(joined)
+            # exporters write absolute paths into MTL files: fall back to a unique file of that name
+            leaf = posixpath.basename(name.replace("\\", "/"))
+            matches = [n for n in self.names if posixpath.basename(n) == leaf]
+            return self.read(matches[0]) if len(matches) == 1 else None
+
+        return resolve
+
+
+def _directory_resolver(root: Path) -> Resolver:
+    def resolve(name: str) -> bytes | None:
+        joined = _safe_join("", name)
+        if joined is None:
+            return None
+        path = root / joined
+        return path.read_bytes() if path.is_file() else None
+
+    return resolve
+
+
+# --- glTF ---------------------------------------------------------------------------------------------
+
+_GLB_MAGIC = b"glTF"
+_CHUNK_JSON = 0x4E4F534A
+_CHUNK_BIN = 0x004E4942
+_COMPONENT = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
+_NORMALIZE = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+
+
+def _reject_constant(name: str):
+    raise SceneError("file", f"the JSON holds the non-finite number {name}")
+
+
+def _parse_json(data: bytes, field_name: str) -> dict:
+    try:
+        doc = json.loads(data.decode("utf-8-sig"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SceneError(field_name, f"not valid glTF JSON ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise SceneError(field_name, "glTF JSON must be an object")
+    return doc
+
+
+def _split_glb(data: bytes) -> tuple[dict, bytes | None]:
+    if len(data) < 12:
+        raise SceneError("file", f"truncated GLB: {len(data)} bytes, shorter than its 12-byte header")
+    magic, version, length = struct.unpack_from("<4sII", data)
+    if magic != _GLB_MAGIC:
+        raise SceneError("file", "not a GLB file (no 'glTF' magic)")
+    if version != 2:
+        raise SceneError("file", f"GLB container version {version} is not supported (only 2)")
+    if length > len(data):
+        raise SceneError("file", f"truncated GLB: the header says {length} bytes, the file has {len(data)}")
+    chunks = []
+    offset = 12
+    while offset < length:
+        if offset + 8 > length:
+            raise SceneError("file", f"truncated GLB: chunk header at byte {offset} is cut off")
+        size, kind = struct.unpack_from("<II", data, offset)
+        if offset + 8 + size > length:
+            raise SceneError(
+                "file", f"truncated GLB: chunk at byte {offset} needs {size} bytes past its header"
+            )
+        chunks.append((kind, data[offset + 8 : offset + 8 + size]))
+        offset += 8 + size + (-size % 4)
+    if not chunks or chunks[0][0] != _CHUNK_JSON:
+        raise SceneError("file", "GLB does not start with a JSON chunk")
+    binary = next((c for k, c in chunks[1:] if k == _CHUNK_BIN), None)
+    return _parse_json(chunks[0][1], "file"), binary
+
+
+def _data_uri(uri: str, field_name: str) -> bytes:
+    head, sep, payload = uri.partition(",")
+    if not sep:
+        raise SceneError(field_name, "malformed data: URI (no ',')")
+    try:
+        if head.endswith(";base64"):
+            return base64.b64decode(payload, validate=True)
+        return urllib.parse.unquote_to_bytes(payload)
+    except (binascii.Error, ValueError) as exc:
+        raise SceneError(field_name, f"malformed base64 in data: URI ({exc})") from exc
+
+
+def _uri_bytes(uri, field_name: str, resolve: Resolver | None) -> bytes:
+    if not isinstance(uri, str):
+        raise SceneError(field_name, "must be a string")
+    if uri.startswith("data:"):
+        return _data_uri(uri, field_name)
+    scheme = urllib.parse.urlsplit(uri).scheme
+    path = urllib.parse.unquote(uri)
+    inside = resolve is not None and not scheme and _safe_join("", path) is not None
+    data = resolve(path) if inside else None
+    if data is None:
+        where = "outside the upload" if not inside else "not in the upload"
+        raise SceneError(
+            field_name, f"external URI {uri[:80]!r} refused ({where}): embed it as a data: URI or use a .glb"
+        )
+    return data
+
+
+class _Gltf:
+    """Reads accessors, materials and images of one glTF document, caching what is reused."""
+
+    def __init__(self, doc: dict, binary: bytes | None, resolve: Resolver | None):
+        self.doc = doc
+        self.binary = binary
+        self.resolve = resolve
+        self._buffers: dict[int, bytes] = {}
+        self._image_means: dict[tuple[int, bool], np.ndarray] = {}
+        self.material_index: dict[int | None, int] = {}
+        self.parts = _Parts()
+
+    def items(self, key: str) -> list:
+        value = self.doc.get(key, [])
+        if not isinstance(value, list):
+            raise SceneError(key, "must be a list")
+        return value
+
+    def item(self, key: str, index, field_name: str) -> dict:
+        seq = self.items(key)
+        if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(seq):
+            raise SceneError(field_name, f"refers to {key}[{index}], which does not exist")
+        value = seq[index]
+        if not isinstance(value, dict):
+            raise SceneError(f"{key}[{index}]", "must be an object")
+        return value
+
+    def buffer(self, index: int, field_name: str) -> bytes:
+        if index in self._buffers:
+            return self._buffers[index]
+        buf = self.item("buffers", index, field_name)
+        f = f"buffers[{index}]"
+        if "uri" in buf:
+            data = _uri_bytes(buf["uri"], f"{f}.uri", self.resolve)
+        elif index == 0 and self.binary is not None:
+            data = self.binary
+        else:
+            raise SceneError(f, "has no uri and there is no GLB binary chunk for it")
+        length = buf.get("byteLength")
+        if isinstance(length, int) and len(data) < length:
+            raise SceneError(f, f"holds {len(data)} bytes, byteLength says {length} (truncated?)")
+        self._buffers[index] = data
+        return data
+
+    def view_bytes(self, index, field_name: str) -> tuple[bytes, int, int, int | None]:
+        """(buffer, start, length, byteStride) of a bufferView, bounds-checked."""
+        bv = self.item("bufferViews", index, field_name)
+        f = f"bufferViews[{index}]"
+        data = self.buffer(bv.get("buffer"), f"{f}.buffer")
+        start = bv.get("byteOffset", 0)
+        length = bv.get("byteLength")
+        if not isinstance(start, int) or not isinstance(length, int) or start < 0 or length < 0:
+            raise SceneError(f, "byteOffset and byteLength must be non-negative integers")
+        if start + length > len(data):
+            raise SceneError(
+                f, f"bytes {start}..{start + length} lie past the end of its {len(data)}-byte buffer"
+            )
+        return data, start, length, bv.get("byteStride")
+
+    def _strided(self, view, byte_offset: int, count: int, ctype: int, width: int, f: str) -> np.ndarray:
+        data, start, length, stride = self.view_bytes(view, f"{f}.bufferView")
+        dtype = np.dtype(_COMPONENT[ctype])
+        item = dtype.itemsize * width
+        stride = stride or item
+        if count and byte_offset + stride * (count - 1) + item > length:
+            raise SceneError(f, f"{count} elements do not fit in bufferViews[{view}]")
+        arr = np.ndarray(
+            (count, width), dtype, buffer=data, offset=start + byte_offset, strides=(stride, dtype.itemsize)
+        )
+        return arr.copy()
+
+    def accessor(self, index, field_name: str) -> np.ndarray:
+        """float64 or integer (count, width) array of an accessor, normalised where it says so."""
+        acc = self.item("accessors", index, field_name)
+        f = f"accessors[{index}]"
+        ctype = acc.get("componentType")
+        width = _WIDTH.get(acc.get("type"))
+        count = acc.get("count")
+        if ctype not in _COMPONENT or width is None or not isinstance(count, int) or count < 0:
+            raise SceneError(f, "needs a known componentType, a SCALAR/VEC2/VEC3/VEC4 type and a count")
+        offset = acc.get("byteOffset", 0)
+        if "bufferView" in acc:
+            arr = self._strided(acc["bufferView"], offset, count, ctype, width, f)
+        else:
+            arr = np.zeros((count, width), _COMPONENT[ctype])
+        sparse = acc.get("sparse")
+        if sparse is not None:
+            arr = self._apply_sparse(arr, sparse, ctype, width, f"{f}.sparse")
+        if acc.get("normalized") and ctype in _NORMALIZE:
+            return np.maximum(arr / _NORMALIZE[ctype], -1.0)
+        return arr.astype(np.float64) if ctype == 5126 else arr
+
+    def _apply_sparse(self, arr: np.ndarray, sparse: dict, ctype: int, width: int, f: str) -> np.ndarray:
+        n = sparse.get("count", 0)
+        ind, val = sparse.get("indices", {}), sparse.get("values", {})
+        if ind.get("componentType") not in (5121, 5123, 5125):
+            raise SceneError(f"{f}.indices.componentType", "must be an unsigned integer type")
+        idx = self._strided(ind.get("bufferView"), ind.get("byteOffset", 0), n, ind["componentType"], 1, f)[
+            :, 0
+        ]
+        values = self._strided(val.get("bufferView"), val.get("byteOffset", 0), n, ctype, width, f)
+        if n and int(idx.max()) >= len(arr):
+            raise SceneError(f"{f}.indices", "an index lies past the accessor's count")
+        arr = arr.copy()
+        arr[idx.astype(np.int64)] = values
+        return arr
+
+    # materials and images
+
+    def material(self, index) -> int:
+        """Index into parts.materials of glTF material `index` (None: the default), read on first use."""
+        if index in self.material_index:
+            return self.material_index[index]
+        mat = default_material() if index is None else self._read_material(index)
+        self.parts.materials.append(mat)
+        self.material_index[index] = len(self.parts.materials) - 1
+        return self.material_index[index]
+
+    def _read_material(self, index: int) -> Material:
+        mat = self.item("materials", index, "material")
+        f = f"materials[{index}]"
+        pbr = mat.get("pbrMetallicRoughness", {})
+        factor = check_vector(
+            pbr.get("baseColorFactor", [1, 1, 1, 1]), f"{f}.pbrMetallicRoughness.baseColorFactor", 4, 0.0, 1.0
+        )
+        albedo = factor[:3].copy()
+        if "baseColorTexture" in pbr:
+            albedo *= self._texture_mean(
+                pbr["baseColorTexture"], f"{f}.pbrMetallicRoughness.baseColorTexture"
+            )
+        emission = check_colour(mat.get("emissiveFactor", [0, 0, 0]), f"{f}.emissiveFactor")
+        if "emissiveTexture" in mat and emission.any():
+            emission = emission * self._texture_mean(mat["emissiveTexture"], f"{f}.emissiveTexture")
+        strength = (
+            mat.get("extensions", {}).get("KHR_materials_emissive_strength", {}).get("emissiveStrength", 1.0)
+        )
+        f_strength = f"{f}.extensions.KHR_materials_emissive_strength.emissiveStrength"
+        emission = emission * check_number(strength, f_strength, lo=0.0)
+        double_sided = mat.get("doubleSided", False)
+        if not isinstance(double_sided, bool):
+            raise SceneError(f"{f}.doubleSided", "must be true or false")
+        name = (
+            mat.get("name") if isinstance(mat.get("name"), str) and mat.get("name") else f"materials[{index}]"
+        )
+        taken = {m.name for m in self.parts.materials}
+        unique, k = name, 1
+        while unique in taken:
+            unique, k = f"{name}.{k}", k + 1
+        return Material(unique, np.minimum(albedo, ALBEDO_MAX), emission, double_sided)
+
+    def _texture_mean(self, info, f: str) -> np.ndarray:
+        if not isinstance(info, dict):
+            raise SceneError(f, "must be an object")
+        tex = self.item("textures", info.get("index"), f"{f}.index")
+        source = tex.get("source")
+        for ext in ("EXT_texture_webp",):
+            source = tex.get("extensions", {}).get(ext, {}).get("source", source)
+        if source is None:
+            return np.ones(3)
+        srgb = True  # base colour and emissive textures are both sRGB-encoded (glTF 2.0 §3.9)
+        key = (source, srgb)
+        if key not in self._image_means:
+            self._image_means[key] = self._image_mean(source, srgb)
+        return self._image_means[key]
+
+    def _image_mean(self, index, srgb: bool) -> np.ndarray:
+        img = self.item("images", index, "texture.source")
+        f = f"images[{index}]"
+        if "bufferView" in img:
+            data, start, length, _ = self.view_bytes(img["bufferView"], f"{f}.bufferView")
+            raw = data[start : start + length]
+        elif "uri" in img:
+            raw = _uri_bytes(img["uri"], f"{f}.uri", self.resolve)
+        else:
+            raise SceneError(f, "has neither a bufferView nor a uri")
+        label = img.get("name") or img.get("mimeType") or "image"
+        return image_mean(raw, f, label, srgb)
+
+
+def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+_SRGB_LUT = _srgb_to_linear(np.arange(256) / 255.0)
+
+
+def image_mean(raw: bytes, field_name: str, label: str, srgb: bool = True) -> np.ndarray:
+    """Mean linear RGB, float64 (3,), of an encoded image (PNG, JPEG, WebP... whatever pillow reads)."""
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(raw)) as im:
+            im.load()
+            if im.mode.startswith("I"):  # 16-bit greyscale
+                grey = np.asarray(im, dtype=np.float64) / 65535.0
+                values = np.repeat(grey.reshape(-1, 1), 3, axis=1)
+                values = _srgb_to_linear(values) if srgb else values
+            else:
+                rgb = np.asarray(im.convert("RGB"), dtype=np.uint8).reshape(-1, 3)
+                values = _SRGB_LUT[rgb] if srgb else rgb / 255.0
+    except Exception as exc:  # pillow raises many types for bad data; all mean "cannot decode"
+        raise SceneError(field_name, f"could not decode {label}: {exc}") from exc
+    if len(values) == 0:
+        raise SceneError(field_name, f"{label} has no pixels")
+    return values.mean(axis=0)
+
+
+def _node_matrix(node: dict, f: str) -> np.ndarray:
+    if "matrix" in node:
+        m = check_vector(node["matrix"], f"{f}.matrix", 16)
+        return m.reshape(4, 4).T  # glTF stores column-major
+    t = check_vector(node.get("translation", [0, 0, 0]), f"{f}.translation")
+    q = check_vector(node.get("rotation", [0, 0, 0, 1]), f"{f}.rotation", 4)
+    s = check_vector(node.get("scale", [1, 1, 1]), f"{f}.scale")
+    norm = np.linalg.norm(q)
+    if norm == 0.0:
+        raise SceneError(f"{f}.rotation", "must be a non-zero quaternion")
+    x, y, z, w = q / norm
+    r = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    m = np.eye(4)
+    m[:3, :3] = r * s[None, :]
+    m[:3, 3] = t
+    return m
+
+
+def _world_nodes(g: _Gltf) -> list[tuple[int, np.ndarray]]:
+    """(node index, world matrix float64 (4,4)) of every node reachable from the scene, depth first."""
+    nodes = g.items("nodes")
+    scenes = g.items("scenes")
+    if scenes:
+        chosen = g.doc.get("scene", 0)
+        roots = g.item("scenes", chosen, "scene").get("nodes", [])
+    else:  # no scenes: every node that is nobody's child is a root
+        children = {c for n in nodes if isinstance(n, dict) for c in n.get("children", [])}
+        roots = [i for i in range(len(nodes)) if i not in children]
+    out = []
+    seen: set[int] = set()
+    stack = [(r, np.eye(4), "scenes.nodes") for r in reversed(roots)]
+    # each node is visited at most once (a glTF node has one parent), so the loop is bounded
+    for _step in range(len(nodes) + 1):
+        if not stack:
+            break
+        index, parent, f = stack.pop()
+        node = g.item("nodes", index, f)
+        if index in seen:
+            raise SceneError(f"nodes[{index}]", "appears twice in the node graph (a cycle or two parents)")
+        seen.add(index)
+        world = parent @ _node_matrix(node, f"nodes[{index}]")
+        out.append((index, world))
+        stack.extend((c, world, f"nodes[{index}].children") for c in reversed(node.get("children", [])))
+    else:
+        raise SceneError("nodes", "the node graph has a cycle")
+    return out
+
+
+def _primitive_triangles(mode: int, n: int, f: str) -> np.ndarray | None:
+    """Vertex order (m, 3) int64 of a primitive's triangles for `n` (indexed) vertices, None for points/lines."""
+    if mode == 4:
+        if n % 3:
+            raise SceneError(f, f"TRIANGLES with {n} indices (not a multiple of 3)")
+        return np.arange(n).reshape(-1, 3)
+    if mode == 5:  # strip: every other triangle flips so that all keep the first one's winding
+        i = np.arange(max(n - 2, 0))
+        odd = i % 2
+        return np.stack([i, i + 1 + odd, i + 2 - odd], axis=1)
+    if mode == 6:
+        i = np.arange(1, max(n - 1, 1))
+        return np.stack([i, i + 1, np.zeros_like(i)], axis=1)
+    if mode in (0, 1, 2, 3):
+        return None
+    raise SceneError(f"{f}.mode", f"unknown primitive mode {mode}")
+
+
+def _read_gltf(doc: dict, binary: bytes | None, resolve: Resolver | None) -> _Parts:
+    version = str(doc.get("asset", {}).get("version", ""))
+    if not version.startswith("2."):
+        raise SceneError("asset.version", f"glTF {version or '(missing)'} is not supported (only 2.x)")
+    required = doc.get("extensionsRequired", [])
+    for name in required:
+        if name not in SUPPORTED_REQUIRED_EXTENSIONS:
+            raise SceneError(
+                "extensionsRequired",
+                f"required extension {name!r} is not supported (supported: {', '.join(SUPPORTED_REQUIRED_EXTENSIONS)})",
+            )
+    g = _Gltf(doc, binary, resolve)
+    parts = g.parts
+    lights_def = doc.get("extensions", {}).get("KHR_lights_punctual", {}).get("lights", [])
+    skipped = 0
+    for node_index, world in _world_nodes(g):
+        node = g.doc["nodes"][node_index]
+        if "mesh" in node:
+            skipped += _add_mesh(g, node["mesh"], world, f"nodes[{node_index}].mesh")
+        light_ref = node.get("extensions", {}).get("KHR_lights_punctual")
+        if light_ref is not None:
+            li = light_ref.get("light")
+            f = f"nodes[{node_index}].extensions.KHR_lights_punctual.light"
+            if isinstance(li, bool) or not isinstance(li, int) or not 0 <= li < len(lights_def):
+                raise SceneError(f, f"refers to light {li}, which does not exist")
+            parts.lights.append(
+                _gltf_light(lights_def[li], world, f"extensions.KHR_lights_punctual.lights[{li}]")
+            )
+    if skipped:
+        parts.warnings.append(f"skipped {skipped} point or line primitives (only triangles are baked)")
+    return parts
+
+
+def _add_mesh(g: _Gltf, mesh_index, world: np.ndarray, f: str) -> int:
+    mesh = g.item("meshes", mesh_index, f)
+    linear = world[:3, :3]
+    # a mirroring transform turns counter-clockwise into clockwise: swap two corners to keep the front face
+    flip = np.linalg.det(linear) < 0
+    skipped = 0
+    for p, prim in enumerate(mesh.get("primitives", [])):
+        fp = f"meshes[{mesh_index}].primitives[{p}]"
+        attrs = prim.get("attributes", {})
+        if "POSITION" not in attrs:
+            raise SceneError(f"{fp}.attributes.POSITION", "is required")
+        pos = g.accessor(attrs["POSITION"], f"{fp}.attributes.POSITION").astype(np.float64)
+        if pos.shape[1] != 3:
+            raise SceneError(f"{fp}.attributes.POSITION", "must be VEC3")
+        if not np.isfinite(pos).all():
+            raise SceneError(f"{fp}.attributes.POSITION", "holds a non-finite vertex")
+        if "indices" in prim:
+            idx = g.accessor(prim["indices"], f"{fp}.indices")
+            if idx.shape[1] != 1 or idx.dtype.kind != "u":
+                raise SceneError(f"{fp}.indices", "must be an unsigned integer SCALAR accessor")
+            idx = idx[:, 0].astype(np.int64)
+            if len(idx) and int(idx.max()) >= len(pos):
+                raise SceneError(f"{fp}.indices", f"index {int(idx.max())} is past the {len(pos)} vertices")
+        else:
+            idx = np.arange(len(pos))
+        order = _primitive_triangles(prim.get("mode", 4), len(idx), fp)
+        if order is None:
+            skipped += 1
+            continue
+        faces = idx[order]
+        if flip:
+            faces = faces[:, [0, 2, 1]]
+        world_pos = pos @ linear.T + world[:3, 3]
+        g.parts.add(world_pos, faces, g.material(prim.get("material")))
+    return skipped
+
+
+def _gltf_light(light, world: np.ndarray, f: str):
+    if not isinstance(light, dict):
+        raise SceneError(f, "must be an object")
+    colour = check_colour(light.get("color", [1, 1, 1]), f"{f}.color")
+    value = colour * check_number(light.get("intensity", 1.0), f"{f}.intensity", lo=0.0)
+    position = world[:3, 3].copy()
+    axis = world[:3, :3] @ np.array([0.0, 0.0, -1.0])  # a glTF light shines along its node's −Z
+    norm = float(np.linalg.norm(axis))
+    kind = light.get("type")
+    if kind in ("directional", "spot") and not norm > 0.0:
+        raise SceneError(f, "its node's transform collapses the light's direction to zero")
+    rng = light.get("range")
+    rng = None if rng is None else check_number(rng, f"{f}.range", lo=0.0, lo_open=True)
+    if kind == "directional":
+        return DirectionalLight(axis / norm, value)
+    if kind == "point":
+        return PointLight(position, value, rng)
+    if kind == "spot":
+        spot = light.get("spot", {})
+        inner = check_number(spot.get("innerConeAngle", 0.0), f"{f}.spot.innerConeAngle", lo=0.0)
+        outer = check_number(spot.get("outerConeAngle", math.pi / 4), f"{f}.spot.outerConeAngle", lo=0.0)
+        inner_deg, outer_deg = math.degrees(inner), math.degrees(outer)
+        check_cones(inner_deg, outer_deg, f"{f}.spot")
+        return SpotLight(position, axis / norm, value, inner_deg, outer_deg, rng)
+    raise SceneError(f"{f}.type", f"unknown light type {kind!r} (directional, point or spot)")
+
+
+# --- OBJ + MTL ----------------------------------------------------------------------------------------
+
+
+def _logical_lines(text: str):
+    """(line number, tokens) of each non-empty line, comments stripped, `\\` continuations joined."""
+    pending, start = "", 0
+    for number, line in enumerate(text.splitlines(), 1):
+        if not pending:
+            start = number
+        if line.endswith("\\"):
+            pending += line[:-1] + " "
+            continue
+        line, pending = pending + line, ""
+        line = line.split("#", 1)[0].strip()
+        if line:
+            yield start, line
+
+
+def _keyword(line: str) -> tuple[str, str]:
+    head, *rest = line.split(None, 1)
+    return head, rest[0] if rest else ""
+
+
+def _floats(tokens: list[str], n: int, where: str) -> np.ndarray:
+    try:
+        values = np.array([float(t) for t in tokens[:n]])
+    except ValueError as exc:
+        raise SceneError(where, f"expected {n} numbers ({exc})") from exc
+    if len(values) < n:
+        raise SceneError(where, f"expected {n} numbers, got {len(values)}")
+    if not np.isfinite(values).all():
+        raise SceneError(where, "holds a non-finite number")
+    return values
+
+
+def _read_obj(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
+    text = data.decode("utf-8", errors="replace")
+    vertices: list[np.ndarray] = []
+    faces: list[tuple[int, int, int]] = []
+    face_material: list[int] = []
+    positive_refs: list[tuple[int, int]] = []  # (largest positive index, line) to check once all v are read
+    material_ids: dict[str | None, int] = {}
+    current: str | None = None
+    libraries: list[str] = []
+    for number, line in _logical_lines(text):
+        keyword, rest = _keyword(line)
+        where = f"{name}:{number}"
+        if keyword == "v":
+            vertices.append(_floats(rest.split(), 3, where))
+        elif keyword == "f":
+            refs = rest.split()
+            if len(refs) < 3:
+                raise SceneError(where, "a face needs at least 3 vertices")
+            count = len(vertices)
+            corners = []
+            for ref in refs:
+                head = ref.split("/", 1)[0]
+                try:
+                    i = int(head)
+                except ValueError as exc:
+                    raise SceneError(where, f"bad vertex reference {ref!r}") from exc
+                if i == 0:
+                    raise SceneError(where, "vertex index 0 (OBJ indices start at 1)")
+                if i < 0:  # relative to the vertices read so far
+                    if -i > count:
+                        raise SceneError(where, f"relative index {i} reaches before the first vertex")
+                    corners.append(count + i)
+                else:
+                    corners.append(i - 1)
+                    positive_refs.append((i, number))
+            mid = material_ids.setdefault(current, len(material_ids))
+            for k in range(1, len(corners) - 1):
+                faces.append((corners[0], corners[k], corners[k + 1]))
+                face_material.append(mid)
+        elif keyword == "usemtl":
+            current = rest.strip()
+        elif keyword == "mtllib":
+            libraries.append(rest.strip())
+    for i, number in positive_refs:
+        if i > len(vertices):
+            raise SceneError(f"{name}:{number}", f"vertex index {i} is past the {len(vertices)} vertices")
+    parts = _Parts()
+    if not faces:
+        raise SceneError("file", f"{name} has no faces")
+    library, found_any = _read_mtl_libraries(libraries, resolve, parts)
+    for mat_name in material_ids:  # insertion order = order of first use
+        if mat_name is None:
+            parts.materials.append(default_material())
+        elif mat_name in library:
+            parts.materials.append(library[mat_name])
+        else:
+            parts.materials.append(default_material(mat_name))
+            if found_any:
+                parts.warnings.append(
+                    f"material {mat_name!r} is not in the MTL: default albedo {DEFAULT_ALBEDO}"
+                )
+    if not found_any:
+        parts.warnings.append(
+            f"no MTL file found for {name}: every material gets the default albedo {DEFAULT_ALBEDO}"
+        )
+    parts.add(
+        np.array(vertices).reshape(-1, 3),
+        np.array(faces, dtype=np.int64).reshape(-1, 3),
+        np.array(face_material),
+    )
+    return parts
+
+
+def _read_mtl_libraries(libraries: list[str], resolve: Resolver | None, parts: _Parts) -> tuple[dict, bool]:
+    library: dict[str, Material] = {}
+    found_any = False
+    for lib in libraries:
+        # `mtllib a.mtl b.mtl` names several files; a single name may also hold spaces
+        for candidate in [lib] + (lib.split() if " " in lib else []):
+            data = resolve(candidate) if resolve is not None else None
+            if data is not None:
+                found_any = True
+                base = posixpath.dirname(candidate.replace("\\", "/"))
+                library.update(_read_mtl(data, posixpath.basename(candidate), resolve, base, parts))
+                if candidate == lib:
+                    break
+    return library, found_any
+
+
+def _read_mtl(
+    data: bytes, name: str, resolve: Resolver | None, base: str, parts: _Parts
+) -> dict[str, Material]:
+    """Kd, Ke and the means of map_Kd, map_Ke per material; map_Kd multiplies Kd (Kd 1 when absent)."""
+    text = data.decode("utf-8", errors="replace")
+    raw: dict[str, dict[str, np.ndarray]] = {}
+    current: dict[str, np.ndarray] | None = None
+    for number, line in _logical_lines(text):
+        keyword, rest = _keyword(line)
+        where = f"{name}:{number}"
+        keyword = keyword.lower()
+        if keyword == "newmtl":
+            current = raw.setdefault(rest.strip(), {})
+        elif current is None:
+            continue
+        elif keyword in ("kd", "ke"):
+            tokens = rest.split()
+            if tokens and tokens[0] in ("spectral", "xyz"):
+                parts.warnings.append(f"{where}: {keyword} {tokens[0]} is not supported, ignored")
+                continue
+            values = _floats(tokens * 3 if len(tokens) == 1 else tokens, 3, where)
+            if (values < 0).any():
+                raise SceneError(where, f"{keyword.capitalize()} must not be negative")
+            if keyword == "kd" and (values > 1).any():
+                parts.warnings.append(f"{where}: Kd above 1 clamped to {ALBEDO_MAX}")
+            current[keyword] = values
+        elif keyword in ("map_kd", "map_ke") and rest.split():
+            texture = rest.split()[-1]  # options (-bm, -o ...) come before the file name
+            data = (
+                resolve(posixpath.join(base, texture) if base else texture) if resolve is not None else None
+            )
+            if data is None:
+                parts.warnings.append(f"{where}: texture {texture!r} is not in the upload, ignored")
+                continue
+            current[keyword] = image_mean(data, where, texture, srgb=True)
+    out = {}
+    for mat_name, v in raw.items():
+        albedo = v.get("kd", np.ones(3) if "map_kd" in v else np.full(3, DEFAULT_ALBEDO)) * v.get(
+            "map_kd", 1.0
+        )
+        emission = v.get("ke", np.ones(3) if "map_ke" in v else np.zeros(3)) * v.get("map_ke", 1.0)
+        out[mat_name] = Material(mat_name, np.minimum(albedo, ALBEDO_MAX), emission, double_sided=True)
+    return out
+
+
+# --- PLY ----------------------------------------------------------------------------------------------
+
+
+def _read_ply(data: bytes) -> _Parts:
+    import trimesh
+
+    try:
+        mesh = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
+    except Exception as exc:  # trimesh's PLY reader raises assorted types on corrupt input
+        raise SceneError("file", f"could not read the PLY file ({exc})") from exc
+    faces = getattr(mesh, "faces", None)
+    if faces is None or len(faces) == 0:
+        raise SceneError("file", "the PLY file has no faces")
+    parts = _Parts()
+    parts.materials.append(default_material())
+    parts.warnings.append(f"PLY carries no materials: default albedo {DEFAULT_ALBEDO} (material 'default')")
+    parts.add(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), 0)
+    return parts

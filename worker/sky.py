@@ -1,0 +1,204 @@
+"""Sky radiance for directions that escape the scene, and the Radiance `.hdr` (RGBE) image format.
+
+Gradient sky: with y = sin(elevation) of the unit direction,
+
+    y ≥ 0:  L = horizon + (zenith − horizon) · y
+    y < 0:  L = horizon + (ground − horizon) · (−y)
+
+continuous at the horizon and linear in y, so its integrals are closed-form: the irradiance on an
+upward normal is 2π·(horizon/6 + zenith/3), and ∫L dω over the sphere is π·(2·horizon + zenith + ground).
+
+Equirect (lat-long) sky, image (H, W, 3), continuous texel coordinates (col, row) with texel centres at
+k + 0.5 (the `three.js` convention, +Y up):
+
+    col = W · (0.5 + atan2(z, x) / 2π)      the centre column looks along +X, longitude grows towards +Z
+    row = H · acos(y) / π                  row 0 looks at +Y (zenith), the last row at −Y
+
+Lookups are bilinear, wrapping in longitude and clamping in latitude.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from worker.scene import SceneError, Sky
+
+SKY_TYPES = ("black", "uniform", "gradient", "equirect")
+
+
+def sky_radiance(sky: Sky, dirs: np.ndarray) -> np.ndarray:
+    """Radiance arriving from unit directions `dirs` float (n, 3); returns float64 (n, 3), W/m²/sr.
+
+    `dirs` must be unit length (not checked: this runs per bounce in the integrator).
+    """
+    dirs = np.asarray(dirs, dtype=np.float64)
+    n = dirs.shape[0]
+    if sky.type == "black":
+        return np.zeros((n, 3))
+    if sky.type == "uniform":
+        return np.broadcast_to(np.asarray(sky.radiance, dtype=np.float64), (n, 3)).copy()
+    if sky.type == "gradient":
+        return _gradient(sky, dirs[:, 1])
+    if sky.type == "equirect":
+        return _equirect(np.asarray(sky.image), dirs) * float(sky.scale)
+    raise ValueError(f"unknown sky type {sky.type!r}")
+
+
+def _gradient(sky: Sky, y: np.ndarray) -> np.ndarray:
+    horizon = np.asarray(sky.horizon, dtype=np.float64)
+    up = np.clip(y, 0.0, 1.0)[:, None]
+    down = np.clip(-y, 0.0, 1.0)[:, None]
+    return horizon + (np.asarray(sky.zenith) - horizon) * up + (np.asarray(sky.ground) - horizon) * down
+
+
+def equirect_texel_coords(dirs: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous (col, row) float64 (n,) each of unit `dirs` (n, 3), texel centres at k + 0.5."""
+    col = width * (0.5 + np.arctan2(dirs[:, 2], dirs[:, 0]) / (2.0 * np.pi))
+    row = height * np.arccos(np.clip(dirs[:, 1], -1.0, 1.0)) / np.pi
+    return col, row
+
+
+def _equirect(image: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    h, w = image.shape[:2]
+    col, row = equirect_texel_coords(dirs, h, w)
+    x = col - 0.5
+    y = row - 0.5
+    x0 = np.floor(x)
+    y0 = np.floor(y)
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    x0 = x0.astype(np.int64) % w
+    x1 = (x0 + 1) % w
+    y0 = y0.astype(np.int64)
+    y1 = np.clip(y0 + 1, 0, h - 1)
+    y0 = np.clip(y0, 0, h - 1)
+    img = image.astype(np.float64, copy=False)
+    top = img[y0, x0] * (1.0 - fx) + img[y0, x1] * fx
+    bottom = img[y1, x0] * (1.0 - fx) + img[y1, x1] * fx
+    return top * (1.0 - fy) + bottom * fy
+
+
+# --- Radiance RGBE (.hdr) -----------------------------------------------------------------------------
+
+_RESOLUTION = re.compile(rb"^([-+])Y (\d+) ([-+])X (\d+)$")
+
+
+def read_hdr(data: bytes, field: str = "image") -> np.ndarray:
+    """Decode a Radiance RGBE `.hdr` file to float32 (H, W, 3), row 0 at the top of the picture.
+
+    Handles flat and run-length-encoded scanlines and the `-Y H +X W` / `+Y H +X W` orientations;
+    `EXPOSURE` is ignored (values are taken as stored). Errors are SceneError(field, ...).
+    """
+    if not (data.startswith(b"#?RADIANCE") or data.startswith(b"#?RGBE")):
+        raise SceneError(field, "not a Radiance .hdr file (no '#?RADIANCE' signature)")
+    pos = 0
+    fmt = b"32-bit_rle_rgbe"
+    while True:
+        end = data.find(b"\n", pos)
+        if end < 0:
+            raise SceneError(field, "truncated .hdr header")
+        line = data[pos:end].strip()
+        pos = end + 1
+        if not line:
+            break
+        if line.startswith(b"FORMAT="):
+            fmt = line[len(b"FORMAT=") :]
+    if fmt != b"32-bit_rle_rgbe":
+        raise SceneError(field, f"unsupported .hdr FORMAT {fmt.decode(errors='replace')!r} (only RGBE)")
+    end = data.find(b"\n", pos)
+    m = _RESOLUTION.match(data[pos : end if end >= 0 else len(data)].strip())
+    if m is None:
+        raise SceneError(field, "unsupported .hdr resolution line (expected '-Y H +X W')")
+    if m.group(3) != b"+":
+        raise SceneError(field, "unsupported .hdr orientation (mirrored X)")
+    height, width = int(m.group(2)), int(m.group(4))
+    if height == 0 or width == 0:
+        raise SceneError(field, "empty .hdr image")
+    pos = end + 1
+    rgbe = _read_scanlines(memoryview(data)[pos:], height, width, field)
+    if m.group(1) == b"+":  # stored bottom-up
+        rgbe = rgbe[::-1]
+    return rgbe_to_float(rgbe)
+
+
+def _read_scanlines(buf: memoryview, height: int, width: int, field: str) -> np.ndarray:
+    raw = np.frombuffer(buf, dtype=np.uint8)
+    if not (8 <= width < 32768) or len(raw) < 4 or not (raw[0] == 2 and raw[1] == 2 and raw[2] < 128):
+        if len(raw) < height * width * 4:
+            raise SceneError(field, "truncated .hdr pixel data")
+        return raw[: height * width * 4].reshape(height, width, 4)
+    out = np.empty((height, width, 4), dtype=np.uint8)
+    p = 0
+    n = len(raw)
+    for row in range(height):
+        if p + 4 > n or raw[p] != 2 or raw[p + 1] != 2 or (int(raw[p + 2]) << 8 | int(raw[p + 3])) != width:
+            raise SceneError(field, f"corrupt .hdr scanline {row}")
+        p += 4
+        for channel in range(4):
+            x = 0
+            # each run is at least one byte long, so a channel needs at most `width` runs
+            for _run in range(width):
+                if x >= width:
+                    break
+                if p >= n:
+                    raise SceneError(field, "truncated .hdr pixel data")
+                count = int(raw[p])
+                p += 1
+                if count > 128:
+                    count -= 128
+                    if x + count > width or p >= n:
+                        raise SceneError(field, f"corrupt .hdr scanline {row}")
+                    out[row, x : x + count, channel] = raw[p]
+                    p += 1
+                else:
+                    if count == 0 or x + count > width or p + count > n:
+                        raise SceneError(field, f"corrupt .hdr scanline {row}")
+                    out[row, x : x + count, channel] = raw[p : p + count]
+                    p += count
+                x += count
+    return out
+
+
+def rgbe_to_float(rgbe: np.ndarray) -> np.ndarray:
+    """uint8 (..., 4) RGBE → float32 (..., 3); texel value (m + 0.5)·2^(e − 136), as Radiance's own reader."""
+    e = rgbe[..., 3].astype(np.int32)
+    scale = np.where(e > 0, np.ldexp(1.0, e - 136), 0.0)
+    return ((rgbe[..., :3].astype(np.float64) + 0.5) * scale[..., None]).astype(np.float32)
+
+
+def float_to_rgbe(image: np.ndarray) -> np.ndarray:
+    """float (..., 3), non-negative → uint8 (..., 4) RGBE (Radiance's encoding: mantissa of the largest channel)."""
+    image = np.asarray(image, dtype=np.float64)
+    peak = image.max(axis=-1)
+    mant, exp = np.frexp(peak)
+    ok = peak > 1e-32
+    scale = np.where(ok, mant * 256.0 / np.where(ok, peak, 1.0), 0.0)
+    out = np.zeros(image.shape[:-1] + (4,), dtype=np.uint8)
+    out[..., :3] = np.clip(image * scale[..., None], 0, 255).astype(np.uint8)
+    out[..., 3] = np.where(ok, exp + 128, 0).astype(np.uint8)
+    return out
+
+
+def write_hdr(image: np.ndarray) -> bytes:
+    """Encode float (H, W, 3), non-negative, as a Radiance `.hdr` file.
+
+    Scanlines are run-length framed (literal runs only) where the format allows it (8 ≤ W < 32768), so
+    that no reader mistakes a flat first pixel for a run-length marker; flat otherwise.
+    """
+    h, w = image.shape[:2]
+    head = f"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y {h} +X {w}\n".encode()
+    rgbe = float_to_rgbe(image)
+    if not 8 <= w < 32768:
+        return head + rgbe.tobytes()
+    parts = [head]
+    marker = bytes([2, 2, w >> 8, w & 255])
+    for row in range(h):
+        parts.append(marker)
+        for channel in range(4):
+            line = rgbe[row, :, channel].tobytes()
+            for start in range(0, w, 128):
+                chunk = line[start : start + 128]
+                parts.append(bytes([len(chunk)]) + chunk)
+    return b"".join(parts)
