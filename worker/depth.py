@@ -1,0 +1,105 @@
+"""Octahedral depth maps: per probe, the mean and mean² distance to the first hit in each texel (DESIGN §3).
+
+Each texel of the R×R octahedral tile (`lightprobes.octahedral`) is covered by a stratified s×s set of
+rays, each jittered inside its stratum by uniforms hashed from (bake seed, probe index, texel, ray), so
+a probe's map never depends on the batch it was traced in. Distances are clamped to the probe's
+`depth_max` and a ray that hits nothing counts as `depth_max`: the shader's visibility test then treats
+open space as far away, and the moments stay finite.
+
+`depth_max` is per probe: 1.5 × the longest edge of the tetrahedra the probe belongs to (every point
+the probe shades lies within that edge, so nothing it needs is clipped), and 3 × the probe's local
+spacing for a probe in no tetrahedron (an invalid probe, whose map no shader reads).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lightprobes import octahedral
+from worker.sampling import hash_uniforms, probe_keys
+from worker.tracer import Tracer
+
+#: Rays per texel side: 3 × 3 = 9 per texel, 1296 per probe at R = 12, a third of a preview bake's
+#: irradiance rays; the stratified mean over a texel then varies by well under its angular spread.
+STRATA = 3
+DEPTH_MAX_EDGE_FACTOR = 1.5
+DEPTH_MAX_SPACING_FACTOR = 3.0
+DEPTH_MAX_RULE = (
+    "per probe: 1.5 x the longest edge of the probe's tetrahedra; 3 x the distance to the nearest other "
+    "probe for a probe in no tetrahedron; misses count as depth_max"
+)
+#: Stream id of the depth jitter in `hash_uniforms` (the integrator uses small ids).
+DEPTH_STREAM = 0xDE9
+#: Bound on rays per embree call, to keep a large batch's memory flat.
+MAX_RAYS_PER_CALL = 1 << 18
+
+
+def depth_max_per_probe(positions: np.ndarray, tet_vertices: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """`depth_max` of every probe (see the module docstring), float64 (N,).
+
+    positions : float64 (N, 3); tet_vertices : uint32/int (T, 4); spacing : float64 (N,).
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    n = len(positions)
+    longest = np.zeros(n)
+    tets = np.asarray(tet_vertices, dtype=np.int64).reshape(-1, 4)
+    for a in range(4):
+        for b in range(a + 1, 4):
+            length = np.linalg.norm(positions[tets[:, a]] - positions[tets[:, b]], axis=1)
+            np.maximum.at(longest, tets[:, a], length)
+            np.maximum.at(longest, tets[:, b], length)
+    return np.where(
+        longest > 0, DEPTH_MAX_EDGE_FACTOR * longest, DEPTH_MAX_SPACING_FACTOR * np.asarray(spacing, float)
+    )
+
+
+def texel_sample_points(resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Octahedral coordinates of each texel's centre and its strata offsets.
+
+    Returns centres float64 (R, R, 2) in [-1, 1]², indexed [v][u] as `octahedral.texel_centres`, and
+    the lower corners of the s×s strata relative to the centre, float64 (s², 2), in the same units.
+    """
+    centres = octahedral.texel_centres(resolution)
+    size = 2.0 / resolution
+    k = np.arange(STRATA, dtype=np.float64) / STRATA - 0.5
+    corners = np.stack(np.meshgrid(k, k, indexing="ij"), axis=-1).reshape(-1, 2) * size
+    return centres, corners
+
+
+def depth_maps(
+    tracer: Tracer,
+    positions: np.ndarray,
+    probe_indices: np.ndarray,
+    depth_max: np.ndarray,
+    resolution: int,
+    seed: int,
+) -> np.ndarray:
+    """Depth moments of each probe: float32 (B, R, R, 2), [..., 0] mean, [..., 1] mean² distance.
+
+    positions : float64 (B, 3); probe_indices : int (B,) the probes' indices in the layout (they key the
+    jitter); depth_max : float64 (B,) positive; resolution : R.
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    depth_max = np.asarray(depth_max, dtype=np.float64)
+    b, r = len(positions), int(resolution)
+    centres, corners = texel_sample_points(r)
+    per_texel = len(corners)
+    per_probe = r * r * per_texel
+    centres = centres.reshape(-1, 1, 2)
+    counters = np.arange(per_probe, dtype=np.uint64)
+    keys = probe_keys(seed, probe_indices)
+    out = np.empty((b, r, r, 2), dtype=np.float32)
+    probes_per_call = max(1, MAX_RAYS_PER_CALL // per_probe)
+    for start in range(0, b, probes_per_call):
+        stop = min(b, start + probes_per_call)
+        m = stop - start
+        u = hash_uniforms(np.repeat(keys[start:stop], per_probe), np.tile(counters, m), DEPTH_STREAM, 2)
+        jitter = u.reshape(m, r * r, per_texel, 2) * (2.0 / (r * STRATA))
+        p = np.clip(centres + corners + jitter, -1.0, 1.0)
+        dirs = octahedral.decode(p).reshape(-1, 3)
+        dmax = np.repeat(depth_max[start:stop], per_probe)
+        hits = tracer.intersect(np.repeat(positions[start:stop], per_probe, axis=0), dirs, tmax=dmax)
+        t = np.minimum(hits.t, dmax).reshape(m, r, r, per_texel)
+        out[start:stop, ..., 0] = t.mean(axis=-1)
+        out[start:stop, ..., 1] = (t * t).mean(axis=-1)
+    return out
