@@ -1,0 +1,412 @@
+"""The `probebake` command (DESIGN §8): serve, bake, demo, inspect, sample, worker.
+
+Exit codes: 0 done, 1 the service or the bake failed (its problem's title and detail are printed),
+2 bad input (one line naming the argument and what is wrong), 130 interrupted (the bake is cancelled
+on the service first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, NoReturn
+
+PRESETS = ("preview", "draft", "production", "reference")
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+# Seconds the CLI waits, after Ctrl-C, for the service to confirm the bake stopped.
+CANCEL_WAIT = 30.0
+DEMO_GRID = (4, 4, 4)
+DEMO_PRESET = "preview"
+
+
+class UsageError(Exception):
+    """Bad input, reported as `probebake <command>: <argument>: <reason>` with exit code 2."""
+
+    def __init__(self, argument: str, reason: str):
+        super().__init__(f"{argument}: {reason}")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        # argparse prints usage and the message on two lines; one line is easier to read and to grep.
+        self.exit(EXIT_USAGE, f"{self.prog}: {message} (see --help)\n")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except UsageError as exc:
+        print(f"{args.prog_name}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{args.prog_name}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # noqa: BLE001 - the one place every failure becomes a message and a code
+        from ._errors import ProbebakeError, ProblemError
+
+        if isinstance(exc, ProblemError):
+            print(f"{args.prog_name}: {exc.title}: {exc.detail}", file=sys.stderr)
+        elif isinstance(exc, ProbebakeError):
+            print(f"{args.prog_name}: {exc}", file=sys.stderr)
+        else:
+            raise
+        return EXIT_FAILED
+
+
+# ---- arguments -----------------------------------------------------------------------------------
+
+
+def _floats(text: str, count: int, what: str) -> list[float]:
+    parts = text.split(",")
+    if len(parts) != count:
+        raise argparse.ArgumentTypeError(f"expected {count} comma-separated {what}, got {text!r}")
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"numbers must be finite, got {text!r}")
+    return values
+
+
+def grid_arg(text: str) -> dict[str, Any]:
+    """MINX,MINY,MINZ:MAXX,MAXY,MAXZ:NX,NY,NZ -> {"min", "max", "resolution"}."""
+    parts = text.split(":")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"expected MINX,MINY,MINZ:MAXX,MAXY,MAXZ:NX,NY,NZ, got {text!r}")
+    low, high = _floats(parts[0], 3, "numbers for the minimum"), _floats(parts[1], 3, "numbers for the maximum")
+    try:
+        resolution = [int(p) for p in parts[2].split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"resolution must be three integers, got {parts[2]!r}") from None
+    if len(resolution) != 3 or min(resolution) < 1:
+        raise argparse.ArgumentTypeError(f"resolution must be three integers >= 1, got {parts[2]!r}")
+    if any(h <= lo for lo, h in zip(low, high, strict=True)):
+        raise argparse.ArgumentTypeError(f"maximum must exceed minimum on every axis, got {text!r}")
+    return {"min": low, "max": high, "resolution": resolution}
+
+
+def _positive(kind: type, name: str):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {name}, got {text!r}") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+        return value
+
+    return parse
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="probebake", description="Bake light probe volumes (diffuse GI) and use them.")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
+
+    serve = commands.add_parser("serve", help="run the HTTP service")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=_positive(int, "a port number"), default=8000)
+    serve.add_argument("--data-dir", type=Path, default=Path(".probebake"))
+    serve.add_argument("--workers", type=_positive(int, "an integer"), default=None,
+                       help="bake worker processes (default: one per core)")
+    serve.set_defaults(run=_serve)
+
+    bake = commands.add_parser("bake", help="bake a scene into a .lpv volume")
+    bake.add_argument("scene", metavar="SCENE", type=Path, help="glb, gltf, obj (+mtl), ply, or a zip")
+    bake.add_argument("--settings", type=Path, help="JSON file: sky, sun, lights, material overrides")
+    where = bake.add_mutually_exclusive_group(required=True)
+    where.add_argument("--grid", type=grid_arg, metavar="MINX,MINY,MINZ:MAXX,MAXY,MAXZ:NX,NY,NZ")
+    where.add_argument("--spacing", type=_positive(float, "a number"), metavar="S",
+                       help="a grid with this spacing over the scene's bounds")
+    where.add_argument("--points", type=Path, metavar="points.json", help="JSON list of [x, y, z]")
+    bake.add_argument("--preset", choices=PRESETS)
+    bake.add_argument("--rays", type=_positive(int, "an integer"), help="rays per probe")
+    bake.add_argument("--bounces", type=_non_negative_int, help="maximum bounces")
+    bake.add_argument("--target-error", type=_positive(float, "a number"), metavar="E")
+    bake.add_argument("--seed", type=_non_negative_int)
+    bake.add_argument("--url", help="a running service (default: start one in this process)")
+    bake.add_argument("--token", help="bearer token for --url")
+    bake.add_argument("--workers", type=_positive(int, "an integer"), default=None,
+                      help="worker processes of the in-process service")
+    bake.add_argument("-o", "--output", type=Path, required=True, metavar="out.lpv")
+    bake.add_argument("--quiet", action="store_true", help="no progress output")
+    bake.set_defaults(run=_bake)
+
+    demo = commands.add_parser("demo", help="bake the bundled Cornell box and write demo/")
+    demo.add_argument("--out", type=Path, default=Path("demo"))
+    demo.add_argument("--workers", type=_positive(int, "an integer"), default=None)
+    demo.set_defaults(run=_demo)
+
+    inspect = commands.add_parser("inspect", help="summarise a .lpv file")
+    inspect.add_argument("file", metavar="FILE.lpv", type=Path)
+    inspect.add_argument("--json", action="store_true", help="print one JSON object")
+    inspect.set_defaults(run=_inspect)
+
+    sample = commands.add_parser("sample", help="irradiance at a point, from a .lpv file")
+    sample.add_argument("file", metavar="FILE.lpv", type=Path)
+    sample.add_argument("point", metavar="X Y Z", type=_finite, nargs=3)
+    sample.add_argument("--normal", metavar=("NX", "NY", "NZ"), type=_finite, nargs=3, default=[0.0, 1.0, 0.0],
+                        help="surface normal (default +Y)")
+    sample.add_argument("--json", action="store_true", help="print one JSON object")
+    sample.set_defaults(run=_sample)
+
+    worker = commands.add_parser("worker", help="join a Ray cluster as a bake worker")
+    worker.add_argument("--address", required=True, help="the Ray head, host:port")
+    worker.set_defaults(run=_worker)
+
+    for sub in commands.choices.values():
+        sub.set_defaults(prog_name=sub.prog)
+    return parser
+
+
+# ---- commands ------------------------------------------------------------------------------------
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from service.main import serve
+
+    serve(args.host, args.port, args.data_dir, args.workers)
+    return 0
+
+
+def _worker(args: argparse.Namespace) -> int:
+    try:
+        from worker.executors.ray_executor import run_worker
+    except ImportError as exc:
+        print(f"{args.prog_name}: Ray is not installed ({exc}); pip install 'probebake[ray]'", file=sys.stderr)
+        return EXIT_FAILED
+    run_worker(args.address)
+    return 0
+
+
+def _read_json(path: Path, argument: str) -> Any:
+    if not path.is_file():
+        raise UsageError(argument, f"no such file: {path}")
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise UsageError(argument, f"{path} is not valid JSON ({exc})") from None
+
+
+def _points_file(path: Path) -> list[list[float]]:
+    body = _read_json(path, "--points")
+    if isinstance(body, dict):
+        body = body.get("points")
+    if not isinstance(body, list) or not body:
+        raise UsageError("--points", f"{path} must hold a non-empty list of [x, y, z]")
+    for index, point in enumerate(body):
+        ok = isinstance(point, list) and len(point) == 3 and all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in point)
+        if not ok:
+            raise UsageError("--points", f"{path}: point {index} is not three finite numbers: {point!r}")
+    return body
+
+
+def _quality(args: argparse.Namespace) -> dict[str, Any]:
+    quality = {"preset": args.preset, "rays_per_probe": args.rays, "max_bounces": args.bounces,
+               "target_error": args.target_error, "seed": args.seed}
+    return {k: v for k, v in quality.items() if v is not None}
+
+
+def _bake(args: argparse.Namespace) -> int:
+    if not args.scene.exists():
+        raise UsageError("SCENE", f"no such file or folder: {args.scene}")
+    settings = _read_json(args.settings, "--settings") if args.settings is not None else None
+    if settings is not None and not isinstance(settings, dict):
+        raise UsageError("--settings", f"{args.settings} must hold a JSON object")
+    points = _points_file(args.points) if args.points is not None else None
+    if args.output.suffix != ".lpv":
+        raise UsageError("-o", f"the output must be a .lpv file, got {args.output}")
+    if args.output.is_dir():
+        raise UsageError("-o", f"{args.output} is a folder")
+    quality = _quality(args)
+
+    with _service(args.url, args.workers, quiet=args.quiet) as url:
+        from ._client import Client
+
+        with Client(url, token=args.token) as client:
+            scene = client.upload_scene(args.scene, settings=settings)
+            for warning in scene.warnings:
+                print(f"warning: {warning}", file=sys.stderr)
+            if args.spacing is not None:
+                grid = {"min": list(scene.bounds.min), "max": list(scene.bounds.max), "spacing": args.spacing}
+                layout = client.create_layout(grid=grid)
+            else:
+                layout = client.create_layout(grid=args.grid, points=points)
+            for warning in layout.warnings:
+                print(f"warning: {warning}", file=sys.stderr)
+            bake = client.bake(scene, layout, quality)
+            _say(args, f"bake {bake.id}: {layout.probe_count} probes, scene {scene.id[:19]}…")
+            _follow(bake, args.quiet)
+            path = bake.download_volume(args.output)
+    print(f"wrote {path}")
+    return 0
+
+
+def _follow(bake: Any, quiet: bool) -> None:
+    """Wait for the bake; on Ctrl-C cancel it on the service, wait for it to stop, re-raise."""
+    try:
+        bake.wait(progress=not quiet)
+    except KeyboardInterrupt:
+        # A second Ctrl-C while cancelling leaves at once.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        print(f"\ncancelling bake {bake.id} …", file=sys.stderr, flush=True)
+        bake.cancel()
+        deadline = time.monotonic() + CANCEL_WAIT
+        while not bake.refresh().status.terminal and time.monotonic() < deadline:
+            time.sleep(0.2)
+        print(f"bake {bake.id}: {bake.state.status.value}", file=sys.stderr)
+        raise
+
+
+def _say(args: argparse.Namespace, text: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(text, file=sys.stderr, flush=True)
+
+
+@contextmanager
+def _service(url: str | None, workers: int | None, quiet: bool = False) -> Iterator[str]:
+    """`url`, or the URL of a service started in this process on embedded defaults for the duration."""
+    if url is not None:
+        yield url
+        return
+    from ._local import running_service
+
+    with running_service(workers=workers) as local_url:
+        if not quiet:
+            print(f"started a local service at {local_url}", file=sys.stderr, flush=True)
+        yield local_url
+
+
+# ---- files ---------------------------------------------------------------------------------------
+
+
+def _load(path: Path, argument: str = "FILE.lpv"):
+    from lightprobes.volume import VolumeFormatError, read_volume
+
+    if not path.is_file():
+        raise UsageError(argument, f"no such file: {path}")
+    try:
+        return read_volume(path)
+    except VolumeFormatError as exc:
+        raise UsageError(argument, str(exc)) from None
+
+
+def volume_summary(volume: Any) -> dict[str, Any]:
+    """Counts, bounds, metadata and error statistics of a volume, as `inspect --json` prints them."""
+    import numpy as np
+
+    from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID
+
+    flags = np.asarray(volume.probe_flags)
+    positions = np.asarray(volume.probe_positions, dtype=np.float64)
+    valid = (flags & FLAG_VALID) != 0
+    error = np.asarray(volume.probe_error, dtype=np.float64)[valid]
+    metadata = dict(volume.metadata)
+    for key, value in metadata.items():
+        if value[:1] in "[{":
+            try:
+                metadata[key] = json.loads(value)
+            except ValueError:
+                pass
+    return {
+        "probes": int(positions.shape[0]),
+        "valid": int(valid.sum()),
+        "inside": int(((flags & FLAG_INSIDE) != 0).sum()),
+        "relocated": int(((flags & FLAG_RELOCATED) != 0).sum()),
+        "tets": int(np.asarray(volume.tet_vertices).shape[0]),
+        "depth_resolution": int(np.asarray(volume.probe_depth).shape[1]),
+        "lookup_shape": [int(n) for n in np.asarray(volume.lookup).shape],
+        "bounds": {"min": positions.min(axis=0).tolist() if len(positions) else None,
+                   "max": positions.max(axis=0).tolist() if len(positions) else None},
+        "error": {
+            "mean": float(error.mean()) if error.size else None,
+            "median": float(np.median(error)) if error.size else None,
+            "p95": float(np.percentile(error, 95)) if error.size else None,
+            "max": float(error.max()) if error.size else None,
+        },
+        "metadata": metadata,
+    }
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    summary = volume_summary(_load(args.file))
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"{args.file}: {summary['probes']} probes ({summary['valid']} valid, {summary['inside']} inside "
+          f"geometry, {summary['relocated']} relocated), {summary['tets']} tetrahedra")
+    bounds = summary["bounds"]
+    print(f"bounds   {_vec(bounds['min'])} .. {_vec(bounds['max'])}")
+    err = summary["error"]
+    if err["mean"] is not None:
+        print(f"error    mean {err['mean']:.4f}  median {err['median']:.4f}  p95 {err['p95']:.4f}  "
+              f"max {err['max']:.4f}")
+    for key, value in sorted(summary["metadata"].items()):
+        print(f"{key:<18} {json.dumps(value) if not isinstance(value, str) else value}")
+    return 0
+
+
+def _vec(values: list[float] | None) -> str:
+    return "(" + ", ".join(f"{v:.3g}" for v in values) + ")" if values else "()"
+
+
+def _sample(args: argparse.Namespace) -> int:
+    import numpy as np
+    from lightprobes.sampler import sample
+
+    if not any(args.normal):
+        raise UsageError("--normal", "must not be the zero vector")
+    volume = _load(args.file)
+    result = sample(volume, np.array([args.point], dtype=np.float64), np.array([args.normal], dtype=np.float64))
+    out = {"irradiance": [float(v) for v in np.asarray(result.irradiance)[0]],
+           "tet": int(np.asarray(result.tet)[0]),
+           "weights": [float(w) for w in np.asarray(result.weights)[0]]}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        r, g, b = out["irradiance"]
+        print(f"irradiance ({r:.6g}, {g:.6g}, {b:.6g}) in tet {out['tet']} with weights "
+              + ", ".join(f"{w:.4f}" for w in out["weights"]))
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from ._demo import run_demo
+
+    return run_demo(args.out, workers=args.workers, grid=DEMO_GRID, preset=DEMO_PRESET)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
