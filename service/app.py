@@ -1,0 +1,51 @@
+"""The FastAPI application: `create_app(settings)` wires the store, artifacts, runner and routes."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from service import problems
+from service.artifacts import Artifacts
+from service.config import Settings
+from service.deps import Service
+from service.events import EventHub
+from service.routes import bakes, layouts, scenes, streams, system
+from service.runner import BakeRunner
+from service.store import Store
+
+API_VERSION = "1"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The service. Bakes left unfinished by an earlier process on the same data dir resume on startup."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        data_dir = Path(settings.data_dir)
+        data_dir.mkdir(parents=True, exist_ok=True)
+        store = Store(data_dir / "probebake.sqlite3")
+        artifacts = Artifacts(data_dir / "artifacts")
+        hub = EventHub()
+        runner = BakeRunner(settings, store, artifacts, hub)
+        app.state.service = Service(settings, store, artifacts, hub, runner)
+        runner.resume_unfinished()
+        try:
+            yield
+        finally:
+            runner.shutdown()
+            hub.notify()
+
+    app = FastAPI(title="probebake", version=API_VERSION, lifespan=lifespan,
+                  description="Bakes diffuse global illumination into light probe volumes. "
+                              "Errors are RFC 9457 `application/problem+json`.")
+    problems.install(app)
+    for router in (scenes.router, layouts.router, bakes.router, streams.router, system.router):
+        app.include_router(router)
+    app.mount("/static", StaticFiles(directory=system.STATIC_DIR, check_dir=False), name="static")
+    return app

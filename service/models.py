@@ -1,0 +1,237 @@
+"""Request and response bodies of the HTTP API (DESIGN §4), one model per purpose.
+
+Input models forbid unknown members and non-finite numbers, so a typo or a NaN is refused with the
+field named rather than ignored.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.store import BakeStatus
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+Colour = tuple[Annotated[float, Field(ge=0, allow_inf_nan=False)], ...]
+RGB = Annotated[Colour, Field(min_length=3, max_length=3)]
+
+
+class Input(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Output(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+# ---- scene settings (the `settings` part of an upload) ----------------------------------------------
+
+
+class BlackSky(Input):
+    type: Literal["black"]
+
+
+class UniformSky(Input):
+    type: Literal["uniform"]
+    radiance: RGB
+
+
+class GradientSky(Input):
+    type: Literal["gradient"]
+    zenith: RGB
+    horizon: RGB
+    ground: RGB
+
+
+class EquirectSky(Input):
+    type: Literal["equirect"]
+    image: str = Field(min_length=1, description="name of an image file inside the upload")
+    scale: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 1.0
+
+
+class Sun(Input):
+    direction: Vec3 = Field(description="the direction the light travels")
+    irradiance: RGB
+    angular_diameter_deg: Annotated[float, Field(ge=0, le=90, allow_inf_nan=False)] = 0.53
+
+
+class PointLightSpec(Input):
+    type: Literal["point"]
+    position: Vec3
+    intensity: RGB
+    range: Finite | None = None
+
+
+class SpotLightSpec(Input):
+    type: Literal["spot"]
+    position: Vec3
+    direction: Vec3
+    intensity: RGB
+    inner_cone_deg: Annotated[float, Field(ge=0, le=90, allow_inf_nan=False)] = 0.0
+    outer_cone_deg: Annotated[float, Field(gt=0, le=90, allow_inf_nan=False)] = 45.0
+    range: Finite | None = None
+
+
+class DirectionalLightSpec(Input):
+    type: Literal["directional"]
+    direction: Vec3
+    irradiance: RGB
+    angular_diameter_deg: Annotated[float, Field(ge=0, le=90, allow_inf_nan=False)] = 0.0
+
+
+class MaterialOverride(Input):
+    albedo: RGB | None = None
+    emission: RGB | None = None
+
+
+class SceneSettings(Input):
+    """The `settings` part of a scene upload; every member optional, with no sky the sky is black.
+
+    This model documents the schema; the bake engine's loader validates it (`worker.settings`).
+    """
+
+    sky: Annotated[BlackSky | UniformSky | GradientSky | EquirectSky, Field(discriminator="type")] | None = None
+    sun: Sun | None = None
+    lights: list[Annotated[PointLightSpec | SpotLightSpec | DirectionalLightSpec,
+                           Field(discriminator="type")]] | None = None
+    materials: dict[str, MaterialOverride] | None = None
+
+
+class SceneUpload(BaseModel):
+    """The multipart body of `POST /v1/scenes` (documented; parsed by a streaming reader)."""
+
+    file: bytes = Field(json_schema_extra={"format": "binary"},
+                        description="glb, gltf with embedded buffers, obj (or a zip of obj + mtl), ply")
+    settings: str | None = Field(default=None, description="JSON text of `SceneSettings`",
+                                 json_schema_extra={"contentMediaType": "application/json"})
+
+
+class Bounds(Output):
+    min: tuple[float, float, float]
+    max: tuple[float, float, float]
+
+
+class SceneInfo(Output):
+    id: str = Field(description="`sha256:<hex>` of the loaded scene; the same upload gives the same id")
+    triangles: int
+    bounds: Bounds
+    materials: list[str]
+    lights: list[dict[str, Any]]
+    warnings: list[str]
+
+
+# ---- layouts ----------------------------------------------------------------------------------------
+
+
+class GridSpec(Input):
+    min: Vec3
+    max: Vec3
+    resolution: tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)],
+                      Annotated[int, Field(ge=1)]] | None = Field(
+        default=None, description="cells per axis (nx, ny, nz); probes sit on the (nx+1)(ny+1)(nz+1) corners")
+    spacing: Annotated[float, Field(gt=0, allow_inf_nan=False)] | tuple[
+        Annotated[float, Field(gt=0, allow_inf_nan=False)], ...] | None = Field(
+        default=None, description="probe spacing, instead of resolution (one number or three)")
+
+
+class LayoutSpec(Input):
+    """Any combination of a grid, explicit points and removals (indices into grid + points)."""
+
+    grid: GridSpec | None = None
+    points: list[Vec3] = Field(default_factory=list)
+    remove: list[Annotated[int, Field(ge=0)]] = Field(default_factory=list)
+
+
+class LayoutInfo(Output):
+    id: str
+    probe_count: int
+    tet_count: int
+    warnings: list[str]
+
+
+# ---- bakes ------------------------------------------------------------------------------------------
+
+
+class QualitySpec(Input):
+    """A preset with explicit fields overriding it; ranges are checked by the bake engine."""
+
+    preset: str | None = Field(default=None, description="preview, draft, production (default) or reference")
+    rays_per_probe: int | None = None
+    max_bounces: int | None = None
+    depth_resolution: int | None = None
+    target_error: Finite | None = Field(default=None, description="adaptive sampling stops below this")
+    seed: int | None = None
+
+
+class BakeCreate(Input):
+    scene: str = Field(description="a scene id, `sha256:<hex>`")
+    layout: str | LayoutSpec = Field(description="a layout id or an inline layout")
+    quality: QualitySpec = Field(default_factory=QualitySpec)
+
+
+class StageInfo(Output):
+    name: str
+    done: int
+    total: int
+
+
+class BakeInfo(Output):
+    id: str
+    status: BakeStatus
+    scene: str
+    layout: str
+    quality: dict[str, Any] = Field(description="the resolved quality the bake runs with")
+    stages: list[StageInfo]
+    progress: float = Field(ge=0, le=1)
+    created: datetime
+    started: datetime | None
+    finished: datetime | None
+    error: str | None
+
+
+class BakeList(Output):
+    items: list[BakeInfo]
+
+
+class TextureEntry(Output):
+    name: str
+    width: int
+    height: int
+    depth: int
+    format: str
+    type: str
+    byte_length: int
+    sha256: str
+
+
+class TextureManifest(Output):
+    textures: list[TextureEntry]
+
+
+class SampleRequest(Input):
+    points: list[Vec3] = Field(min_length=1)
+    normals: list[Vec3] = Field(min_length=1, description="one per point; need not be unit length")
+
+
+class SampleResult(Output):
+    irradiance: list[tuple[float, float, float]]
+    tet: list[int] = Field(description="containing tetrahedron per point; -1 when outside the mesh")
+    weights: list[tuple[float, float, float, float]]
+
+
+class BakeReport(Output):
+    """The quality report of DESIGN §4; extra members are kept as the bake wrote them."""
+
+    probe_counts: dict[str, int] | None = None
+    error: dict[str, Any] | None = None
+    stage_seconds: dict[str, float] | None = None
+    rays_traced: int | None = None
+    workers: int | None = None
+
+
+class Health(Output):
+    status: Literal["ok"]
+    version: str

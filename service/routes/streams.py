@@ -1,0 +1,69 @@
+"""Server-sent events: one bake's stream, and one multiplexed stream of all of a tenant's bakes.
+
+Events are read from the store, so a reconnect with `Last-Event-ID` resumes exactly after the last
+event the client saw, also across service restarts. A bake's stream ends after its `done` event.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterable
+from typing import Annotated
+
+from fastapi import APIRouter, Header
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+
+from service.deps import ServiceDep, Tenant
+from service.problems import responses
+from service.routes.bakes import OwnedBake
+
+router = APIRouter(tags=["events"])
+
+RETRY_MS = 1000
+LastEventId = Annotated[int | None, Header(alias="Last-Event-ID", ge=0,
+                                           description="the `id` of the last event received")]
+
+_SSE_DOC = {"description": "`text/event-stream` of `state`, `progress` and `done` events; data is JSON "
+                           "with `bake_id`, `seq`, `time` and the event's members"}
+
+
+@router.get("/v1/bakes/{bake_id}/events", response_class=EventSourceResponse, operation_id="stream_bake_events",
+            summary="A bake's events (SSE)", responses={200: _SSE_DOC, **responses(401, 404, 422)})
+async def stream_bake_events(bake: OwnedBake, service: ServiceDep,
+                             last_event_id: LastEventId = None) -> AsyncIterable[ServerSentEvent]:
+    """`id` is the bake's event sequence (1, 2, ...); the stream ends after the `done` event."""
+    seq = last_event_id or 0
+    first = True
+    with service.hub.subscribe() as sub:
+        while True:
+            rows = service.store.events_after(bake.id, seq)
+            for row in rows:
+                yield ServerSentEvent(event=row.kind, id=str(row.seq), data=row.data,
+                                      retry=RETRY_MS if first else None)
+                first = False
+                seq = row.seq
+                if row.kind == "done":
+                    return
+            if not rows and not await sub.wait(service.settings.sse_ping_seconds):
+                yield ServerSentEvent(comment="ping")
+
+
+@router.get("/v1/events", response_class=EventSourceResponse, operation_id="stream_events",
+            summary="All of the tenant's bake events, multiplexed (SSE)",
+            responses={200: {"description": "like a bake's stream, for every bake; `id` is a cursor over all "
+                                            "events, data carries `bake_id` and the bake's `seq`"},
+                       **responses(401, 422)})
+async def stream_events(service: ServiceDep, tenant: Tenant,
+                        last_event_id: LastEventId = None) -> AsyncIterable[ServerSentEvent]:
+    """Without `Last-Event-ID` the stream starts with the next event; it never ends by itself."""
+    pos = service.store.last_pos() if last_event_id is None else last_event_id
+    first = True
+    with service.hub.subscribe() as sub:
+        while True:
+            rows = service.store.tenant_events_after(tenant, pos)
+            for row in rows:
+                yield ServerSentEvent(event=row.kind, id=str(row.pos), data=row.data,
+                                      retry=RETRY_MS if first else None)
+                first = False
+                pos = row.pos
+            if not rows and not await sub.wait(service.settings.sse_ping_seconds):
+                yield ServerSentEvent(comment="ping")
