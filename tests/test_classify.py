@@ -2,46 +2,11 @@
 
 import numpy as np
 import pytest
+from probe_scenes import room_with_block
 
 from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID
 from worker.classify import classify_probes, local_spacing
 from worker.tracer import Tracer
-
-# A unit cube's 12 triangles, counter-clockwise seen from outside (outward normals).
-CUBE_VERTICES = np.array(
-    [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float
-)
-CUBE_FACES = np.array(
-    [
-        [0, 2, 1], [0, 3, 2],  # z = 0
-        [4, 5, 6], [4, 6, 7],  # z = 1
-        [0, 1, 5], [0, 5, 4],  # y = 0
-        [3, 7, 6], [3, 6, 2],  # y = 1
-        [0, 4, 7], [0, 7, 3],  # x = 0
-        [1, 2, 6], [1, 6, 5],  # x = 1
-    ]
-)  # fmt: skip
-
-
-def box(lo, hi, inward=False):
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    faces = CUBE_FACES[:, ::-1] if inward else CUBE_FACES
-    return lo + CUBE_VERTICES * (hi - lo), faces.copy()
-
-
-def merge(*meshes):
-    vertices, faces, base = [], [], 0
-    for v, f in meshes:
-        vertices.append(v)
-        faces.append(f + base)
-        base += len(v)
-    return np.concatenate(vertices), np.concatenate(faces)
-
-
-def room_with_block(scale=1.0):
-    """A 10-unit room (normals inward) holding a closed block (normals outward), clear of the floor."""
-    v, f = merge(box([0, 0, 0], [10, 10, 10], inward=True), box([3.5, 0.5, 3.5], [6.5, 3.5, 6.5]))
-    return Tracer(v * scale, f)
 
 
 def test_probe_inside_a_closed_box_is_inside_and_invalid():
