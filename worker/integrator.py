@@ -40,10 +40,11 @@ from worker.quality import Quality
 from worker.sampling import (
     discrete_cdf,
     hash_uniforms,
+    lattice_uniforms,
     probe_keys,
     random_rotation,
     sample_cosine_hemisphere,
-    sample_discrete,
+    sample_discrete_remapped,
     sample_triangle,
     sample_uniform_cone,
     spherical_fibonacci,
@@ -59,15 +60,18 @@ MIN_ROUNDS = 8
 #: Number of normals the irradiance error is measured over (a fixed spherical Fibonacci set).
 ERROR_NORMALS = 64
 #: Probe light samples per camera ray, when the scene has emissive triangles.
-LIGHT_SAMPLE_RATIO = 0.5
+LIGHT_SAMPLE_RATIO = 1.0
+#: Path vertices whose random numbers are stratified lattices rather than plain hashes.
+STRATIFIED_BOUNCES = 1
 #: Cone samples per round for a sun with a disc (a delta sun needs one).
 SUN_DISC_SAMPLES = 4
 
 # Hash streams: each use of random numbers gets its own, so no two uses share uniforms.
 _S_ROTATION = 1
 _S_PROBE_LIGHT = 2
-_S_PROBE_SUN = 3
+_S_PROBE_SUN_BASE = 1 << 20  # + directional light index
 _S_BOUNCE = 16  # + bounce: continuation, roulette, emitter choice, sun cone
+_S_LATTICE = 1 << 16  # + 2·bounce + {0, 1}
 
 
 @dataclass
@@ -198,18 +202,19 @@ _ERROR_MATRIX = _error_matrix()
 
 
 def _round_error(rounds_sh: np.ndarray, done: np.ndarray) -> np.ndarray:
-    """Relative standard error of the mean irradiance (luminance), RMS over the error normals, from the
-    spread of the first done[p] rounds of each probe. rounds_sh (B, R, 9, 3) → (B,)."""
+    """Relative standard error of the mean irradiance (luminance) over the error normals, from the
+    spread of the first done[p] rounds of each probe: RMS standard error / RMS irradiance.
+    rounds_sh (B, R, 9, 3) → (B,)."""
     e = np.einsum("bric,im,c->brm", rounds_sh, _ERROR_MATRIX, LUMINANCE)  # (B, R, M)
     mask = (np.arange(e.shape[1])[None, :] < done[:, None])[:, :, None]
     k = done[:, None].astype(np.float64)
     mean = (e * mask).sum(1) / k
     var = (((e - mean[:, None, :]) ** 2) * mask).sum(1) / np.maximum(k - 1.0, 1.0)
     se2 = var / k
-    # Normals facing away from every light have near-zero irradiance; a floor keeps their ratio finite.
-    floor = np.maximum(1e-3 * np.abs(mean).max(axis=1, keepdims=True), 1e-300)
-    rel2 = se2 / np.maximum(np.abs(mean), floor) ** 2
-    return np.sqrt(rel2.mean(axis=1))
+    # RMS over normals in numerator and denominator: a normal facing away from every light has
+    # near-zero irradiance and would make a per-normal ratio meaningless.
+    mean_sq = (mean * mean).mean(axis=1)
+    return np.sqrt(np.where(mean_sq > 0, se2.mean(axis=1) / np.where(mean_sq > 0, mean_sq, 1.0), 0.0))
 
 
 def _trace_rounds(
@@ -237,6 +242,12 @@ def _trace_rounds(
         probe_pmf = probe_emitter_pmf(ctx.emitters, positions)  # (B, E)
         m = max(1, int(round(n * LIGHT_SAMPLE_RATIO)))
 
+    def vertex_lattice(bounce: int) -> np.ndarray:
+        """Stratified uniforms (q·n, 4) of path vertex `bounce`: continuation (2), emitter sample (2)."""
+        stream = _S_LATTICE + 2 * bounce
+        parts = [lattice_uniforms(group_key, group_round, stream + k, n, permute=True) for k in (0, 1)]
+        return np.concatenate(parts, axis=2).reshape(-1, 4)
+
     radiance = _trace_paths(
         ctx,
         positions[group_probe][ray_group],
@@ -244,6 +255,7 @@ def _trace_rounds(
         ray_key,
         ray_counter,
         group_probe[ray_group],
+        vertex_lattice,
         probe_pmf,
         n_pdf,
         m,
@@ -264,14 +276,14 @@ def _probe_light_samples(ctx, positions, group_probe, group_round, group_key, pr
     q = len(group_probe)
     sample_group = np.repeat(np.arange(q), m)
     probe = group_probe[sample_group]
-    counter = (group_round[sample_group] * m + np.tile(np.arange(m), q)).astype(np.uint64)
-    u = hash_uniforms(group_key[sample_group], counter, _S_PROBE_LIGHT, 3)
+    u = lattice_uniforms(group_key, group_round, _S_PROBE_LIGHT, m, permute=False).reshape(-1, 2)
     has_light = probe_pmf.sum(axis=1) > 0
     ok = has_light[probe]
     j = np.zeros(len(u), dtype=np.int64)
-    j[ok] = sample_discrete(u[ok, 0], discrete_cdf(probe_pmf), rows=probe[ok])
+    u_point = u.copy()
+    j[ok], u_point[ok, 0] = sample_discrete_remapped(u[ok, 0], discrete_cdf(probe_pmf), rows=probe[ok])
     tri = em.vertices[j]
-    y = sample_triangle(u[:, 1:], tri[:, 0], tri[:, 1], tri[:, 2])
+    y = sample_triangle(u_point, tri[:, 0], tri[:, 1], tri[:, 2])
     origin = positions[probe]
     to = y - origin
     d2 = (to * to).sum(1)
@@ -316,7 +328,7 @@ def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
             w = np.broadcast_to(dl.to_light[s], (q, 3)).copy()
         else:
             counter = (group_round[grp] * k + np.tile(np.arange(k), q)).astype(np.uint64)
-            u = hash_uniforms(group_key[grp], counter, _S_PROBE_SUN + 8 * s, 2)
+            u = hash_uniforms(group_key[grp], counter, _S_PROBE_SUN_BASE + s, 2)
             w = to_world(sample_uniform_cone(u, cos_half), np.broadcast_to(dl.to_light[s], (len(grp), 3)))
         vis = ~tracer.occluded(origin[grp], w, np.inf)
         contrib = sh_basis(w) * (vis / k)[:, None]  # (q·k, 9)
@@ -324,9 +336,12 @@ def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
     return out
 
 
-def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf, n_pdf, m, quality):
+def _trace_paths(
+    ctx, origins, dirs, ray_key, ray_counter, ray_probe, vertex_lattice, probe_pmf, n_pdf, m, quality
+):
     """Radiance (N, 3) arriving along each camera ray, direct emission MIS-weighted against the probe's
-    light samples (m per n camera rays; n_pdf = n · p_dir)."""
+    light samples (m per n camera rays; n_pdf = n · p_dir). vertex_lattice(bounce) gives the stratified
+    uniforms (N, 4) of the first `STRATIFIED_BOUNCES` vertices."""
     tracer, em = ctx.tracer, ctx.emitters
     total = origins.shape[0]
     radiance = np.zeros((total, 3))
@@ -365,10 +380,16 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf,
             break
         albedo = ctx.face_albedo[face]
         u = hash_uniforms(ray_key[live], ray_counter[live], _S_BOUNCE + bounce, 8)
+        if bounce <= STRATIFIED_BOUNCES:
+            # The first vertices carry most of the indirect light: stratify their continuation and
+            # emitter sample across the round (padded lattices); deeper ones use plain hashing.
+            lattice = vertex_lattice(bounce)[live]
+            u[:, 0:2] = lattice[:, 0:2]
+            u[:, 5:7] = lattice[:, 2:4]
         f_beta = beta * albedo / np.pi  # throughput × BRDF
 
         # Next-event estimation: punctual lights, suns, one emissive triangle by power.
-        _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u[:, 3:8])
+        _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u[:, 3:7])
 
         # Continue the path: cosine-weighted direction about the shading normal.
         local = sample_cosine_hemisphere(u[:, :2])
@@ -417,7 +438,7 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf,
 
 
 def _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u):
-    """Add direct light at path vertices to `radiance[live]`. u (k, 5): sun cone (2), emitter (3)."""
+    """Add direct light at path vertices to `radiance[live]`. u (k, 4): sun cone (2), emitter (2)."""
     tracer, pl, dl, em = ctx.tracer, ctx.punctual, ctx.directional, ctx.emitters
     geo_n = tracer.face_normals[face]
     groups = []  # (vertex indices, directions, tmax, contribution (k, 3))
@@ -444,9 +465,9 @@ def _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u):
         groups.append((ok, np.ascontiguousarray(w[ok]), np.full(len(ok), np.inf), contrib))
 
     if em.count:
-        j = sample_discrete(u[:, 2], em.power_cdf)
+        j, u_point = sample_discrete_remapped(u[:, 2], em.power_cdf)
         tri = em.vertices[j]
-        y = sample_triangle(u[:, 3:5], tri[:, 0], tri[:, 1], tri[:, 2])
+        y = sample_triangle(np.stack([u_point, u[:, 3]], axis=1), tri[:, 0], tri[:, 1], tri[:, 2])
         to = y - point
         d2 = (to * to).sum(1)
         dist = np.sqrt(d2)

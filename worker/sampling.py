@@ -213,3 +213,39 @@ def sample_discrete(u: np.ndarray, cdf: np.ndarray, rows: np.ndarray | None = No
     flat = (cdf + np.arange(cdf.shape[0])[:, None]).ravel()
     idx = np.searchsorted(flat, u + rows, side="right") - rows * n
     return np.clip(idx, 0, n - 1)
+
+
+def lattice_uniforms(
+    group_keys: np.ndarray, group_counters: np.ndarray, stream: int, n: int, permute: bool
+) -> np.ndarray:
+    """A randomised rank-1 (Fibonacci) lattice of n points per group: float64 (q, n, 2).
+
+    Point i is (i/n, frac(i·φ)) under a Cranley–Patterson shift per group, so each point alone is
+    uniform in [0, 1)² (estimators stay unbiased) while together they cover the square evenly, which
+    lowers the variance. `permute` shuffles which sample gets which point (a per-group random
+    permutation), for padding: a second lattice used with the same sample index is then not
+    correlated with the first.
+    """
+    q = len(group_keys)
+    shift = hash_uniforms(group_keys, group_counters, stream, 2)  # (q, 2)
+    k = np.broadcast_to(np.arange(n, dtype=np.float64), (q, n))
+    if permute:
+        order = hash_uniforms(np.repeat(group_keys, n), np.tile(np.arange(n, dtype=np.uint64), q), stream, 1)
+        k = np.argsort(order.reshape(q, n), axis=1).astype(np.float64)
+    golden = (np.sqrt(5.0) - 1.0) / 2.0
+    out = np.empty((q, n, 2))
+    out[..., 0] = np.mod(k / n + shift[:, None, 0], 1.0)
+    out[..., 1] = np.mod(np.mod(k * golden, 1.0) + shift[:, None, 1], 1.0)
+    return out
+
+
+def sample_discrete_remapped(u: np.ndarray, cdf: np.ndarray, rows: np.ndarray | None = None):
+    """`sample_discrete` that also returns u rescaled into [0, 1) within the chosen bin, so one uniform
+    both picks the bin and stays usable (pbrt's `SampleDiscrete` with `uRemapped`). → (index, u')"""
+    idx = sample_discrete(u, cdf, rows)
+    prev = np.maximum(idx - 1, 0)
+    hi = cdf[idx] if rows is None else cdf[rows, idx]
+    lo = np.where(idx > 0, cdf[prev] if rows is None else cdf[rows, prev], 0.0)
+    width = hi - lo
+    u2 = np.where(width > 0, (u - lo) / np.where(width > 0, width, 1.0), 0.0)
+    return idx, np.clip(u2, 0.0, np.nextafter(1.0, 0.0))
