@@ -1,14 +1,37 @@
-"""Probe layouts: grids, explicit points, removals, merging, validation (DESIGN §2 "Grid layout")."""
+"""Probe layouts: grids, explicit points, removals, merging, validation (DESIGN §2 "Grid layout").
+
+A layout is an ordered list of probe positions. Order is part of the contract: grid probes first
+(x fastest, then y, then z), then explicit points in the order given, then removals applied by index
+into that combined list; probe i of the volume is probe i of the layout.
+
+Errors are `LayoutError(field, reason)` with the field path of the HTTP body (DESIGN §4):
+``grid.min[0]``, ``grid.resolution[1]``, ``grid.spacing``, ``points[3][2]``, ``remove[0]``.
+
+Duplicates: after removals, a probe closer than ``DUPLICATE_EPSILON`` × (the layout's bounding-box
+diagonal) to an earlier probe is dropped (the first is kept) and a warning says which. Exact
+duplicates are always merged, whatever the extent.
+"""
 
 from __future__ import annotations
 
+import builtins
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
+
+#: Default limit on the number of probes in one layout (the service passes its own setting).
+MAX_PROBES = 1_000_000
+#: Probes closer than this fraction of the layout's bounding-box diagonal are duplicates. Far below
+#: any useful probe spacing (1e-6 relative spacing still counts as distinct), far above float64
+#: rounding of coordinates (~1e-16 relative).
+DUPLICATE_EPSILON = 1e-9
 
 
 class LayoutError(ValueError):
-    """A layout field is invalid. `field` names it (e.g. ``"grid.resolution"``, ``"points[3]"``)."""
+    """A layout field is invalid. `field` names it (e.g. ``"grid.resolution[1]"``, ``"points[3][2]"``)."""
 
     def __init__(self, field: str, reason: str):
         super().__init__(f"{field}: {reason}")
@@ -36,3 +59,194 @@ class Layout:
     @property
     def probe_count(self) -> int:
         return int(self.positions.shape[0])
+
+    @property
+    def is_grid(self) -> bool:
+        return self.grid_shape is not None
+
+
+def _finite_vector(value, name: str, length: int = 3) -> np.ndarray:
+    """A length-`length` float64 vector, or LayoutError naming the bad component."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, np.ndarray)):
+        raise LayoutError(name, f"expected {length} numbers, got {type(value).__name__}")
+    if len(value) != length:
+        raise LayoutError(name, f"expected {length} numbers, got {len(value)}")
+    out = np.empty(length, dtype=np.float64)
+    for i, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise LayoutError(f"{name}[{i}]", f"expected a number, got {type(v).__name__}")
+        if not math.isfinite(float(v)):
+            raise LayoutError(f"{name}[{i}]", f"must be finite, got {v}")
+        out[i] = float(v)
+    return out
+
+
+def _per_axis(value, name: str) -> list:
+    """A scalar or a 3-sequence as a list of 3 (scalars apply to every axis)."""
+    if isinstance(value, (Sequence, np.ndarray)) and not isinstance(value, (str, bytes)):
+        if len(value) != 3:
+            raise LayoutError(name, f"expected a number or 3 numbers, got {len(value)}")
+        return [(v, f"{name}[{i}]") for i, v in enumerate(value)]
+    return [(value, name)] * 3
+
+
+def _check_count(count: int, max_probes: int, name: str) -> None:
+    if count > max_probes:
+        raise LayoutError(name, f"{count} probes, over the limit of {max_probes}")
+
+
+def grid(min, max, resolution=None, spacing=None, max_probes: int = MAX_PROBES) -> Layout:
+    """Probes on the corners of a box split into cells (DESIGN §2).
+
+    min, max   : 3 finite numbers each, min < max on every axis
+    resolution : cells per axis, an int or (nx, ny, nz), each ≥ 1
+    spacing    : instead of resolution, the wanted distance between probes, a number or 3, each > 0;
+                 the resolution is then ``max(1, round((max - min) / spacing))`` per axis, so the
+                 box stays the hull and the actual spacing is (max - min) / resolution
+    Returns a Layout of (nx+1)(ny+1)(nz+1) probes, x fastest, then y, then z, with grid_shape set.
+    """
+    lo = _finite_vector(min, "grid.min")
+    hi = _finite_vector(max, "grid.max")
+    for axis in range(3):
+        if not lo[axis] < hi[axis]:
+            raise LayoutError(f"grid.max[{axis}]", f"must be greater than grid.min[{axis}] ({lo[axis]} ≥ {hi[axis]})")
+    if (resolution is None) == (spacing is None):
+        raise LayoutError("grid.resolution", "give exactly one of resolution and spacing")
+    cells = []
+    if resolution is not None:
+        for v, name in _per_axis(resolution, "grid.resolution"):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise LayoutError(name, f"expected a positive integer, got {type(v).__name__}")
+            if not math.isfinite(float(v)) or float(v) != int(v) or int(v) < 1:
+                raise LayoutError(name, f"expected a positive integer, got {v}")
+            cells.append(int(v))
+    else:
+        for axis, (v, name) in enumerate(_per_axis(spacing, "grid.spacing")):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise LayoutError(name, f"expected a positive number, got {type(v).__name__}")
+            if not math.isfinite(float(v)) or float(v) <= 0.0:
+                raise LayoutError(name, f"expected a positive finite number, got {v}")
+            n = (hi[axis] - lo[axis]) / float(v)
+            if not math.isfinite(n) or n > max_probes:
+                raise LayoutError(name, f"spacing {v} gives over {max_probes} cells on axis {axis}")
+            cells.append(builtins.max(1, round(n)))
+    _check_count(math.prod(c + 1 for c in cells), max_probes, "grid.resolution" if resolution is not None else "grid.spacing")
+    axes = [np.linspace(lo[a], hi[a], cells[a] + 1) for a in range(3)]
+    # Exact bounds at the ends, whatever linspace rounds to in between.
+    for a in range(3):
+        axes[a][0], axes[a][-1] = lo[a], hi[a]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    positions = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    return Layout(positions, grid_shape=(cells[0], cells[1], cells[2]), grid_min=lo, grid_max=hi)
+
+
+
+def points(pts, max_probes: int = MAX_PROBES) -> Layout:
+    """Explicit probes in the order given.
+
+    pts : a sequence of [x, y, z] (or float array (N, 3)), finite, N ≥ 1
+    """
+    if isinstance(pts, np.ndarray):
+        arr = np.asarray(pts, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            raise LayoutError("points", f"expected shape (N, 3), got {arr.shape}")
+        bad = np.argwhere(~np.isfinite(arr))
+        if len(bad):
+            i, j = bad[0]
+            raise LayoutError(f"points[{i}][{j}]", f"must be finite, got {arr[i, j]}")
+    else:
+        if isinstance(pts, (str, bytes)) or not isinstance(pts, Sequence):
+            raise LayoutError("points", f"expected a list of [x, y, z], got {type(pts).__name__}")
+        _check_count(len(pts), max_probes, "points")
+        arr = np.array([_finite_vector(p, f"points[{i}]") for i, p in enumerate(pts)], dtype=np.float64)
+    if arr.shape[0] == 0:
+        raise LayoutError("points", "a layout needs at least one probe")
+    _check_count(arr.shape[0], max_probes, "points")
+    return Layout(arr.reshape(-1, 3))
+
+
+def combine(*layouts: Layout, remove: Sequence[int] = (), max_probes: int = MAX_PROBES) -> Layout:
+    """Concatenate layouts in order, drop probes by index, merge duplicates.
+
+    remove : indices into the concatenated list (before duplicates are merged), each in [0, N)
+    The result keeps grid_shape/min/max only when it is a single grid with nothing removed or merged.
+    """
+    if not layouts:
+        raise LayoutError("grid", "a layout needs a grid or points")
+    positions = np.concatenate([lay.positions for lay in layouts], axis=0)
+    warnings = [w for lay in layouts for w in lay.warnings]
+    n = positions.shape[0]
+    _check_count(n, max_probes, "points")
+    keep = np.ones(n, dtype=bool)
+    for k, idx in enumerate(remove):
+        if isinstance(idx, bool) or not isinstance(idx, (int, np.integer)):
+            raise LayoutError(f"remove[{k}]", f"expected an integer index, got {type(idx).__name__}")
+        if not 0 <= idx < n:
+            raise LayoutError(f"remove[{k}]", f"index {idx} is out of range for {n} probes")
+        keep[idx] = False
+    if not keep.any():
+        raise LayoutError("remove", "removes every probe; a layout needs at least one")
+    kept = np.flatnonzero(keep)
+    merged, dropped = _merge_duplicates(positions[kept])
+    for j, first in dropped:
+        warnings.append(f"probe {kept[j]} duplicates probe {kept[first]} and was merged into it")
+    pure = len(layouts) == 1 and layouts[0].is_grid and len(kept) == n and not dropped
+    if pure:
+        only = layouts[0]
+        return Layout(positions, only.grid_shape, only.grid_min, only.grid_max, warnings)
+    return Layout(merged, warnings=warnings)
+
+
+def _merge_duplicates(positions: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Drop every probe within DUPLICATE_EPSILON × diagonal of an earlier one.
+
+    Returns the kept positions and (dropped index, earlier index) pairs, both into `positions`.
+    """
+    if len(positions) < 2:
+        return positions, []
+    diagonal = float(np.linalg.norm(positions.max(axis=0) - positions.min(axis=0)))
+    pairs = cKDTree(positions).query_pairs(DUPLICATE_EPSILON * diagonal, output_type="ndarray")
+    if len(pairs) == 0:
+        return positions, []
+    pairs = np.sort(pairs, axis=1)
+    # Per later probe, its earliest partner.
+    order = np.lexsort((pairs[:, 0], pairs[:, 1]))
+    pairs = pairs[order]
+    later, first_idx = np.unique(pairs[:, 1], return_index=True)
+    earlier = pairs[first_idx, 0]
+    drop = np.zeros(len(positions), dtype=bool)
+    drop[later] = True
+    return positions[~drop], [(int(j), int(i)) for j, i in zip(later, earlier, strict=True)]
+
+
+def layout_from_spec(spec: dict, max_probes: int = MAX_PROBES) -> Layout:
+    """A Layout from the HTTP body ``{grid: {min, max, resolution | spacing}, points, remove}``.
+
+    Every part is optional, but the result needs at least one probe. Unknown keys are refused.
+    """
+    if not isinstance(spec, dict):
+        raise LayoutError("layout", f"expected an object, got {type(spec).__name__}")
+    unknown = sorted(set(spec) - {"grid", "points", "remove"})
+    if unknown:
+        raise LayoutError(unknown[0], "unknown field (expected grid, points, remove)")
+    parts = []
+    g = spec.get("grid")
+    if g is not None:
+        if not isinstance(g, dict):
+            raise LayoutError("grid", f"expected an object, got {type(g).__name__}")
+        unknown = sorted(set(g) - {"min", "max", "resolution", "spacing"})
+        if unknown:
+            raise LayoutError(f"grid.{unknown[0]}", "unknown field (expected min, max, resolution, spacing)")
+        for key in ("min", "max"):
+            if key not in g:
+                raise LayoutError(f"grid.{key}", "required")
+        parts.append(grid(g["min"], g["max"], g.get("resolution"), g.get("spacing"), max_probes=max_probes))
+    pts = spec.get("points")
+    if pts is not None and len(pts) > 0:
+        parts.append(points(pts, max_probes=max_probes))
+    if not parts:
+        raise LayoutError("grid", "a layout needs a grid or points")
+    remove = spec.get("remove") or []
+    if isinstance(remove, (str, bytes)) or not isinstance(remove, Sequence):
+        raise LayoutError("remove", f"expected a list of indices, got {type(remove).__name__}")
+    return combine(*parts, remove=remove, max_probes=max_probes)

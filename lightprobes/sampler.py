@@ -1,0 +1,122 @@
+"""The CPU reference of what a shader does with a volume: locate, blend four probes, evaluate.
+
+For a point p with normal n (docs/interpolation.md has the derivation and the shader version):
+
+1. ``locate`` gives the tet and barycentric weights w_k of its four probes (the nearest point of the
+   hull for points outside it; the triangle / segment / single probe for lower-dimensional volumes).
+2. With ``use_depth``, each probe's weight is scaled by its visibility of p, a Chebyshev test on the
+   probe's octahedral depth texel in the direction from the probe to p (as in DDGI):
+   r = |p − x_k|, (μ, μ2) = depth texel of (p − x_k)/r, σ² = max(μ2 − μ², VARIANCE_FLOOR·s²) with s
+   the volume's extent; v_k = 1 if r ≤ μ else σ² / (σ² + (r − μ)²). Then w_k ← w_k·v_k / Σ w_j·v_j,
+   or the plain w_k where Σ w_j·v_j = 0 (every probe occluded) or the probe is at p.
+3. SH: c(p) = Σ_k w_k c_k (radiance SH, (9, 3)); E(p, n) = intensity · Σ_i Â_i c_i(p) Y_i(n).
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+
+from lightprobes.octahedral import texel_of
+from lightprobes.sh import irradiance_paired
+from lightprobes.tetmesh import TetMesh, build_mesh, check_points, locate
+from lightprobes.volume import FLAG_VALID, NO_NEIGHBOUR, Volume
+
+#: Variance floor of the Chebyshev test, relative to the squared extent of the volume: keeps a probe
+#: whose depth texel saw a flat wall at a single distance from flipping between 0 and 1.
+VARIANCE_FLOOR = 1e-6
+
+
+@dataclass
+class Sample:
+    """Result of `sample` for M points.
+
+    irradiance : float64 (M, 3) linear RGB
+    sh         : float64 (M, 9, 3) interpolated radiance SH (intensity applied)
+    tet        : int64 (M,) the tet (or lower-dimensional simplex) used
+    probes     : int64 (M, 4) the probe of each weight (a lower-dimensional simplex repeats one)
+    weights    : float64 (M, 4) the final weights, ≥ 0, summing to 1
+    """
+
+    irradiance: np.ndarray
+    sh: np.ndarray
+    tet: np.ndarray
+    probes: np.ndarray
+    weights: np.ndarray
+
+
+_MESHES: dict[int, tuple[weakref.ref, TetMesh]] = {}
+
+
+def volume_mesh(volume: Volume) -> TetMesh:
+    """The mesh of a volume (cached per Volume object).
+
+    With tets, the file's own; without (a coplanar, collinear or single-probe volume), the
+    lower-dimensional mesh rebuilt from the valid probes, as `build_mesh` made it for the bake.
+    """
+    key = id(volume)
+    hit = _MESHES.get(key)
+    if hit is not None and hit[0]() is volume:
+        return hit[1]
+    positions = np.asarray(volume.probe_positions, dtype=np.float64)
+    tets = np.asarray(volume.tet_vertices)
+    if len(tets):
+        if np.any(tets.astype(np.int64) >= len(positions)):
+            raise ValueError("tet_vertices: refers to probes beyond probe_positions")
+        nbr = np.asarray(volume.tet_neighbours)
+        if np.any((nbr != NO_NEIGHBOUR) & (nbr.astype(np.int64) >= len(tets))):
+            raise ValueError("tet_neighbours: refers to tets beyond tet_vertices")
+        mesh = TetMesh(positions, tets.astype(np.uint32), nbr.astype(np.uint32))
+    else:
+        valid = (np.asarray(volume.probe_flags) & FLAG_VALID) != 0
+        mesh = build_mesh(positions, valid=valid)
+    _MESHES[key] = (weakref.ref(volume, lambda _ref, key=key: _MESHES.pop(key, None)), mesh)
+    return mesh
+
+
+def visibility(volume: Volume, probes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Chebyshev visibility float64 (M, 4) of points (M, 3) from probes (M, 4) (module docstring, step 2)."""
+    pos = np.asarray(volume.probe_positions, dtype=np.float64)
+    depth = np.asarray(volume.probe_depth)
+    res = depth.shape[1]
+    delta = points[:, None, :] - pos[probes]
+    r = np.linalg.norm(delta, axis=-1)
+    at_probe = r == 0.0
+    direction = np.where(at_probe[..., None], np.array([0.0, 1.0, 0.0]), delta)
+    uv = texel_of(direction, res)
+    texel = depth[probes, uv[..., 1], uv[..., 0]].astype(np.float64)
+    mean, mean2 = texel[..., 0], texel[..., 1]
+    extent = float(np.ptp(pos, axis=0).max()) if len(pos) > 1 else 1.0
+    var = np.maximum(mean2 - mean * mean, VARIANCE_FLOOR * max(extent, 1e-300) ** 2)
+    excess = np.maximum(r - mean, 0.0)
+    vis = var / (var + excess * excess)
+    return np.where(at_probe | (r <= mean), 1.0, vis)
+
+
+def sample(volume: Volume, points, normals, use_depth: bool = True, intensity: float = 1.0) -> Sample:
+    """Irradiance (and interpolated radiance SH) at points with normals, from a volume.
+
+    points  : float (M, 3), finite
+    normals : float (M, 3), finite, non-zero (normalised here)
+    Returns a `Sample` (module docstring gives the formula). Raises ValueError naming the field.
+    """
+    p = check_points(points).reshape(-1, 3)
+    n = check_points(normals, "normals").reshape(-1, 3)
+    if n.shape != p.shape:
+        raise ValueError(f"normals: expected one per point, {len(p)} points and {len(n)} normals")
+    length = np.linalg.norm(n, axis=1)
+    if np.any(length == 0.0):
+        raise ValueError(f"normals[{int(np.argmax(length == 0.0))}]: must not be the zero vector")
+    if not np.isfinite(intensity):
+        raise ValueError(f"intensity: must be finite, got {intensity}")
+    mesh = volume_mesh(volume)
+    tet, weights = locate(mesh, p)
+    probes = mesh.probe_indices(tet)
+    if use_depth and np.asarray(volume.probe_depth).size:
+        w = weights * visibility(volume, probes, p)
+        total = w.sum(axis=1, keepdims=True)
+        weights = np.where(total > 0.0, w / np.where(total > 0.0, total, 1.0), weights)
+    sh = np.einsum("mk,mkic->mic", weights, np.asarray(volume.probe_sh, dtype=np.float64)[probes]) * intensity
+    return Sample(irradiance_paired(sh, n / length[:, None]), sh, tet, probes, weights)
