@@ -1,0 +1,146 @@
+"""The `probebake` command run as a user runs it: a subprocess, its exit code and its messages."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from client_support import BOX_OBJ, FAST, UNIFORM_SKY, write_scene
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def probebake(*args: str, cwd: Path, timeout: float = 240, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "client.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "PYTHONPATH": str(ROOT)}, **kwargs)
+
+
+def quality_args() -> list[str]:
+    return ["--preset", FAST["preset"], "--rays", str(FAST["rays_per_probe"])]
+
+
+@pytest.fixture
+def scene_files(tmp_path: Path) -> tuple[Path, Path]:
+    settings = tmp_path / "settings.json"
+    settings.write_text(json.dumps(UNIFORM_SKY))
+    return write_scene(tmp_path / "scene"), settings
+
+
+def test_bake_without_url_writes_a_volume_that_inspect_and_sample_read(tmp_path, scene_files):
+    scene, settings = scene_files
+    result = probebake("bake", str(scene), "--settings", str(settings), "--grid", "-1,0,-1:1,1,1:1,1,1",
+                       *quality_args(), "-o", "out.lpv", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "wrote out.lpv" in result.stdout
+    assert "irradiance" in result.stderr, "progress per stage is shown"
+
+    inspected = probebake("inspect", "out.lpv", "--json", cwd=tmp_path)
+    assert inspected.returncode == 0, inspected.stderr
+    summary = json.loads(inspected.stdout)
+    assert summary["probes"] == 8 and summary["valid"] == 8
+    assert summary["bounds"] == {"min": [-1.0, 0.0, -1.0], "max": [1.0, 1.0, 1.0]}
+    assert summary["metadata"]["format"] == "probebake.lpv"
+
+    sampled = probebake("sample", "out.lpv", "0", "0.5", "0", "--normal", "1", "0", "0", "--json", cwd=tmp_path)
+    assert sampled.returncode == 0, sampled.stderr
+    answer = json.loads(sampled.stdout)
+    assert set(answer) == {"irradiance", "tet", "weights"}
+    np.testing.assert_allclose(answer["irradiance"], np.pi, rtol=0.05)
+    assert answer["tet"] >= 0 and sum(answer["weights"]) == pytest.approx(1.0)
+
+
+def test_spacing_alone_lays_a_grid_over_the_scene_bounds(live_service, tmp_path, scene_files):
+    service = live_service()
+    _, settings = scene_files
+    box = write_scene(tmp_path / "box", BOX_OBJ, "box.obj")
+    result = probebake("bake", str(box), "--settings", str(settings), "--spacing", "0.5", *quality_args(),
+                       "--url", service.url, "-o", "out.lpv", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(probebake("inspect", "out.lpv", "--json", cwd=tmp_path).stdout)
+    # The box is 2 x 1 x 1: 4 x 2 x 2 cells of 0.5, so 5 x 3 x 3 probes, on the corners up to its walls.
+    assert summary["probes"] == 45
+    assert summary["bounds"]["min"][0] >= 0.0 and summary["bounds"]["max"][0] <= 2.0
+
+
+@pytest.mark.parametrize(("args", "argument", "reason"), [
+    (["missing.obj", "--spacing", "1"], "SCENE", "no such file"),
+    (["{scene}", "--grid", "0,0,0:1,1"], "--grid", "expected MINX,MINY,MINZ:MAXX,MAXY,MAXZ:NX,NY,NZ"),
+    (["{scene}", "--grid", "0,0,0:1,1,1:2,0,2"], "--grid", "resolution must be three integers >= 1"),
+    (["{scene}", "--grid", "0,0,0:nan,1,1:2,2,2"], "--grid", "finite"),
+    (["{scene}", "--spacing", "1", "--points", "p.json"], "--points", "not allowed with argument --spacing"),
+    (["{scene}", "--spacing", "1", "--preset", "ultra"], "--preset", "invalid choice: 'ultra'"),
+    (["{scene}", "--spacing", "1", "--rays", "0"], "--rays", "must be positive"),
+    (["{scene}", "--spacing", "1", "--settings", "{bad_json}"], "--settings", "is not valid JSON"),
+    (["{scene}", "--points", "{bad_points}"], "--points", "point 1 is not three finite numbers"),
+    (["{scene}", "--spacing", "1", "-o", "out.png"], "-o", "must be a .lpv file"),
+])
+def test_bad_input_is_one_line_naming_the_argument_with_exit_code_2(tmp_path, scene_files, args, argument,
+                                                                       reason):
+    scene, _ = scene_files
+    (tmp_path / "bad.json").write_text("{sky: }")
+    (tmp_path / "points.json").write_text("[[0, 0, 0], [1, 2]]")
+    names = {"scene": str(scene), "bad_json": "bad.json", "bad_points": "points.json"}
+    args = [a.format(**names) for a in args]
+    if "-o" not in args:
+        args += ["-o", "out.lpv"]
+    result = probebake("bake", *args, cwd=tmp_path, timeout=60)
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert argument in lines[0] and reason in lines[0]
+    assert not (tmp_path / "out.lpv").exists()
+
+
+def test_inspect_and_sample_refuse_a_file_that_is_not_a_volume(tmp_path):
+    (tmp_path / "x.lpv").write_bytes(b"not a safetensors file")
+    for args in (["inspect", "x.lpv"], ["sample", "x.lpv", "0", "0", "0"], ["inspect", "none.lpv"]):
+        result = probebake(*args, cwd=tmp_path, timeout=60)
+        assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+        assert "FILE.lpv" in result.stderr
+
+
+def test_a_service_error_prints_the_problem_title_and_detail_with_exit_code_1(live_service, tmp_path):
+    service = live_service()
+    (tmp_path / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00truncated")
+    result = probebake("bake", "broken.glb", "--spacing", "1", "--url", service.url, "-o", "out.lpv",
+                       cwd=tmp_path, timeout=60)
+    assert result.returncode == 1, result.stderr
+    assert "The scene cannot be loaded" in result.stderr
+    assert result.stderr.strip().splitlines()[-1].count(":") >= 2, "title and detail"
+
+
+def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(live_service, tmp_path, scene_files):
+    service = live_service()
+    scene, settings = scene_files
+    process = subprocess.Popen(
+        [sys.executable, "-m", "client.cli", "bake", str(scene), "--settings", str(settings),
+         "--grid", "-1,0,-1:1,1,1:6,6,6", "--preset", "draft", "--url", service.url, "-o", "out.lpv"],
+        cwd=tmp_path, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        bake_id = None
+        deadline = time.monotonic() + 60
+        while bake_id is None and time.monotonic() < deadline:
+            line = process.stderr.readline()
+            if line.startswith("bake bk_"):
+                bake_id = line.split()[1].rstrip(":")
+        assert bake_id is not None, "the CLI never announced its bake"
+        while httpx.get(f"{service.url}/v1/bakes/{bake_id}").json()["status"] == "queued":
+            time.sleep(0.05)
+        process.send_signal(signal.SIGINT)
+        _, rest = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 130, rest
+    assert f"cancelling bake {bake_id}" in rest
+    assert httpx.get(f"{service.url}/v1/bakes/{bake_id}").json()["status"] == "cancelled"
+    assert not (tmp_path / "out.lpv").exists()

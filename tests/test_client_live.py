@@ -1,0 +1,173 @@
+"""The SDK against a live uvicorn: the whole flow, SSE reconnection, restart, resumable downloads."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+from client_support import FAST, GRID, UNIFORM_SKY, CuttingProxy, write_scene
+
+import client
+from client import AsyncClient, Client, Volume
+
+
+def assert_contiguous(ids: list[int]) -> None:
+    assert ids, "no events"
+    assert ids == list(range(1, len(ids) + 1)), f"gaps or repeats in event ids: {ids}"
+
+
+def test_upload_bake_follow_download_and_sample_give_pi_under_a_uniform_sky(live_service, tmp_path):
+    service = live_service()
+    with Client(service.url) as pb:
+        scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+        assert scene.id.startswith("sha256:") and scene.triangles == 2
+        assert pb.upload_scene(write_scene(tmp_path / "again"), settings=UNIFORM_SKY).id == scene.id
+        layout = pb.create_layout(grid=GRID)
+        assert layout.probe_count == 8
+        bake = pb.bake(scene, layout, FAST)
+        events = list(bake.events())
+        assert_contiguous([e.id for e in events])
+        assert events[-1].event == "done" and events[-1].status is client.BakeStatus.SUCCEEDED
+        assert {e.stage for e in events if e.event == "progress"} >= {"irradiance", "depth"}
+        assert bake.wait(progress=False).status is client.BakeStatus.SUCCEEDED
+        assert bake.id in [b.id for b in pb.list_bakes()]
+
+        files = bake.download(tmp_path / "out")
+        manifest = json.loads(files.manifest.read_text())
+        assert {t["name"] for t in manifest} == set(files.textures)
+        for entry in manifest:
+            assert hashlib.sha256(files.textures[entry["name"]].read_bytes()).hexdigest() == entry["sha256"]
+        assert "rays_traced" in json.loads(files.report.read_text())
+
+        volume = Volume.load(files.volume)
+        assert volume.positions.shape == (8, 3) and volume.sh.shape == (8, 9, 3)
+        points = np.array([[0.0, 0.5, 0.0], [0.3, 0.2, -0.4]])
+        normals = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+        local = volume.sample(points, normals)
+        np.testing.assert_allclose(local.irradiance, np.pi, rtol=0.05)
+        remote = bake.sample(points, normals)
+        np.testing.assert_allclose(remote.irradiance, local.irradiance, rtol=1e-6)
+        assert list(remote.tet) == [int(t) for t in local.tet]
+
+
+def test_async_client_runs_the_same_flow(live_service, tmp_path):
+    service = live_service()
+
+    async def flow():
+        async with AsyncClient(service.url) as pb:
+            scene = await pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+            bake = await pb.bake(scene, {"grid": GRID}, FAST)
+            ids = [event.id async for event in bake.events()]
+            state = await bake.wait(progress=False)
+            files = await bake.download(tmp_path / "out")
+            again = await pb.get_bake(bake.id)
+            return ids, state, files, again
+
+    ids, state, files, again = asyncio.run(flow())
+    assert_contiguous(ids)
+    assert state.status is client.BakeStatus.SUCCEEDED and again.state.status is state.status
+    assert Volume.load(files.volume).positions.shape == (8, 3)
+
+
+def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_service, tmp_path):
+    service = live_service()
+    proxy = CuttingProxy(service.port)
+    try:
+        with Client(proxy.url) as pb:
+            scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+            bake = pb.bake(scene, {"grid": {**GRID, "resolution": [3, 3, 3]}},
+                           {**FAST, "rays_per_probe": 512})
+            ids = []
+            for event in bake.events():
+                ids.append(event.id)
+                if len(ids) in (2, 5, 9):
+                    proxy.cut()
+        resumed = [r for r in proxy.requests if "last-event-id" in r.lower()]
+        assert resumed, "the client never reconnected with Last-Event-ID"
+        assert_contiguous(ids)
+        with Client(service.url) as direct:
+            assert ids == [e.id for e in direct.get_bake(bake.id).events()], "a direct reader sees the same ids"
+    finally:
+        proxy.close()
+
+
+@pytest.mark.slow
+def test_events_survive_a_service_killed_and_restarted_mid_bake(live_service, tmp_path):
+    service = live_service()
+    with Client(service.url, reconnect_timeout=90) as pb:
+        scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+        bake = pb.bake(scene, {"grid": {**GRID, "resolution": [4, 4, 4]}}, {**FAST, "rays_per_probe": 1024})
+        ids, restarted = [], threading.Event()
+
+        def restart_when_running():
+            while not any(s.done for s in bake.refresh().stages if s.name == "irradiance"):
+                time.sleep(0.05)
+            service.kill()
+            time.sleep(1.0)
+            service.start()
+            restarted.set()
+
+        thread = threading.Thread(target=restart_when_running)
+        thread.start()
+        for event in bake.events():
+            ids.append(event.id)
+        thread.join()
+        assert restarted.is_set()
+        assert_contiguous(ids)
+        assert bake.wait(progress=False).status is client.BakeStatus.SUCCEEDED
+
+
+def test_an_interrupted_download_resumes_with_range_and_is_verified(live_service, tmp_path):
+    service = live_service()
+    with Client(service.url) as pb:
+        scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+        bake = pb.bake(scene, {"grid": GRID}, FAST)
+        bake.wait(progress=False)
+        whole = httpx.get(f"{service.url}/v1/bakes/{bake.id}/volume")
+        expected = hashlib.sha256(whole.content).hexdigest()
+        assert whole.headers["etag"].strip('"').removeprefix("sha256:") == expected
+
+    # A connection cut after 2000 response bytes, then a clean one: the client asks for the rest.
+    proxy = CuttingProxy(service.port)
+    try:
+        proxy.cut_responses_after(2000)
+        with Client(proxy.url, retries=0) as pb, pytest.raises(client.TransportError, match="kept"):
+            pb.get_bake(bake.id).download_volume(tmp_path / "a.lpv")
+        part = tmp_path / "a.lpv.part"
+        assert 0 < part.stat().st_size < len(whole.content)
+        kept = part.stat().st_size
+        proxy.cut_responses_after(None)
+        with Client(proxy.url) as pb:
+            path = pb.get_bake(bake.id).download_volume(tmp_path / "a.lpv")
+        assert proxy.range_headers()[-1] == f"bytes={kept}-"
+        assert path.read_bytes() == whole.content and not part.exists()
+    finally:
+        proxy.close()
+
+    # A .part that is not a prefix of the file is caught by the sha256 and removed.
+    (tmp_path / "b.lpv.part").write_bytes(b"\0" * 100)
+    with Client(service.url) as pb, pytest.raises(client.IntegrityError):
+        pb.get_bake(bake.id).download_volume(tmp_path / "b.lpv")
+    assert not (tmp_path / "b.lpv").exists() and not (tmp_path / "b.lpv.part").exists()
+
+
+def test_service_problems_raise_the_matching_exception_with_the_field(live_service, tmp_path):
+    service = live_service()
+    with Client(service.url) as pb:
+        with pytest.raises(client.InvalidSceneError):
+            pb.upload_scene(b"glTF\x02\x00\x00\x00garbage")
+        with pytest.raises(client.NotFoundError):
+            pb.get_bake("bk_0000000000000000")
+        scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+        with pytest.raises(client.InvalidQualityError) as info:
+            pb.bake(scene, {"grid": GRID}, "ultra")
+        assert info.value.field == "quality.preset"
+        with pytest.raises(client.BadRequestError) as info:
+            pb.create_layout(grid={**GRID, "resolution": [0, 1, 1]})
+        assert info.value.field is not None and info.value.field.startswith("grid")
