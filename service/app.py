@@ -8,12 +8,16 @@ from pathlib import Path
 
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel
+from pydantic.json_schema import models_json_schema
 
 from service import problems
 from service.artifacts import Artifacts
 from service.config import Settings
 from service.deps import Service
 from service.events import EventHub
+from service.models import SceneSettings, SceneUpload
+from service.problems import Problem
 from service.routes import bakes, layouts, scenes, streams, system
 from service.runner import BakeRunner
 from service.store import Store
@@ -48,4 +52,23 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in (scenes.router, layouts.router, bakes.router, streams.router, system.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=system.STATIC_DIR, check_dir=False), name="static")
+    _document_extra_schemas(app, [SceneUpload, SceneSettings, Problem])
     return app
+
+
+def _document_extra_schemas(app: FastAPI, extra: list[type[BaseModel]]) -> None:
+    """Add models that routes reference by hand (the streamed multipart body) to the OpenAPI components."""
+    build = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            spec = build()
+            _, defs = models_json_schema([(m, "validation") for m in extra],
+                                         ref_template="#/components/schemas/{model}")
+            schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+            for name, schema in defs.get("$defs", {}).items():
+                schemas.setdefault(name, schema)
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    app.openapi = openapi

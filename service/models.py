@@ -127,14 +127,14 @@ class SceneInfo(Output):
 
 
 class GridSpec(Input):
+    """Ranges (min < max, positive resolution or spacing) are checked by `lightprobes.layout`."""
+
     min: Vec3
     max: Vec3
-    resolution: tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)],
-                      Annotated[int, Field(ge=1)]] | None = Field(
+    resolution: int | tuple[int, int, int] | None = Field(
         default=None, description="cells per axis (nx, ny, nz); probes sit on the (nx+1)(ny+1)(nz+1) corners")
-    spacing: Annotated[float, Field(gt=0, allow_inf_nan=False)] | tuple[
-        Annotated[float, Field(gt=0, allow_inf_nan=False)], ...] | None = Field(
-        default=None, description="probe spacing, instead of resolution (one number or three)")
+    spacing: Finite | tuple[Finite, Finite, Finite] | None = Field(
+        default=None, description="probe spacing instead of resolution, one number or three")
 
 
 class LayoutSpec(Input):
@@ -142,7 +142,7 @@ class LayoutSpec(Input):
 
     grid: GridSpec | None = None
     points: list[Vec3] = Field(default_factory=list)
-    remove: list[Annotated[int, Field(ge=0)]] = Field(default_factory=list)
+    remove: list[int] = Field(default_factory=list)
 
 
 class LayoutInfo(Output):

@@ -7,6 +7,7 @@ shaped like `Problem`. The kinds are listed in `KINDS` (and in docs/http-api.md)
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -103,9 +104,17 @@ def problem_response(request: Request | None, status: int, kind: str, detail: st
     return JSONResponse(body, status_code=status, media_type=PROBLEM_MEDIA_TYPE, headers=headers)
 
 
+# pydantic puts the union member it tried into `loc` ("str", "LayoutSpec", "tuple[int, int, int]")
+_UNION_TAG = re.compile(r"^(str|int|float|bool|[a-z]+\[.*\]|[A-Z][A-Za-z0-9]+|function-[a-z]+\[.*\]|constrained-[a-z]+)$")
+
+
+def _is_tag(part: Any) -> bool:
+    return isinstance(part, str) and _UNION_TAG.match(part) is not None
+
+
 def dotted(loc: tuple[Any, ...] | list[Any]) -> str:
     """("body", "grid", "min", 0) -> "grid.min[0]"; the request part is dropped for the body only."""
-    parts = list(loc)
+    parts = [p for i, p in enumerate(loc) if not (i > 0 and loc[0] != "header" and _is_tag(p))]
     if parts and parts[0] == "body":
         parts = parts[1:]
     text = ""
@@ -118,8 +127,11 @@ def dotted(loc: tuple[Any, ...] | list[Any]) -> str:
 
 
 def errors_from_pydantic(errors: list[dict[str, Any]], prefix: str = "") -> list[dict[str, str]]:
+    """Field errors; of a union's members, a bare-string member's complaint is dropped when another
+    member got further (an object given for `layout` is a layout, not a wrong id)."""
+    deeper = [e for e in errors if "str" not in e.get("loc", ())]
     out = []
-    for error in errors:
+    for error in deeper or errors:
         field = dotted(tuple(error.get("loc", ())))
         if prefix:
             field = prefix if field == "body" else f"{prefix}.{field}"

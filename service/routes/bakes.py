@@ -60,16 +60,22 @@ def resolve_quality(service: Service, spec: BakeCreate) -> dict[str, Any]:
     from worker.quality import Quality, QualityError
 
     overrides = spec.quality.model_dump(exclude={"preset"}, exclude_none=True)
+    limit = service.settings.max_rays_per_probe
+    # the service's limit is checked first so that the refusal names it, not the engine's own cap
+    requested = overrides.get("rays_per_probe")
+    if isinstance(requested, int) and requested > limit:
+        raise limit_error(422, "max_rays_per_probe", limit,
+                          f"quality.rays_per_probe: {requested} is over the limit of {limit}",
+                          field="quality.rays_per_probe")
     try:
         quality = Quality.from_request(preset=spec.quality.preset, **overrides)
     except QualityError as exc:
         raise ProblemError(422, "invalid-quality", f"{exc.field}: {exc.reason}", field=exc.field,
                            errors=[{"field": exc.field, "reason": exc.reason}]) from None
-    limit = service.settings.max_rays_per_probe
     if quality.rays_per_probe > limit:
         raise limit_error(422, "max_rays_per_probe", limit,
-                          f"quality.rays_per_probe: {quality.rays_per_probe} is over the limit of {limit}",
-                          field="quality.rays_per_probe")
+                          f"quality.rays_per_probe: the preset's {quality.rays_per_probe} is over the limit "
+                          f"of {limit}", field="quality.preset")
     return quality.to_dict()
 
 
