@@ -126,6 +126,40 @@ class Volume:
     def load(cls, path: str | os.PathLike) -> Volume:
         return read_volume(Path(path))
 
+    # Short names for the SDK's users; the tensors keep DESIGN §3's names.
+
+    @property
+    def positions(self) -> np.ndarray:
+        """float32 (N, 3): `probe_positions`."""
+        return self.probe_positions
+
+    @property
+    def sh(self) -> np.ndarray:
+        """float32 (N, 9, 3): `probe_sh`."""
+        return self.probe_sh
+
+    @property
+    def flags(self) -> np.ndarray:
+        """uint8 (N,): `probe_flags`."""
+        return self.probe_flags
+
+    @property
+    def error(self) -> np.ndarray:
+        """float32 (N,): `probe_error`."""
+        return self.probe_error
+
+    def sample(self, points, normals, use_depth: bool = True, intensity: float = 1.0):
+        """`lightprobes.sampler.sample` on this volume: irradiance (M, 3), tet (M,), weights (M, 4)."""
+        from lightprobes.sampler import sample
+
+        return sample(self, points, normals, use_depth=use_depth, intensity=intensity)
+
+    def textures(self) -> dict:
+        """`lightprobes.textures.volume_textures`: meep's GPU textures by name."""
+        from lightprobes.textures import volume_textures
+
+        return volume_textures(self)
+
 
 def _bounds(name: str, value) -> np.ndarray:
     try:
