@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -123,9 +124,15 @@ class Client:
                 time.sleep(backoff_delay(attempt))
         raise AssertionError("unreachable")
 
-    def _stream(self, method: str, url: str, headers: dict[str, str], timeout: httpx.Timeout | None = None):
+    @contextmanager
+    def _stream(self, method: str, url: str, headers: dict[str, str],
+                timeout: httpx.Timeout | None = None) -> Iterator[httpx.Response]:
         request = self._http.build_request(method, url, headers=headers, timeout=timeout or self._config.timeout)
-        return self._http.send(request, stream=True)
+        response = self._http.send(request, stream=True)
+        try:
+            yield response
+        finally:
+            response.close()
 
 
 class Bake:

@@ -33,14 +33,14 @@ def find_scene(folder: Path) -> tuple[Path, Path | None]:
 
 def run_demo(out: Path, workers: int | None, grid: tuple[int, int, int], preset: str) -> int:
     from lightprobes.volume import read_volume
+    from service.main import InProcessServer
 
     from ._client import Client
-    from ._local import running_service
 
     scene_path, settings_path = find_scene(cornell_box_dir())
     print(f"baking {scene_path.relative_to(Path.cwd()) if scene_path.is_relative_to(Path.cwd()) else scene_path}"
           f" ({preset} preset, {grid[0]}x{grid[1]}x{grid[2]} cells)", file=sys.stderr, flush=True)
-    with running_service(workers=workers) as url, Client(url) as client:
+    with InProcessServer(workers=workers) as url, Client(url) as client:
         scene = client.upload_scene(scene_path, settings=settings_path)
         low, high = np.array(scene.bounds.min), np.array(scene.bounds.max)
         inset = GRID_INSET * (high - low)

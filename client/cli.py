@@ -301,9 +301,9 @@ def _service(url: str | None, workers: int | None, quiet: bool = False) -> Itera
     if url is not None:
         yield url
         return
-    from ._local import running_service
+    from service.main import InProcessServer
 
-    with running_service(workers=workers) as local_url:
+    with InProcessServer(workers=workers) as local_url:
         if not quiet:
             print(f"started a local service at {local_url}", file=sys.stderr, flush=True)
         yield local_url
