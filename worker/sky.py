@@ -50,7 +50,8 @@ def _gradient(sky: Sky, y: np.ndarray) -> np.ndarray:
     horizon = np.asarray(sky.horizon, dtype=np.float64)
     up = np.clip(y, 0.0, 1.0)[:, None]
     down = np.clip(-y, 0.0, 1.0)[:, None]
-    return horizon + (np.asarray(sky.zenith) - horizon) * up + (np.asarray(sky.ground) - horizon) * down
+    # weights sum to one, and a pure zenith, horizon or ground direction gets that colour exactly
+    return horizon * (1.0 - up - down) + np.asarray(sky.zenith) * up + np.asarray(sky.ground) * down
 
 
 def equirect_texel_coords(dirs: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,445 @@
+"""Scene loading against the files themselves: the Cornell box OBJ piece by piece, a glTF with nested
+transforms, textures, emissive strength and lights recomputed by hand, and every refusal naming its field."""
+
+from __future__ import annotations
+
+import base64
+import copy
+import json
+import math
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from upload_files import zip_bytes
+
+from worker.loaders import load_scene, load_scene_file
+from worker.scene import ALBEDO_MAX, DEFAULT_ALBEDO, SceneError
+
+ROOT = Path(__file__).resolve().parent.parent
+CORNELL = ROOT / "examples" / "cornell-box"
+CORNELL_OBJ = CORNELL / "CornellBox-Original.obj"
+FEATURES = ROOT / "tests" / "data" / "gltf_features.gltf"
+FURNACE = ROOT / "examples" / "furnace" / "furnace.glb"
+
+
+# --- the Cornell box, checked against its own text ----------------------------------------------------
+
+
+def _obj_polygons_by_material(text: str) -> dict[str, list[np.ndarray]]:
+    """The file's polygons per `usemtl`, read line by line with no triangulation (the test's own reader)."""
+    verts: list[list[float]] = []
+    out: dict[str, list[np.ndarray]] = {}
+    material = None
+    for line in text.splitlines():
+        words = line.split()
+        if not words or words[0].startswith("#"):
+            continue
+        if words[0] == "v":
+            verts.append([float(w) for w in words[1:4]])
+        elif words[0] == "usemtl":
+            material = words[1]
+        elif words[0] == "f":
+            idx = [int(w) for w in words[1:]]
+            out.setdefault(material, []).append(np.array([verts[i] if i < 0 else verts[i - 1] for i in idx]))
+    return out
+
+
+def _material_triangles(scene, name: str) -> np.ndarray:
+    (index,) = [i for i, m in enumerate(scene.materials) if m.name == name]
+    return scene.vertices[scene.faces[scene.face_material == index]]
+
+
+def _polygon_area(poly: np.ndarray) -> float:
+    """Area of a planar polygon: half the length of the vector shoelace sum."""
+    return 0.5 * float(np.linalg.norm(np.cross(poly, np.roll(poly, -1, axis=0)).sum(axis=0)))
+
+
+def test_cornell_box_each_material_covers_exactly_its_polygons_in_the_obj_file():
+    scene = load_scene_file(CORNELL_OBJ)
+    expected = _obj_polygons_by_material(CORNELL_OBJ.read_text())
+    assert sorted(m.name for m in scene.materials) == sorted(expected)
+    for name, polygons in expected.items():
+        tris = _material_triangles(scene, name)
+        corners = np.concatenate(polygons)
+        np.testing.assert_array_equal(tris.reshape(-1, 3).min(axis=0), corners.min(axis=0), err_msg=name)
+        np.testing.assert_array_equal(tris.reshape(-1, 3).max(axis=0), corners.max(axis=0), err_msg=name)
+        # the fan of each polygon covers it: the same number of triangles and the same area
+        assert len(tris) == sum(len(p) - 2 for p in polygons), name
+        area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1).sum()
+        # (the left wall's quad is slightly non-planar, so its fan and its shoelace area differ by 2.5e-5)
+        assert area == pytest.approx(sum(_polygon_area(p) for p in polygons), rel=1e-4), name
+        # every triangle corner is a corner of one of the material's polygons
+        assert {tuple(c) for c in tris.reshape(-1, 3)} <= {tuple(c) for c in corners}, name
+    assert scene.triangle_count == 36
+    assert scene.warnings == []
+
+
+def test_cornell_box_light_is_the_last_quad_facing_down_with_its_mtl_emission():
+    scene = load_scene_file(CORNELL_OBJ)
+    light = _material_triangles(scene, "light")
+    # the file's last four vertex lines, typed out
+    quad = np.array([[-0.24, 1.98, 0.16], [-0.24, 1.98, -0.22], [0.23, 1.98, -0.22], [0.23, 1.98, 0.16]])
+    assert {tuple(c) for c in light.reshape(-1, 3)} == {tuple(c) for c in quad}
+    normals = np.cross(light[:, 1] - light[:, 0], light[:, 2] - light[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    np.testing.assert_allclose(normals, [[0, -1, 0]] * len(light), atol=1e-12)
+    (mat,) = [m for m in scene.materials if m.name == "light"]
+    np.testing.assert_array_equal(mat.emission, [17, 12, 4])
+    np.testing.assert_array_equal(mat.albedo, [0.78, 0.78, 0.78])
+    others = [m for m in scene.materials if m.name != "light"]
+    assert all(not m.emission.any() for m in others)
+
+
+def test_cornell_box_albedo_is_the_mtl_kd_without_eight_bit_rounding():
+    scene = load_scene_file(CORNELL_OBJ)
+    by_name = {m.name: m for m in scene.materials}
+    np.testing.assert_array_equal(by_name["leftWall"].albedo, [0.63, 0.065, 0.05])
+    np.testing.assert_array_equal(by_name["rightWall"].albedo, [0.14, 0.45, 0.091])
+    np.testing.assert_array_equal(by_name["floor"].albedo, [0.725, 0.71, 0.68])
+
+
+def test_cornell_box_uploaded_as_a_zip_is_the_same_scene_as_from_disk():
+    data = zip_bytes({f"box/{p.name}": p.read_bytes() for p in CORNELL.iterdir()})
+    assert load_scene(data, "cornell.zip").sha256 == load_scene_file(CORNELL_OBJ).sha256
+
+
+def test_bare_obj_without_its_mtl_gets_the_default_material_and_a_warning():
+    scene = load_scene(CORNELL_OBJ.read_bytes(), "CornellBox-Original.obj")
+    assert all(np.array_equal(m.albedo, [DEFAULT_ALBEDO] * 3) for m in scene.materials)
+    assert all(not m.emission.any() for m in scene.materials)
+    assert any("no MTL" in w for w in scene.warnings)
+    # the usemtl names survive, so settings can still set them
+    assert "light" in {m.name for m in scene.materials}
+
+
+def test_obj_reads_positive_negative_and_slashed_indices_and_fans_polygons():
+    obj = b"""
+v 0 0 0
+v 1 0 0
+v 1 1 0
+v 0 1 0
+v 0.5 1.5 0
+vt 0 0
+vn 0 0 1
+f 1/1/1 2/1/1 3/1/1
+f -5//1 -3//1 -2//1
+o pentagon
+f 1 2 3 5 \\
+  4
+"""
+    scene = load_scene(obj, "shapes.obj")
+    assert scene.triangle_count == 1 + 1 + 3
+    tris = scene.vertices[scene.faces]
+    np.testing.assert_array_equal(tris[1], [[0, 0, 0], [1, 1, 0], [0, 1, 0]])
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    assert area[2:].sum() == pytest.approx(1.0 + 0.25)  # unit square plus the roof triangle
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [("f 1 2 0", "index 0"), ("f 1 2 9", "past the 3 vertices"), ("f -1 -2 -4", "before the first vertex")],
+)
+def test_obj_bad_face_index_is_refused_naming_the_line(line, reason):
+    with pytest.raises(SceneError) as err:
+        load_scene(f"v 0 0 0\nv 1 0 0\nv 0 1 0\n{line}\n".encode(), "bad.obj")
+    assert err.value.field == "bad.obj:4"
+    assert reason in err.value.reason
+
+
+def test_obj_non_finite_vertex_is_refused_naming_the_line():
+    with pytest.raises(SceneError) as err:
+        load_scene(b"v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n", "nan.obj")
+    assert err.value.field == "nan.obj:2"
+    assert "non-finite" in err.value.reason
+
+
+def test_zero_area_triangles_are_dropped_and_counted_in_a_warning():
+    obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 2 0 0\nf 1 2 3\nf 1 2 4\nf 1 1 3\n"
+    scene = load_scene(obj, "degenerate.obj")
+    assert scene.triangle_count == 1
+    assert any("dropped 2 zero-area triangles" in w for w in scene.warnings)
+
+
+def test_a_scene_of_only_zero_area_triangles_is_refused():
+    with pytest.raises(SceneError) as err:
+        load_scene(b"v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n", "flat.obj")
+    assert err.value.field == "file"
+    assert "non-zero area" in err.value.reason
+
+
+def test_an_obj_without_faces_is_refused_as_empty():
+    with pytest.raises(SceneError) as err:
+        load_scene(b"v 0 0 0\nv 1 0 0\n", "points.obj")
+    assert "no faces" in err.value.reason
+
+
+def test_mtl_kd_above_one_is_clamped_below_one_with_a_warning():
+    mtl = b"newmtl white\nKd 1.2 1 0.5\n"
+    obj = b"mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl white\nf 1 2 3\n"
+    scene = load_scene(zip_bytes({"s.obj": obj, "m.mtl": mtl}), "s.zip")
+    np.testing.assert_array_equal(scene.materials[0].albedo, [ALBEDO_MAX, ALBEDO_MAX, 0.5])
+    assert any("clamped" in w for w in scene.warnings)
+
+
+def test_ply_loads_with_the_default_material():
+    ply = b"""ply
+format ascii 1.0
+element vertex 4
+property float x
+property float y
+property float z
+element face 2
+property list uchar int vertex_indices
+end_header
+0 0 0
+1 0 0
+1 1 0
+0 1 0
+3 0 1 2
+3 0 2 3
+"""
+    scene = load_scene(ply, "quad.ply")
+    assert scene.triangle_count == 2
+    np.testing.assert_array_equal(scene.bounds, [[0, 0, 0], [1, 1, 0]])
+    assert [m.name for m in scene.materials] == ["default"]
+    assert any("PLY" in w for w in scene.warnings)
+
+
+# --- glTF: the features file against its own JSON ------------------------------------------------------
+
+
+def _rot_y(deg):
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _srgb(c):
+    c = np.asarray(c, float) / 255
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+@pytest.fixture(scope="module")
+def features():
+    return load_scene_file(FEATURES)
+
+
+def test_gltf_nested_trs_and_matrix_transforms_place_vertices_as_computed_by_hand(features):
+    # leaf: +1 z; middle: x scaled 2 then −1 z; top: scale 3, 90° about +Y, then (1, 2, 3)
+    def world(p):
+        p = np.asarray(p, float) + [0, 0, 1]
+        p = p * [2, 1, 1] + [0, 0, -1]
+        return _rot_y(90) @ (3 * p) + [1, 2, 3]
+
+    (painted,) = [i for i, m in enumerate(features.materials) if m.name == "painted"]
+    tri = features.vertices[features.faces[features.face_material == painted][0]]
+    expected = np.array([world([0, 0, 0]), world([1, 0, 0]), world([0, 1, 0])])
+    np.testing.assert_allclose(tri, expected, atol=1e-12)
+    np.testing.assert_allclose(expected, [[1, 2, 3], [1, 2, -3], [1, 5, 3]], atol=1e-12)
+
+
+def test_gltf_mirrored_instance_keeps_its_front_face(features):
+    (glow,) = [i for i, m in enumerate(features.materials) if m.name == "glow"]
+    tri = features.vertices[features.faces[features.face_material == glow][0]]
+    # x ↦ 5 − x of a triangle that faces +Z: the mirrored surface still faces +Z
+    assert {tuple(v) for v in tri} == {(5, 0, 0.5), (4, 0, 0.5), (5, 1, 0.5)}
+    n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+    np.testing.assert_allclose(n / np.linalg.norm(n), [0, 0, 1])
+
+
+def test_gltf_albedo_is_the_exact_base_colour_factor_times_the_srgb_decoded_texture_mean(features):
+    doc = json.loads(FEATURES.read_text())
+    (mat,) = [m for m in doc["materials"] if m["name"] == "painted"]
+    factor = np.array(mat["pbrMetallicRoughness"]["baseColorFactor"][:3])
+    assert factor[0] == 0.065  # trimesh would give 17/255
+    texels = [[255, 128, 0], [64, 255, 32], [0, 0, 255], [200, 100, 50]]  # as make_examples.py writes them
+    expected = factor * _srgb(texels).mean(axis=0)
+    (got,) = [m for m in features.materials if m.name == "painted"]
+    np.testing.assert_allclose(got.albedo, expected, rtol=1e-12)
+    assert got.double_sided is False
+
+
+def test_gltf_emission_is_multiplied_by_the_emissive_strength_extension(features):
+    (glow,) = [m for m in features.materials if m.name == "glow"]
+    np.testing.assert_allclose(glow.emission, np.array([1.0, 0.5, 0.25]) * 40.0)
+    assert glow.double_sided is True
+
+
+def test_gltf_punctual_lights_shine_along_their_nodes_minus_z_with_intensity_one_to_one(features):
+    kinds = {type(light).__name__: light for light in features.lights}
+    assert len(features.lights) == 3
+    sun = kinds["DirectionalLight"]
+    np.testing.assert_allclose(sun.direction, [0, -1, 0], atol=1e-12)  # −90° about X turns −Z into −Y
+    np.testing.assert_allclose(sun.irradiance, [3.0, 2.7, 2.4])
+    bulb = kinds["PointLight"]
+    # lamp (0, 1, 0) → middle (0, 1, −1) → top: 3·R_y(90)·p + (1, 2, 3)
+    np.testing.assert_allclose(bulb.position, _rot_y(90) @ [0, 3, -3] + [1, 2, 3], atol=1e-12)
+    np.testing.assert_allclose(bulb.position, [-2, 5, 3], atol=1e-12)
+    np.testing.assert_allclose(bulb.intensity, [5.0, 4.0, 3.0])
+    assert bulb.range == 10.0
+    spot = kinds["SpotLight"]
+    np.testing.assert_allclose(spot.position, [0, 4, 0])
+    s = math.sqrt(0.5)
+    np.testing.assert_allclose(spot.direction, [0, -s, -s], atol=1e-12)  # −45° about X
+    assert spot.inner_cone_deg == pytest.approx(math.degrees(0.2))
+    assert spot.outer_cone_deg == pytest.approx(math.degrees(0.6))
+    np.testing.assert_allclose(spot.intensity, [10.0, 20.0, 20.0])
+
+
+def test_furnace_example_is_a_closed_inward_facing_box_of_albedo_half_emitting_one():
+    scene = load_scene_file(FURNACE)
+    assert scene.triangle_count == 12
+    (mat,) = scene.materials
+    np.testing.assert_array_equal(mat.albedo, [0.5] * 3)
+    np.testing.assert_array_equal(mat.emission, [1.0] * 3)
+    tri = scene.vertices[scene.faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    centres = tri.mean(axis=1)
+    assert (np.einsum("ij,ij->i", normals, centres) < 0).all()  # every face looks towards the centre
+
+
+def test_atrium_example_gets_its_sun_and_sky_from_settings_json():
+    atrium = ROOT / "examples" / "atrium"
+    scene = load_scene_file(atrium / "atrium.glb", json.loads((atrium / "settings.json").read_text()))
+    assert scene.sky.type == "gradient"
+    suns = [light for light in scene.lights if getattr(light, "angular_diameter_deg", 0) > 0]
+    assert len(suns) == 1 and suns[0].direction[1] < 0
+    assert sum(type(light).__name__ == "PointLight" for light in scene.lights) == 2
+
+
+# --- glTF refusals, each naming its field ------------------------------------------------------------
+
+
+def _doc() -> dict:
+    return copy.deepcopy(json.loads(FEATURES.read_text()))
+
+
+def _load_doc(doc: dict):
+    return load_scene(json.dumps(doc).encode(), "scene.gltf")
+
+
+@pytest.mark.parametrize("uri", ["scene.bin", "/etc/passwd", "http://example.com/scene.bin", "../up.bin"])
+def test_gltf_external_buffer_uri_is_refused_naming_the_buffer(uri):
+    doc = _doc()
+    doc["buffers"][0]["uri"] = uri
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == "buffers[0].uri"
+    assert "external URI" in err.value.reason
+
+
+def test_gltf_external_image_uri_is_refused_naming_the_image():
+    doc = _doc()
+    doc["images"][0].pop("bufferView")
+    doc["images"][0]["uri"] = "https://example.com/checker.png"
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == "images[0].uri"
+
+
+def test_gltf_image_that_fails_to_decode_is_refused_naming_the_image():
+    doc = _doc()
+    doc["images"][0].pop("bufferView")
+    doc["images"][0]["uri"] = "data:image/png;base64," + base64.b64encode(b"\x89PNG not really").decode()
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == "images[0]"
+    assert "checker" in err.value.reason  # the image's name
+
+
+def test_gltf_unknown_required_extension_is_refused():
+    doc = _doc()
+    doc["extensionsRequired"] = ["KHR_lights_punctual", "KHR_draco_mesh_compression"]
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == "extensionsRequired"
+    assert "KHR_draco_mesh_compression" in err.value.reason
+
+
+def test_gltf_non_finite_number_in_json_is_refused():
+    text = FEATURES.read_text().replace('"intensity": 3.0', '"intensity": NaN', 1)
+    with pytest.raises(SceneError) as err:
+        load_scene(text.encode(), "scene.gltf")
+    assert "non-finite" in err.value.reason
+
+
+def test_gltf_non_finite_vertex_is_refused_naming_the_accessor():
+    doc = _doc()
+    blob = bytearray(base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1]))
+    pos = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]
+    start = doc["bufferViews"][pos["bufferView"]]["byteOffset"]
+    blob[start : start + 4] = struct.pack("<f", float("inf"))
+    doc["buffers"][0]["uri"] = (
+        "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()
+    )
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == "meshes[0].primitives[0].attributes.POSITION"
+
+
+def test_gltf_index_past_the_vertices_is_refused():
+    doc = _doc()
+    blob = bytearray(base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1]))
+    idx = doc["accessors"][doc["meshes"][0]["primitives"][0]["indices"]]
+    start = doc["bufferViews"][idx["bufferView"]]["byteOffset"]
+    blob[start : start + 4] = struct.pack("<I", 7)
+    doc["buffers"][0]["uri"] = (
+        "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()
+    )
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == "meshes[0].primitives[0].indices"
+
+
+def test_gltf_without_meshes_is_refused_as_empty():
+    doc = _doc()
+    for node in doc["nodes"]:
+        node.pop("mesh", None)
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == "file" and "no triangles" in err.value.reason
+
+
+def test_gltf_node_cycle_is_refused():
+    doc = _doc()
+    doc["nodes"][0]["children"] = [doc["scenes"][0]["nodes"][0]]
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field.startswith("nodes[")
+
+
+@pytest.mark.parametrize("cut", [5, 20, 200, -7])
+def test_truncated_glb_is_refused(cut):
+    data = FURNACE.read_bytes()
+    with pytest.raises(SceneError) as err:
+        load_scene(data[:cut], "furnace.glb")
+    assert err.value.field == "file"
+    assert "truncated" in err.value.reason
+
+
+def test_gltf_in_a_zip_may_refer_to_files_inside_it_but_not_outside():
+    doc = _doc()
+    blob = base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1])
+    doc["buffers"][0]["uri"] = "bin/scene%20data.bin"
+    files = {"s/scene.gltf": json.dumps(doc).encode(), "s/bin/scene data.bin": blob}
+    inside = load_scene(zip_bytes(files), "upload.zip")
+    assert inside.sha256 == load_scene_file(FEATURES).sha256
+    doc["buffers"][0]["uri"] = "../../scene data.bin"
+    files["s/scene.gltf"] = json.dumps(doc).encode()
+    with pytest.raises(SceneError) as err:
+        load_scene(zip_bytes(files), "upload.zip")
+    assert err.value.field == "buffers[0].uri"
+
+
+def test_unsupported_file_type_is_refused():
+    with pytest.raises(SceneError) as err:
+        load_scene(b"whatever", "scene.fbx")
+    assert err.value.field == "file" and ".fbx" in err.value.reason
+
+
+def test_zip_with_two_scene_files_is_refused():
+    obj = CORNELL_OBJ.read_bytes()
+    with pytest.raises(SceneError) as err:
+        load_scene(zip_bytes({"a.obj": obj, "b.obj": obj}), "two.zip")
+    assert "exactly one" in err.value.reason
