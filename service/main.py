@@ -13,6 +13,9 @@ import uvicorn
 from service.app import create_app
 from service.config import Settings
 
+# an SSE stream the caller left open would otherwise hold the exit forever
+GRACEFUL_SHUTDOWN_S = 2.0
+
 
 def _settings(data_dir: str | Path | None, workers: int | None, **overrides) -> Settings:
     values = dict(overrides)
@@ -49,7 +52,8 @@ class InProcessServer:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-        config = uvicorn.Config(create_app(self.settings), log_level="warning", lifespan="on")
+        config = uvicorn.Config(create_app(self.settings), log_level="warning", lifespan="on",
+                                timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [sock]},
                                         name="probebake-service", daemon=True)
@@ -66,7 +70,5 @@ class InProcessServer:
                  tb: TracebackType | None) -> None:
         if self._server is not None:
             self._server.should_exit = True
-            # open SSE streams would hold a graceful exit; they are the caller's, already done
-            self._server.force_exit = True
         if self._thread is not None:
-            self._thread.join(timeout=10)
+            self._thread.join(timeout=GRACEFUL_SHUTDOWN_S + 10)

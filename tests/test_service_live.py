@@ -1,0 +1,271 @@
+"""The service on a live uvicorn (a subprocess on a free port): SSE, downloads, limits while streaming."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import select
+import socket
+import time
+
+import httpx
+import numpy as np
+import pytest
+from conftest import FAST_QUALITY, FLOOR_OBJ, SMALL_GRID, UNIFORM_SKY, sse_events
+
+
+def api(service) -> httpx.Client:
+    return httpx.Client(base_url=service.url, timeout=60)
+
+
+def upload_floor(client) -> str:
+    response = client.post("/v1/scenes", files={"file": ("floor.obj", FLOOR_OBJ)}, data={"settings": UNIFORM_SKY})
+    assert response.status_code in (200, 201), response.text
+    return response.json()["id"]
+
+
+def start_bake(client, scene, quality=FAST_QUALITY, layout=SMALL_GRID) -> str:
+    response = client.post("/v1/bakes", json={"scene": scene, "layout": layout, "quality": quality})
+    assert response.status_code == 202, response.text
+    return response.json()["id"]
+
+
+def read_events(client, path, headers=None, stop_after=None):
+    """The events (pings left out) of one connection, until the stream ends or `stop_after` were read."""
+    events = []
+    with client.stream("GET", path, headers=headers or {}) as response:
+        assert response.status_code == 200, response.read()
+        for event in sse_events(response.iter_lines()):
+            if "id" in event:
+                events.append(event)
+                if stop_after is not None and len(events) >= stop_after:
+                    break
+    return events
+
+
+@pytest.fixture(scope="module")
+def baked(tmp_path_factory):
+    """One live service and one finished bake of the floor, shared by the read-only tests below."""
+    from conftest import LiveService
+
+    service = LiveService(tmp_path_factory.mktemp("baked") / "data",
+                          {"PROBEBAKE_WORKERS": "1", "PROBEBAKE_SSE_PING_SECONDS": "0.5", "PROBEBAKE_TOKENS": ""})
+    service.start()
+    client = api(service)
+    bake = start_bake(client, upload_floor(client))
+    events = read_events(client, f"/v1/bakes/{bake}/events")
+    yield service, client, bake, events
+    client.close()
+    service.stop()
+
+
+def test_a_bake_streams_state_progress_and_done_in_order_with_dense_ids(baked):
+    _, client, bake, events = baked
+    assert [int(e["id"]) for e in events] == list(range(1, len(events) + 1))
+    data = [json.loads(e["data"]) for e in events]
+    assert [d["status"] for e, d in zip(events, data, strict=True) if e["event"] == "state"] == ["queued", "running"]
+    assert events[-1]["event"] == "done" and data[-1]["status"] == "succeeded", data[-1]
+    stages = [d["stage"] for e, d in zip(events, data, strict=True) if e["event"] == "progress"]
+    order = [s for i, s in enumerate(stages) if i == 0 or stages[i - 1] != s]
+    assert order == ["prepare", "irradiance", "depth", "assemble"]
+    status = client.get(f"/v1/bakes/{bake}").json()
+    assert status["status"] == "succeeded" and status["progress"] == 1.0
+    assert all(s["done"] == s["total"] > 0 for s in status["stages"])
+
+
+def test_reconnecting_with_last_event_id_gets_exactly_the_missed_events(baked):
+    _, client, bake, events = baked
+    for cut in (1, 3, len(events) - 1):
+        first = read_events(client, f"/v1/bakes/{bake}/events", stop_after=cut)
+        rest = read_events(client, f"/v1/bakes/{bake}/events", headers={"Last-Event-ID": first[-1]["id"]})
+        assert first + rest == events
+    assert read_events(client, f"/v1/bakes/{bake}/events", headers={"Last-Event-ID": events[-1]["id"]}) == []
+
+
+def test_volume_download_has_a_strong_sha256_etag_ranges_and_304(baked):
+    _, client, bake, _ = baked
+    response = client.get(f"/v1/bakes/{bake}/volume")
+    assert response.status_code == 200
+    sha = hashlib.sha256(response.content).hexdigest()
+    assert response.headers["etag"] == f'"{sha}"'
+    assert "immutable" in response.headers["cache-control"]
+    assert response.headers["accept-ranges"] == "bytes"
+    part = client.get(f"/v1/bakes/{bake}/volume", headers={"Range": "bytes=0-7"})
+    assert part.status_code == 206 and part.content == response.content[:8]
+    header_length = int.from_bytes(part.content, "little")
+    assert json.loads(response.content[8:8 + header_length])["__metadata__"]["format"] == "probebake.lpv"
+    tail = client.get(f"/v1/bakes/{bake}/volume", headers={"Range": "bytes=-10"})
+    assert tail.status_code == 206 and tail.content == response.content[-10:]
+    cached = client.get(f"/v1/bakes/{bake}/volume", headers={"If-None-Match": f'"{sha}"'})
+    assert cached.status_code == 304 and cached.content == b""
+    outside = client.get(f"/v1/bakes/{bake}/volume", headers={"Range": f"bytes={len(response.content) + 5}-"})
+    assert outside.status_code == 416
+    assert outside.headers["content-type"].startswith("application/problem+json")
+
+
+def test_textures_manifest_sha256_matches_each_downloaded_texture(baked):
+    _, client, bake, _ = baked
+    manifest = client.get(f"/v1/bakes/{bake}/textures").json()["textures"]
+    names = {t["name"] for t in manifest}
+    assert {"lpv_t_mesh_vertices", "lpv_t_probe_positions", "lpv_t_probe_data"} <= names
+    for texture in manifest:
+        response = client.get(f"/v1/bakes/{bake}/textures/{texture['name']}")
+        assert response.status_code == 200
+        assert len(response.content) == texture["byte_length"]
+        assert hashlib.sha256(response.content).hexdigest() == texture["sha256"]
+        assert response.headers["etag"] == f'"{texture["sha256"]}"'
+    assert client.get(f"/v1/bakes/{bake}/textures/no_such_texture").status_code == 404
+
+
+def test_sample_matches_the_cpu_sampler_on_the_downloaded_volume(baked, tmp_path):
+    from lightprobes.sampler import sample
+    from lightprobes.volume import read_volume
+
+    _, client, bake, _ = baked
+    path = tmp_path / "v.lpv"
+    path.write_bytes(client.get(f"/v1/bakes/{bake}/volume").content)
+    points = [[0.0, 0.3, 0.0], [0.2, 0.4, -0.1]]
+    normals = [[0.0, 1.0, 0.0], [0.0, -2.0, 0.0]]
+    response = client.post(f"/v1/bakes/{bake}/sample", json={"points": points, "normals": normals})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    unit = np.asarray(normals) / np.linalg.norm(normals, axis=1, keepdims=True)
+    expected = sample(read_volume(path), np.asarray(points), unit)
+    np.testing.assert_allclose(body["irradiance"], expected.irradiance, rtol=1e-6)
+    assert body["tet"] == np.asarray(expected.tet).tolist()
+    # under a uniform sky of radiance 1 with a floor below, upward irradiance is at most π
+    assert 0 < body["irradiance"][0][0] <= np.pi * 1.05
+    mismatched = client.post(f"/v1/bakes/{bake}/sample", json={"points": points, "normals": normals[:1]})
+    assert mismatched.status_code == 422 and mismatched.json()["field"] == "normals"
+
+
+def test_report_counts_probes_rays_and_stage_seconds(baked):
+    _, client, bake, _ = baked
+    report = client.get(f"/v1/bakes/{bake}/report").json()
+    assert report["rays_traced"] > 0
+    assert set(report["stage_seconds"]) >= {"prepare", "irradiance", "depth", "assemble"}
+    assert report["workers"] >= 1
+
+
+def test_multiplexed_stream_carries_every_bake_of_the_tenant_once(live_service):
+    service = live_service()
+    client = api(service)
+    scene = upload_floor(client)
+    import threading
+
+    collected: list[dict] = []
+    ready = threading.Event()
+
+    def listen():
+        with client.stream("GET", "/v1/events") as response:
+            ready.set()
+            done = 0
+            for event in sse_events(response.iter_lines()):
+                if "id" in event:
+                    collected.append(event)
+                    done += event["event"] == "done"
+                    if done == 2:
+                        return
+
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    ready.wait(10)
+    time.sleep(0.2)
+    bakes = {start_bake(client, scene), start_bake(client, scene, quality={**FAST_QUALITY, "seed": 1})}
+    listener.join(120)
+    assert not listener.is_alive()
+    cursors = [int(e["id"]) for e in collected]
+    assert cursors == sorted(set(cursors))
+    for bake in bakes:
+        mine = [json.loads(e["data"]) for e in collected if json.loads(e["data"])["bake_id"] == bake]
+        direct = [json.loads(e["data"]) for e in read_events(client, f"/v1/bakes/{bake}/events")]
+        assert mine == direct
+
+
+def test_an_idle_stream_sends_pings(live_service):
+    service = live_service(PROBEBAKE_SSE_PING_SECONDS="0.2")
+    client = api(service)
+    pings = 0
+    started = time.monotonic()
+    with client.stream("GET", "/v1/events") as response:
+        for event in sse_events(response.iter_lines()):
+            pings += event.get("comment") == "ping"
+            if pings == 3:
+                break
+    assert time.monotonic() - started < 10
+
+
+def _multipart_head(boundary: bytes) -> bytes:
+    return (b"--" + boundary + b'\r\nContent-Disposition: form-data; name="file"; filename="big.glb"\r\n'
+            b"Content-Type: application/octet-stream\r\n\r\n")
+
+
+def _read_response(sock: socket.socket) -> tuple[bytes, bytes]:
+    """(status line and headers, body) of one HTTP/1.1 response with a Content-Length."""
+    sock.settimeout(10)
+    data = b""
+    try:
+        while b"\r\n\r\n" not in data:
+            more = sock.recv(65536)
+            if not more:
+                break
+            data += more
+        head, _, body = data.partition(b"\r\n\r\n")
+        length = next((int(line.split(b":")[1]) for line in head.split(b"\r\n")
+                       if line.lower().startswith(b"content-length:")), 0)
+        while len(body) < length:
+            more = sock.recv(65536)
+            if not more:
+                break
+            body += more
+    except (ConnectionResetError, TimeoutError):
+        return data, b""
+    return head, body
+
+
+def _rss_kib(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+def test_a_2gb_upload_is_cut_at_the_limit_while_streaming(live_service):
+    limit = 1 << 20
+    service = live_service(PROBEBAKE_MAX_UPLOAD_BYTES=str(limit))
+    rss_before = _rss_kib(service.process.pid)
+    boundary = b"probebakeboundary"
+    sent = 0
+    chunk = b"\0" * (64 << 10)
+    with socket.create_connection(("127.0.0.1", service.port)) as sock:
+        sock.sendall(b"POST /v1/scenes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n"
+                     b"Content-Type: multipart/form-data; boundary=" + boundary + b"\r\n\r\n")
+        head = _multipart_head(boundary)
+        sock.sendall(b"%x\r\n%s\r\n" % (len(head), head))
+        while sent < 2 << 30:
+            readable, _, _ = select.select([sock], [], [], 0)
+            if readable:
+                break
+            try:
+                sock.sendall(b"%x\r\n%s\r\n" % (len(chunk), chunk))
+            except (BrokenPipeError, ConnectionResetError):
+                break
+            sent += len(chunk)
+        answer, body = _read_response(sock)
+    assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
+    assert json.loads(body)["limit"] == "max_upload_bytes"
+    assert sent < 64 * limit, f"the service read {sent} bytes before refusing"
+    assert _rss_kib(service.process.pid) - rss_before < 64 * 1024
+    assert not list((service.data_dir / "artifacts" / "tmp").iterdir()), "the partial upload is removed"
+
+
+def test_a_declared_oversized_upload_is_refused_before_its_body_is_read(live_service):
+    service = live_service(PROBEBAKE_MAX_UPLOAD_BYTES="1000")
+    boundary = b"b0undary"
+    with socket.create_connection(("127.0.0.1", service.port)) as sock:
+        sock.sendall(b"POST /v1/scenes HTTP/1.1\r\nHost: x\r\nContent-Length: 2147483648\r\n"
+                     b"Content-Type: multipart/form-data; boundary=" + boundary + b"\r\n\r\n")
+        answer, raw = _read_response(sock)
+    assert answer.startswith(b"HTTP/1.1 413")
+    body = json.loads(raw)
+    assert body["limit"] == "max_upload_bytes" and body["field"] == "file"
