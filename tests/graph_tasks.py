@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,8 +19,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import Delaunay
 
+from lightprobes.layout import Layout
 from lightprobes.volume import FLAG_VALID, NO_NEIGHBOUR, Volume
-from worker.graph import BakeTasks
+from worker.graph import BakeRequest, BakeTasks, BatchSizing, Event, RetryPolicy, run_bake
+from worker.quality import Quality
 
 BUILDS = {"count": 0}
 
@@ -42,6 +45,7 @@ class Setup:
     flags: np.ndarray
     depth_max: np.ndarray
     counts: dict = field(default_factory=dict)
+    rays_traced: int = 0
 
 
 def prepare(ctx, layout, quality) -> Setup:
@@ -49,7 +53,7 @@ def prepare(ctx, layout, quality) -> Setup:
         raise ValueError("scene has no triangles")
     n = layout.probe_count
     return Setup(np.asarray(layout.positions, np.float64), np.full(n, FLAG_VALID, np.uint8),
-                 np.full(n, 2.0), {"valid": n, "rays_traced": 10 * n})
+                 np.full(n, 2.0), {"valid": n}, 10 * n)
 
 
 @dataclass
@@ -122,7 +126,7 @@ def assemble(setup, sh, error, depth, metadata) -> Volume:
         lookup=np.zeros((2, 2, 2), np.uint32),
         lookup_min=lo,
         lookup_max=hi,
-        metadata={"octahedral": "y-up-v1", "sh_basis": "meep-l2-cs", "depth_max": "per-probe",
+        metadata={"octahedral": "y-up-v1", "sh_basis": "meep-l2-cs", "depth_max": json.dumps("per probe"),
                   "lookup_min": json.dumps(lo.tolist()), "lookup_max": json.dumps(hi.tolist()), **metadata},
     )
 
@@ -146,3 +150,51 @@ def fail(ctx, message):
 
 def die(ctx):
     os.kill(os.getpid(), signal.SIGKILL)
+
+
+def process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a killed child stays a zombie until reaped; /proc tells a zombie from a live process
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().split(") ")[1][0] != "Z"
+
+
+# -- running bakes in tests ---------------------------------------------------------------------------
+
+
+def grid_layout(n_side: int = 4) -> Layout:
+    axis = np.arange(n_side, dtype=np.float64)
+    z, y, x = np.meshgrid(axis, axis, axis, indexing="ij")
+    return Layout(np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1))
+
+
+def bake(tmp_path: Path, executor, name="bake", layout=None, quality=Quality(depth_resolution=4),
+         sizing=BatchSizing(), retry=RetryPolicy(), cancel=None, on_event=None, **knobs):
+    """Bake the toy scene with `knobs` on `executor` into tmp_path/name; returns (result, events)."""
+    scene = write_scene(tmp_path / f"{name}-scene.json", **knobs)
+    events: list[Event] = []
+
+    def record(event):
+        events.append(event)
+        if on_event:
+            on_event(event)
+
+    request = BakeRequest(scene, layout or grid_layout(), quality, metadata={"created": "2026-01-01T00:00:00"})
+    result = run_bake(request, tmp_path / name, executor, record, cancel or threading.Event(),
+                      tasks=TASKS, sizing=sizing, retry=retry)
+    return result, events
+
+
+def volume_content(path: Path) -> tuple[dict[str, bytes], dict[str, str]]:
+    """A volume file's tensors (raw bytes) and metadata, less the scene hash (the test scenes' knobs
+    differ where the results must not)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), "numpy") as f:
+        meta = dict(f.metadata())
+        tensors = {k: f.get_tensor(k).tobytes() for k in f.keys()}
+    meta.pop("scene_sha256", None)
+    return tensors, meta

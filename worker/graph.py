@@ -21,7 +21,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -34,10 +33,12 @@ from typing import Any
 
 import numpy as np
 
+from lightprobes.atomic import write_atomic
 from lightprobes.layout import Layout
+from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID, write_volume
 from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
 from worker.quality import Quality
-from worker.store import BatchStore, gaps, write_atomic
+from worker.store import BatchStore, gaps
 
 STAGES = ("prepare", "irradiance", "depth", "assemble")
 EVENT_KINDS = ("stage_started", "progress", "stage_done", "succeeded", "failed", "cancelled")
@@ -406,34 +407,21 @@ class _Bake:
 
     def assemble(self, setup, timings: dict, started: str, t0: float) -> None:
         from lightprobes.textures import volume_textures
-        from lightprobes.volume import write_volume
+        from worker.tasks import bake_metadata
 
         irr, irr_rays = self.load_stage("irradiance")
         dep, dep_rays = self.load_stage("depth")
-        quality = self.request.quality
-        metadata = {
-            "scene_sha256": self.scene_sha256,
-            "bake_params": json.dumps(dataclasses.asdict(quality), sort_keys=True),
-            "seed": str(quality.seed),
-            "created": started,
-            **self.request.metadata,
-        }
+        metadata = {**bake_metadata(self.scene_sha256, self.request.quality, started), **self.request.metadata}
         volume = self.tasks.assemble(setup, irr["sh"], irr["error"], dep["depth"], metadata)
 
         self.workdir.mkdir(parents=True, exist_ok=True)
-        volume_path = self.workdir / "volume.lpv"
-        tmp = self.workdir / ".volume.lpv.tmp"
-        self.volume_sha256 = write_volume(tmp, volume)
-        os.replace(tmp, volume_path)
+        self.volume_sha256 = write_volume(self.workdir / "volume.lpv", volume)
 
         textures_dir = self.workdir / "textures"
         manifest = {}
         for name, texture in volume_textures(volume).items():
             write_atomic(textures_dir / f"{name}.bin", texture.data)
-            manifest[name] = texture.manifest_entry() if hasattr(texture, "manifest_entry") else {
-                "width": texture.width, "height": texture.height, "depth": texture.depth,
-                "format": texture.format, "type": texture.type, "byte_length": len(texture.data),
-                "sha256": hashlib.sha256(texture.data).hexdigest()}
+            manifest[name] = texture.manifest()
         write_atomic(textures_dir / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True).encode())
 
         timings = {**timings, "assemble": time.perf_counter() - t0}
@@ -444,13 +432,10 @@ class _Bake:
 
 def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: int, retries: int) -> dict:
     """The quality report of DESIGN §4 ``/report``."""
-    from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID
-
     flags = np.asarray(volume.probe_flags)
     valid = (flags & FLAG_VALID) != 0
     error = np.asarray(volume.probe_error, np.float64)[valid]
-    counts = dict(getattr(setup, "counts", {}) or {})
-    prepare_rays = int(counts.pop("rays_traced", 0) or getattr(setup, "rays_traced", 0) or 0)
+    counts = dict(setup.counts)
     stats = {k: None for k in ("min", "mean", "p50", "p95", "max")}
     if error.size:
         stats = {"min": float(error.min()), "mean": float(error.mean()), "p50": float(np.percentile(error, 50)),
@@ -466,7 +451,7 @@ def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: i
         "classification": {k: int(v) for k, v in counts.items()},
         "error": stats,
         "stage_seconds": {s: round(float(stage_seconds.get(s, 0.0)), 6) for s in STAGES},
-        "rays_traced": batch_rays + prepare_rays,
+        "rays_traced": batch_rays + int(setup.rays_traced),
         "workers": int(workers),
         "retries": int(retries),
         "tets": int(np.asarray(volume.tet_vertices).shape[0]),

@@ -1,0 +1,145 @@
+"""The job graph on the local pool: stages, events, stored batches, sizing, report, cancellation."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import graph_tasks
+import pytest
+
+from worker.executors.local import LocalExecutor
+from worker.graph import STAGES, BatchSizing, RetryPolicy
+from worker.quality import Quality
+from worker.store import BatchStore
+
+pytestmark = pytest.mark.timeout(90)
+
+
+@pytest.fixture(scope="module")
+def pool():
+    with LocalExecutor(workers=2) as executor:
+        yield executor
+
+
+def test_a_bake_runs_the_four_stages_in_order_and_ends_with_one_succeeded_event(pool, tmp_path):
+    result, events = graph_tasks.bake(tmp_path, pool)
+    assert result.status == "succeeded", result.error
+    started = [e.stage for e in events if e.kind == "stage_started"]
+    finished = [e.stage for e in events if e.kind == "stage_done"]
+    assert started == finished == list(STAGES)
+    assert events[-1].kind == "succeeded"
+    assert [e.kind for e in events].count("succeeded") == 1
+    assert all(e.total == 64 for e in events)
+    assert all(isinstance(e.to_dict(), dict) and json.dumps(e.to_dict()) for e in events)
+
+
+def test_progress_counts_probes_and_rises_to_the_total_within_each_stage(pool, tmp_path):
+    _, events = graph_tasks.bake(tmp_path, pool)
+    for stage in ("irradiance", "depth"):
+        done = [e.done for e in events if e.stage == stage and e.kind == "progress"]
+        assert done == sorted(done) and done[-1] == 64 and done[0] > 0
+
+
+def test_every_batch_is_stored_before_its_progress_is_reported(pool, tmp_path):
+    seen = []
+
+    def check(event):
+        if event.kind == "progress" and event.stage in ("irradiance", "depth"):
+            store = BatchStore(tmp_path / "bake" / "batches", "unused")
+            stored = sum(p.name.startswith(event.stage) for p in store.root.glob("*.npz"))
+            seen.append((event.done, stored))
+
+    graph_tasks.bake(tmp_path, pool, on_event=check)
+    assert seen and all(stored >= 1 for _done, stored in seen)
+
+
+def test_batch_size_and_worker_count_never_change_the_volume(pool, tmp_path):
+    a, _ = graph_tasks.bake(tmp_path, pool, "adaptive")
+    b, _ = graph_tasks.bake(tmp_path, pool, "ones", sizing=BatchSizing(fixed=1))
+    with LocalExecutor(workers=1) as single:
+        c, _ = graph_tasks.bake(tmp_path, single, "single", sizing=BatchSizing(fixed=13))
+    data = {r.volume_path.read_bytes() for r in (a, b, c)}
+    assert len(data) == 1
+    assert a.volume_sha256 == b.volume_sha256 == c.volume_sha256
+
+
+def test_batches_grow_from_measurement_towards_the_target_duration(pool, tmp_path):
+    # 10 ms per probe and a 0.2 s target: batches grow from 2 probes to about 20
+    sizing = BatchSizing(target_seconds=0.2, first_batch=2, max_growth=4)
+    result, _ = graph_tasks.bake(tmp_path, pool, layout=graph_tasks.grid_layout(5), sizing=sizing, seconds_per_probe=0.01)
+    assert result.status == "succeeded", result.error
+    sizes = sorted((int(p.name.split("-")[1]), int(p.name.split("-")[2]))
+                   for p in (tmp_path / "bake" / "batches").glob("irradiance-*.npz"))
+    lengths = [b - a for a, b in sizes]
+    assert lengths[0] == 2
+    assert max(lengths) >= 12 and max(lengths) <= 40
+
+
+def test_the_workdir_holds_the_volume_textures_manifest_and_report(pool, tmp_path):
+    result, _ = graph_tasks.bake(tmp_path, pool)
+    work = tmp_path / "bake"
+    assert result.volume_path == work / "volume.lpv" and result.volume_path.is_file()
+    manifest = json.loads((work / "textures" / "manifest.json").read_text())
+    assert manifest
+    for name, entry in manifest.items():
+        data = (work / "textures" / f"{name}.bin").read_bytes()
+        assert len(data) == entry["byte_length"]
+
+
+def test_the_report_counts_probes_rays_stage_times_and_workers(pool, tmp_path):
+    result, _ = graph_tasks.bake(tmp_path, pool, quality=Quality(depth_resolution=4))
+    report = json.loads((tmp_path / "bake" / "report.json").read_text())
+    assert report == result.report
+    assert report["probes"]["total"] == 64 and report["probes"]["valid"] == 64
+    # the toy tasks cast 10 rays per probe in prepare, 100 in irradiance, R² in depth
+    assert report["rays_traced"] == 64 * (10 + 100 + 16)
+    assert set(report["stage_seconds"]) == set(STAGES)
+    assert all(s >= 0 for s in report["stage_seconds"].values())
+    assert report["workers"] == 2
+    err = report["error"]
+    assert 0.001 <= err["min"] <= err["p50"] <= err["p95"] <= err["max"] <= 0.1
+
+
+def test_cancel_drops_pending_batches_stops_running_ones_and_cleans_the_store(pool, tmp_path):
+    cancel = threading.Event()
+    two_stored = threading.Event()
+    busy_at_cancel = []
+
+    def on_event(event):
+        if event.kind == "progress" and event.stage == "irradiance" and event.done >= 2:
+            two_stored.set()
+
+    def cancel_while_a_long_batch_runs():
+        # the first two batches are one probe each; the next ones are half the rest each (15 s)
+        two_stored.wait(30)
+        while not busy_at_cancel:
+            busy_at_cancel.extend(pool.busy_pids())
+            time.sleep(0.02)
+        cancel.set()
+
+    threading.Thread(target=cancel_while_a_long_batch_runs, daemon=True).start()
+    sizing = BatchSizing(first_batch=1, max_growth=1000, target_seconds=100.0)
+    t0 = time.monotonic()
+    result, events = graph_tasks.bake(tmp_path, pool, sizing=sizing, cancel=cancel, on_event=on_event, seconds_per_probe=0.5)
+    elapsed = time.monotonic() - t0
+    assert result.status == "cancelled"
+    assert events[-1].kind == "cancelled" and events[-1].stage == "irradiance"
+    assert not any(e.kind == "succeeded" for e in events)
+    assert not (tmp_path / "bake" / "batches").exists()
+    assert not (tmp_path / "bake" / "volume.lpv").exists()
+    assert busy_at_cancel and not any(graph_tasks.process_alive(pid) for pid in busy_at_cancel)
+    assert elapsed < 10.0  # an uncut batch alone takes 15 s
+    again, _ = graph_tasks.bake(tmp_path, pool, "after-cancel")
+    assert again.status == "succeeded"
+
+
+def test_retry_policy_refuses_a_bound_below_one():
+    with pytest.raises(ValueError, match="max_attempts"):
+        RetryPolicy(max_attempts=0)
+
+
+def test_batch_sizing_refuses_a_non_positive_target():
+    with pytest.raises(ValueError, match="target_seconds"):
+        BatchSizing(target_seconds=0)

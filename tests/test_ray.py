@@ -1,0 +1,118 @@
+"""The same graph on a local Ray (started by the test): equal bytes, killed actors, failures, cancel."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import threading
+import time
+from pathlib import Path
+
+import graph_tasks
+import pytest
+
+from worker.executors import ContextSpec, TaskFailed
+from worker.executors.local import LocalExecutor
+from worker.graph import BatchSizing
+
+pytestmark = [pytest.mark.ray, pytest.mark.timeout(180)]
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def ray_executor():
+    from worker.executors.ray_executor import RayExecutor
+
+    tests_dir = str(Path(__file__).parent)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": tests_dir}})
+    try:
+        with RayExecutor(workers=2) as executor:
+            yield executor
+    finally:
+        ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def local_reference(tmp_path_factory):
+    with LocalExecutor(workers=2) as pool:
+        result, _ = graph_tasks.bake(tmp_path_factory.mktemp("local"), pool, sizing=BatchSizing(fixed=5))
+    return result
+
+
+def test_a_bake_on_ray_gives_the_same_bytes_as_on_the_local_pool(ray_executor, local_reference, tmp_path):
+    result, events = graph_tasks.bake(tmp_path, ray_executor)  # adaptive sizing, another split
+    assert result.status == "succeeded", result.error
+    assert events[-1].kind == "succeeded"
+    assert result.volume_path.read_bytes() == local_reference.volume_path.read_bytes()
+    assert result.report["workers"] == 2
+
+
+def test_actors_keep_their_context_and_the_payload_is_put_once(ray_executor, tmp_path):
+    path = graph_tasks.write_scene(tmp_path / "scene.json", tag="actors")
+    spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
+    values = [f.result().value for f in [ray_executor.submit(spec, graph_tasks.sleep_then_echo, 0.05, i)
+                                         for i in range(8)]]
+    assert [v["value"] for v in values] == list(range(8))
+    assert {v["pid"] for v in values} <= set(ray_executor.worker_pids())
+    assert all(v["pid"] != os.getpid() for v in values)
+    assert all(v["context_pid"] == v["pid"] for v in values)
+    assert len({(v["pid"], v["builds"]) for v in values}) == len({v["pid"] for v in values})  # one build each
+    assert sum(key == spec.key for key in ray_executor._payloads) == 1
+
+
+def test_a_killed_actor_has_its_batch_retried_and_the_volume_is_bit_identical(ray_executor, local_reference,
+                                                                             tmp_path):
+    marker = tmp_path / "killed-once"
+    before = set(ray_executor.worker_pids())
+    result, events = graph_tasks.bake(tmp_path, ray_executor, sizing=BatchSizing(fixed=4),
+                                      kill_once_at_probe=30, marker=str(marker))
+    assert marker.exists()
+    assert result.status == "succeeded", result.error
+    assert result.report["retries"] == 1
+    assert any("batch 28-32 retried" in e.message for e in events)
+    assert set(ray_executor.worker_pids()) != before  # the dead actor was replaced
+    assert graph_tasks.volume_content(result.volume_path) == graph_tasks.volume_content(
+        local_reference.volume_path)
+
+
+def test_a_raising_batch_on_ray_fails_the_bake_with_stage_batch_and_message(ray_executor, tmp_path):
+    result, events = graph_tasks.bake(tmp_path, ray_executor, sizing=BatchSizing(fixed=4), raise_at_probe=6)
+    assert result.status == "failed"
+    assert result.error["stage"] == "irradiance" and result.error["batch"] == [4, 8]
+    assert "RuntimeError: probe 6 diverged" in result.error["message"]
+    assert events[-1].kind == "failed"
+
+
+def test_a_task_error_on_ray_keeps_its_type_and_message(ray_executor, tmp_path):
+    path = graph_tasks.write_scene(tmp_path / "scene.json", tag="errors")
+    spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
+    with pytest.raises(TaskFailed) as info:
+        ray_executor.submit(spec, graph_tasks.fail, "lost probe").result()
+    assert info.value.error_type == "KeyError" and "lost probe" in info.value.message
+
+
+def test_cancel_on_ray_kills_running_actors_and_cleans_the_store(ray_executor, tmp_path):
+    cancel = threading.Event()
+    two_stored = threading.Event()
+    busy_at_cancel = []
+
+    def on_event(event):
+        if event.kind == "progress" and event.stage == "irradiance" and event.done >= 2:
+            two_stored.set()
+
+    def cancel_while_a_long_batch_runs():
+        # the first two batches are one probe each; the next ones are half the rest each (15 s)
+        two_stored.wait(30)
+        while not busy_at_cancel:
+            busy_at_cancel.extend(ray_executor.busy_pids())
+            time.sleep(0.02)
+        cancel.set()
+
+    threading.Thread(target=cancel_while_a_long_batch_runs, daemon=True).start()
+    sizing = BatchSizing(first_batch=1, max_growth=1000, target_seconds=100.0)
+    result, events = graph_tasks.bake(tmp_path, ray_executor, sizing=sizing, cancel=cancel, on_event=on_event,
+                                      seconds_per_probe=0.5)
+    assert result.status == "cancelled" and events[-1].kind == "cancelled"
+    assert not (tmp_path / "bake" / "batches").exists()
+    assert busy_at_cancel and not set(busy_at_cancel) & set(ray_executor.worker_pids())
