@@ -32,6 +32,10 @@ f 1 7 5
 f 2 6 8
 f 2 8 4
 """
+# A point light in the closed box: paths bounce many times, so a bake takes seconds, long enough to
+# interrupt. BOX_GRID keeps the probes off the walls.
+BOX_LIGHT = {"lights": [{"type": "point", "position": [1.0, 0.5, 0.5], "intensity": [1.0, 1.0, 1.0]}]}
+BOX_GRID = {"min": [0.1, 0.1, 0.1], "max": [1.9, 0.9, 0.9], "resolution": [6, 6, 6]}
 UNIFORM_SKY = {"sky": {"type": "uniform", "radiance": [1.0, 1.0, 1.0]}}
 GRID = {"min": [-1.0, 0.0, -1.0], "max": [1.0, 1.0, 1.0], "resolution": [1, 1, 1]}
 FAST = {"preset": "preview", "rays_per_probe": 64, "depth_resolution": 4}
@@ -111,7 +115,7 @@ class CuttingProxy:
                 data = source.recv(65536)
                 if not data:
                     break
-                if record and data[:4].isalpha():
+                if record and re.match(rb"[A-Z]+ /", data):
                     self.requests.append(data.split(b"\r\n\r\n", 1)[0].decode("latin-1"))
                 if limit is not None and sent + len(data) >= limit:
                     sink.sendall(data[: limit - sent])

@@ -13,7 +13,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from client_support import BOX_OBJ, FAST, UNIFORM_SKY, write_scene
+from client_support import BOX_GRID, BOX_LIGHT, BOX_OBJ, FAST, UNIFORM_SKY, write_scene
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -117,12 +117,14 @@ def test_a_service_error_prints_the_problem_title_and_detail_with_exit_code_1(li
     assert result.stderr.strip().splitlines()[-1].count(":") >= 2, "title and detail"
 
 
-def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(live_service, tmp_path, scene_files):
+def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(live_service, tmp_path):
     service = live_service()
-    scene, settings = scene_files
+    box = write_scene(tmp_path / "box", BOX_OBJ, "box.obj")
+    (tmp_path / "light.json").write_text(json.dumps(BOX_LIGHT))
+    grid = ":".join(",".join(str(v) for v in BOX_GRID[k]) for k in ("min", "max", "resolution"))
     process = subprocess.Popen(
-        [sys.executable, "-m", "client.cli", "bake", str(scene), "--settings", str(settings),
-         "--grid", "-1,0,-1:1,1,1:6,6,6", "--preset", "draft", "--url", service.url, "-o", "out.lpv"],
+        [sys.executable, "-m", "client.cli", "bake", str(box), "--settings", "light.json", "--grid", grid,
+         "--preset", "draft", "--rays", "8192", "--url", service.url, "-o", "out.lpv"],
         cwd=tmp_path, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:

@@ -11,7 +11,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from client_support import FAST, GRID, UNIFORM_SKY, CuttingProxy, write_scene
+from client_support import BOX_GRID, BOX_LIGHT, BOX_OBJ, FAST, GRID, UNIFORM_SKY, CuttingProxy, write_scene
 
 import client
 from client import AsyncClient, Client, Volume
@@ -78,16 +78,23 @@ def test_async_client_runs_the_same_flow(live_service, tmp_path):
 def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_service, tmp_path):
     service = live_service()
     proxy = CuttingProxy(service.port)
+    stop = threading.Event()
+
+    def keep_cutting():
+        while not stop.wait(0.3):
+            proxy.cut()
+
     try:
         with Client(proxy.url) as pb:
-            scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
-            bake = pb.bake(scene, {"grid": {**GRID, "resolution": [3, 3, 3]}},
-                           {**FAST, "rays_per_probe": 512})
-            ids = []
-            for event in bake.events():
-                ids.append(event.id)
-                if len(ids) in (2, 5, 9):
-                    proxy.cut()
+            scene = pb.upload_scene(write_scene(tmp_path / "box", BOX_OBJ, "box.obj"), settings=BOX_LIGHT)
+            bake = pb.bake(scene, {"grid": BOX_GRID}, {"preset": "draft", "rays_per_probe": 1024})
+            cutter = threading.Thread(target=keep_cutting)
+            cutter.start()
+            try:
+                ids = [event.id for event in bake.events()]
+            finally:
+                stop.set()
+                cutter.join()
         resumed = [r for r in proxy.requests if "last-event-id" in r.lower()]
         assert resumed, "the client never reconnected with Last-Event-ID"
         assert_contiguous(ids)
@@ -101,8 +108,8 @@ def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_
 def test_events_survive_a_service_killed_and_restarted_mid_bake(live_service, tmp_path):
     service = live_service()
     with Client(service.url, reconnect_timeout=90) as pb:
-        scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
-        bake = pb.bake(scene, {"grid": {**GRID, "resolution": [4, 4, 4]}}, {**FAST, "rays_per_probe": 1024})
+        scene = pb.upload_scene(write_scene(tmp_path / "box", BOX_OBJ, "box.obj"), settings=BOX_LIGHT)
+        bake = pb.bake(scene, {"grid": BOX_GRID}, {"preset": "draft", "rays_per_probe": 4096})
         ids, restarted = [], threading.Event()
 
         def restart_when_running():
@@ -115,9 +122,10 @@ def test_events_survive_a_service_killed_and_restarted_mid_bake(live_service, tm
 
         thread = threading.Thread(target=restart_when_running)
         thread.start()
-        for event in bake.events():
-            ids.append(event.id)
-        thread.join()
+        try:
+            ids = [event.id for event in bake.events()]
+        finally:
+            thread.join()
         assert restarted.is_set()
         assert_contiguous(ids)
         assert bake.wait(progress=False).status is client.BakeStatus.SUCCEEDED
