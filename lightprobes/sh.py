@@ -150,8 +150,8 @@ def irradiance_paired(coeffs, normals) -> np.ndarray:
 # monotonically in σ, so the L2 change grows with σ and the smallest σ that makes the irradiance
 # non-negative is the least change the window family allows; it is found per probe by bisection.
 
-_MU_ITERATIONS = 64  # bisection on the dual: interval |b|/2 shrinks below float64 resolution
-DERING_ITERATIONS = 40  # σ to 1e-12: far below float32 storage precision
+_MU_ITERATIONS = 52  # bisection on the dual: the interval |b|/2 shrinks to float64 resolution
+DERING_ITERATIONS = 32  # σ to 2e-10: far below float32 storage precision
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:

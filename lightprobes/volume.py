@@ -297,16 +297,17 @@ def _check_metadata(meta: dict[str, str]) -> None:
     for key, expected in (("sh_basis", SH_BASIS), ("octahedral", OCTAHEDRAL)):
         if meta[key] != expected:
             raise VolumeFormatError(f"metadata.{key}: expected {expected!r}, got {meta[key]!r}")
-    for key in ("lookup_min", "lookup_max", "depth_max", "bake_params"):
+    for key in ("lookup_min", "lookup_max", "bake_params"):
         try:
             json.loads(meta[key])
         except json.JSONDecodeError as e:
             raise VolumeFormatError(f"metadata.{key}: not valid JSON ({e.msg})") from e
     lmin = _bounds("metadata.lookup_min", json.loads(meta["lookup_min"]))
     lmax = _bounds("metadata.lookup_max", json.loads(meta["lookup_max"]))
-    if not np.all(lmin < lmax):
+    # Equal on an axis is allowed: a flat (coplanar) volume has zero extent there.
+    if not np.all(lmin <= lmax):
         raise VolumeFormatError(
-            f"metadata.lookup_min: must be below lookup_max on every axis ({lmin} vs {lmax})"
+            f"metadata.lookup_min: must not exceed lookup_max on any axis ({lmin} vs {lmax})"
         )
     if not isinstance(json.loads(meta["bake_params"]), dict):
         raise VolumeFormatError("metadata.bake_params: expected a JSON object")

@@ -7,7 +7,7 @@ import numpy as np
 from lightprobes.volume import NO_NEIGHBOUR, Volume
 
 METADATA = {
-    "depth_max": "10.0",
+    "depth_max": "per probe: 1.5 x the longest edge of its tetrahedra",
     "scene_sha256": "0" * 64,
     "bake_params": json.dumps({"rays_per_probe": 64, "max_bounces": 1}),
     "seed": "7",

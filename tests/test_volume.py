@@ -199,9 +199,11 @@ def test_writer_refuses_missing_or_bad_metadata():
     with pytest.raises(VolumeFormatError, match="must be strings"):
         v.to_bytes()
     v = tiny_volume()
-    v.lookup_max = np.array([1.0, 0.0, 1.0])
-    with pytest.raises(VolumeFormatError, match="lookup_min: must be below lookup_max"):
+    v.lookup_max = np.array([1.0, -0.5, 1.0])
+    with pytest.raises(VolumeFormatError, match="lookup_min: must not exceed lookup_max"):
         v.to_bytes()
+    v.lookup_max = np.array([1.0, 0.0, 1.0])  # a flat volume: zero extent on one axis is fine
+    np.testing.assert_array_equal(read_volume(v.to_bytes()).lookup_max, [1.0, 0.0, 1.0])
     v = tiny_volume()
     v.lookup_min = np.array([0.0, np.nan, 0.0])
     with pytest.raises(VolumeFormatError, match="lookup_min: contains NaN"):
