@@ -146,3 +146,27 @@ def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(live_service, tmp_
     assert f"cancelling bake {bake_id}" in rest
     assert httpx.get(f"{service.url}/v1/bakes/{bake_id}").json()["status"] == "cancelled"
     assert not (tmp_path / "out.lpv").exists()
+
+
+def test_serve_runs_the_service_on_the_given_port_and_data_dir(tmp_path):
+    from conftest import free_port
+
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "client.cli", "serve", "--port", str(port),
+                                "--data-dir", "state", "--workers", "1"], cwd=tmp_path,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                health = httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1)
+                break
+            except httpx.TransportError:
+                assert process.poll() is None and time.monotonic() < deadline, "serve did not come up"
+                time.sleep(0.1)
+        assert health.status_code == 200 and health.json()["status"] == "ok"
+        assert (tmp_path / "state").is_dir()
+    finally:
+        process.send_signal(signal.SIGINT)
+        process.wait(30)
