@@ -121,3 +121,12 @@ def test_a_bake_process_killed_mid_bake_resumes_from_its_stored_batches(pool, tm
     assert resumed.message.startswith("resumed:") and resumed.done >= 4 * stored
     assert [e.stage for e in events if e.kind == "stage_started"][0] == "prepare"
     assert graph_tasks.volume_content(result.volume_path) == reference
+
+
+def test_an_unreadable_scene_file_fails_the_bake_at_prepare(pool, tmp_path):
+    events = []
+    request = BakeRequest(tmp_path / "missing.scene", graph_tasks.grid_layout(), Quality())
+    result = run_bake(request, tmp_path / "bake", pool, events.append, threading.Event(), tasks=graph_tasks.TASKS)
+    assert result.status == "failed" and result.error["stage"] == "prepare"
+    assert "FileNotFoundError" in result.error["message"]
+    assert [e.kind for e in events] == ["failed"]

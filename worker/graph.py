@@ -214,24 +214,28 @@ def run_bake(
     and the last event say how the bake ended. On cancel, running tasks get `cancel_grace_s` to finish
     before their workers are stopped, and the stored batches are removed.
     """
-    bake = _Bake(request, Path(workdir), executor, on_event, cancel, tasks or default_tasks(), retry, sizing)
+    bake = None
     try:
+        bake = _Bake(request, Path(workdir), executor, on_event, cancel, tasks or default_tasks(), retry, sizing)
         bake.run()
     except _Cancelled:
         bake.stop_in_flight(cancel_grace_s)
         bake.store.clear()
         on_event(Event("cancelled", bake.stage, bake.done, bake.total, "cancelled"))
         return BakeResult("cancelled", bake.workdir)
-    except BakeFailed as exc:
-        bake.stop_in_flight(0.0)
-        on_event(Event("failed", exc.stage, bake.done, bake.total, str(exc)))
-        return BakeResult("failed", bake.workdir, error={
-            "stage": exc.stage, "batch": list(exc.batch) if exc.batch else None, "message": exc.message})
-    except Exception as exc:  # a fault of the graph itself (disk full, bad scene file): still one ending
-        bake.stop_in_flight(0.0)
-        message = f"{type(exc).__name__}: {exc}"
-        on_event(Event("failed", bake.stage, bake.done, bake.total, f"{bake.stage}: {message}"))
-        return BakeResult("failed", bake.workdir, error={"stage": bake.stage, "batch": None, "message": message})
+    except Exception as exc:
+        if isinstance(exc, BakeFailed):
+            stage, batch, message, where = exc.stage, exc.batch, exc.message, str(exc)
+        else:  # a fault of the graph itself (disk full, unreadable scene file): still one ending
+            stage = bake.stage if bake else "prepare"
+            batch, message = None, f"{type(exc).__name__}: {exc}"
+            where = f"{stage}: {message}"
+        if bake:
+            bake.stop_in_flight(0.0)
+        done, total = (bake.done, bake.total) if bake else (0, request.layout.probe_count)
+        on_event(Event("failed", stage, done, total, where))
+        return BakeResult("failed", Path(workdir),
+                          error={"stage": stage, "batch": list(batch) if batch else None, "message": message})
     on_event(Event("succeeded", None, bake.total, bake.total, "succeeded"))
     return BakeResult("succeeded", bake.workdir, bake.workdir / "volume.lpv", bake.volume_sha256, bake.report)
 
