@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from upload_files import zip_bytes
 
 from worker.loaders import load_scene, load_scene_file
@@ -443,3 +445,50 @@ def test_zip_with_two_scene_files_is_refused():
     with pytest.raises(SceneError) as err:
         load_scene(zip_bytes({"a.obj": obj, "b.obj": obj}), "two.zip")
     assert "exactly one" in err.value.reason
+
+
+# --- whatever the bytes, a scene or a SceneError -------------------------------------------------------
+
+
+def _paths(value, prefix=()):
+    yield prefix
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _paths(v, (*prefix, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _paths(v, (*prefix, i))
+
+
+_FEATURE_PATHS = [p for p in _paths(json.loads(FEATURES.read_text())) if p and p[0] != "buffers"]
+_JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-3, 10**6) | st.floats(allow_nan=False) | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=5), inner, max_size=3),
+    max_leaves=6,
+)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(path=st.sampled_from(_FEATURE_PATHS), value=_JSON_VALUES)
+def test_gltf_with_any_value_anywhere_loads_or_raises_scene_error(path, value):
+    doc = _doc()
+    target = doc
+    for key in path[:-1]:
+        target = target[key]
+    target[path[-1]] = value
+    try:
+        _load_doc(doc)
+    except SceneError as err:
+        assert err.field and err.reason
+
+
+@settings(max_examples=100, deadline=None)
+@given(data=st.data())
+def test_glb_with_corrupted_bytes_loads_or_raises_scene_error(data):
+    blob = bytearray(FURNACE.read_bytes())
+    for _ in range(data.draw(st.integers(1, 4))):
+        blob[data.draw(st.integers(0, len(blob) - 1))] = data.draw(st.integers(0, 255))
+    try:
+        load_scene(bytes(blob), "furnace.glb")
+    except SceneError as err:
+        assert err.field and err.reason

@@ -64,6 +64,8 @@ SUPPORTED_REQUIRED_EXTENSIONS = (
 #: A triangle counts as zero-area when twice its area is below this fraction of the squared scene
 #: diagonal: its sides are then under ~1e-7 of the scene, finer than float32 resolves after centring.
 DEGENERATE_AREA_REL = 1e-14
+#: Largest accessor read (a sparse or view-less accessor would otherwise allocate whatever `count` says).
+MAX_ACCESSOR_COUNT = 1 << 27
 #: Refuse zips that unpack to more than this (the upload limit is on the compressed size).
 MAX_UNZIPPED_BYTES = 1 << 30
 
@@ -124,23 +126,34 @@ def load_scene_file(path: str | Path, settings: dict | None = None) -> Scene:
 
 def _load(data: bytes, name: str, resolve: Resolver | None, resources: Resolver | None, settings) -> Scene:
     parsed = parse_settings(settings, resources)
-    suffix = Path(name).suffix.lower()
-    if suffix == ".glb":
-        gltf, binary = _split_glb(data)
-        parts = _read_gltf(gltf, binary, resolve)
-    elif suffix == ".gltf":
-        parts = _read_gltf(_parse_json(data, "file"), None, resolve)
-    elif suffix == ".obj":
-        parts = _read_obj(data, Path(name).name, resolve)
-    elif suffix == ".ply":
-        parts = _read_ply(data)
-    else:
+    try:
+        parts = _read(data, name, resolve)
+    except SceneError:
+        raise
+    except (AttributeError, TypeError, KeyError, IndexError, ValueError) as exc:
+        # a JSON value of the wrong kind where a reader expects an object, a list or a number
         raise SceneError(
-            "file", f"unsupported file type {suffix or name!r}: expected .glb, .gltf, .obj, .ply or .zip"
-        )
+            "file", f"malformed {Path(name).suffix[1:]} file ({type(exc).__name__}: {exc})"
+        ) from exc
     scene = _finish(parts)
     apply_settings(scene, parsed)
     return scene
+
+
+def _read(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
+    suffix = Path(name).suffix.lower()
+    if suffix == ".glb":
+        gltf, binary = _split_glb(data)
+        return _read_gltf(gltf, binary, resolve)
+    if suffix == ".gltf":
+        return _read_gltf(_parse_json(data, "file"), None, resolve)
+    if suffix == ".obj":
+        return _read_obj(data, Path(name).name, resolve)
+    if suffix == ".ply":
+        return _read_ply(data)
+    raise SceneError(
+        "file", f"unsupported file type {suffix or name!r}: expected .glb, .gltf, .obj, .ply or .zip"
+    )
 
 
 def _finish(parts: _Parts) -> Scene:
@@ -262,6 +275,37 @@ _NORMALIZE = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 
 
+def _is_index(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _obj(parent: dict, key: str, f: str) -> dict:
+    """parent[key] as a JSON object, {} when absent; `f` is the parent's field path."""
+    value = parent.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise SceneError(f"{f}.{key}" if f else key, "must be an object")
+    return value
+
+
+def _seq(parent: dict, key: str, f: str) -> list:
+    value = parent.get(key)
+    if value is None:
+        return []
+    if not isinstance(value, list):
+        raise SceneError(f"{f}.{key}" if f else key, "must be a list")
+    return value
+
+
+def _count(parent: dict, key: str, f: str, default: int | None = None) -> int:
+    """A non-negative integer field (byte offsets, lengths, counts)."""
+    value = parent.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise SceneError(f"{f}.{key}", "must be a non-negative integer")
+    return value
+
+
 def _reject_constant(name: str):
     raise SceneError("file", f"the JSON holds the non-finite number {name}")
 
@@ -346,21 +390,19 @@ class _Gltf:
         self.parts = _Parts()
 
     def items(self, key: str) -> list:
-        value = self.doc.get(key, [])
-        if not isinstance(value, list):
-            raise SceneError(key, "must be a list")
-        return value
+        return _seq(self.doc, key, "")
 
     def item(self, key: str, index, field_name: str) -> dict:
         seq = self.items(key)
-        if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(seq):
+        if not _is_index(index) or not 0 <= index < len(seq):
             raise SceneError(field_name, f"refers to {key}[{index}], which does not exist")
         value = seq[index]
         if not isinstance(value, dict):
             raise SceneError(f"{key}[{index}]", "must be an object")
         return value
 
-    def buffer(self, index: int, field_name: str) -> bytes:
+    def buffer(self, index, field_name: str) -> bytes:
+        self.item("buffers", index, field_name)  # refuses what is not a valid index
         if index in self._buffers:
             return self._buffers[index]
         buf = self.item("buffers", index, field_name)
@@ -371,8 +413,8 @@ class _Gltf:
             data = self.binary
         else:
             raise SceneError(f, "has no uri and there is no GLB binary chunk for it")
-        length = buf.get("byteLength")
-        if isinstance(length, int) and len(data) < length:
+        length = _count(buf, "byteLength", f, 0)
+        if len(data) < length:
             raise SceneError(f, f"holds {len(data)} bytes, byteLength says {length} (truncated?)")
         self._buffers[index] = data
         return data
@@ -382,15 +424,18 @@ class _Gltf:
         bv = self.item("bufferViews", index, field_name)
         f = f"bufferViews[{index}]"
         data = self.buffer(bv.get("buffer"), f"{f}.buffer")
-        start = bv.get("byteOffset", 0)
-        length = bv.get("byteLength")
-        if not isinstance(start, int) or not isinstance(length, int) or start < 0 or length < 0:
-            raise SceneError(f, "byteOffset and byteLength must be non-negative integers")
+        start = _count(bv, "byteOffset", f, 0)
+        length = _count(bv, "byteLength", f)
+        stride = bv.get("byteStride")
+        if stride is not None and (
+            isinstance(stride, bool) or not isinstance(stride, int) or not 4 <= stride <= 252
+        ):
+            raise SceneError(f"{f}.byteStride", "must be an integer from 4 to 252")
         if start + length > len(data):
             raise SceneError(
                 f, f"bytes {start}..{start + length} lie past the end of its {len(data)}-byte buffer"
             )
-        return data, start, length, bv.get("byteStride")
+        return data, start, length, stride
 
     def _strided(self, view, byte_offset: int, count: int, ctype: int, width: int, f: str) -> np.ndarray:
         data, start, length, stride = self.view_bytes(view, f"{f}.bufferView")
@@ -409,31 +454,34 @@ class _Gltf:
         acc = self.item("accessors", index, field_name)
         f = f"accessors[{index}]"
         ctype = acc.get("componentType")
-        width = _WIDTH.get(acc.get("type"))
-        count = acc.get("count")
-        if ctype not in _COMPONENT or width is None or not isinstance(count, int) or count < 0:
-            raise SceneError(f, "needs a known componentType, a SCALAR/VEC2/VEC3/VEC4 type and a count")
-        offset = acc.get("byteOffset", 0)
+        width = _WIDTH.get(acc.get("type")) if isinstance(acc.get("type"), str) else None
+        count = _count(acc, "count", f)
+        if not _is_index(ctype) or ctype not in _COMPONENT or width is None:
+            raise SceneError(f, "needs a known componentType and a SCALAR/VEC2/VEC3/VEC4 type")
+        if count > MAX_ACCESSOR_COUNT:
+            raise SceneError(f"{f}.count", f"{count} elements, more than {MAX_ACCESSOR_COUNT}")
+        offset = _count(acc, "byteOffset", f, 0)
         if "bufferView" in acc:
             arr = self._strided(acc["bufferView"], offset, count, ctype, width, f)
         else:
             arr = np.zeros((count, width), _COMPONENT[ctype])
-        sparse = acc.get("sparse")
-        if sparse is not None:
+        sparse = _obj(acc, "sparse", f)
+        if sparse:
             arr = self._apply_sparse(arr, sparse, ctype, width, f"{f}.sparse")
         if acc.get("normalized") and ctype in _NORMALIZE:
             return np.maximum(arr / _NORMALIZE[ctype], -1.0)
         return arr.astype(np.float64) if ctype == 5126 else arr
 
     def _apply_sparse(self, arr: np.ndarray, sparse: dict, ctype: int, width: int, f: str) -> np.ndarray:
-        n = sparse.get("count", 0)
-        ind, val = sparse.get("indices", {}), sparse.get("values", {})
-        if ind.get("componentType") not in (5121, 5123, 5125):
+        n = _count(sparse, "count", f)
+        ind, val = _obj(sparse, "indices", f), _obj(sparse, "values", f)
+        if not _is_index(ind.get("componentType")) or ind["componentType"] not in (5121, 5123, 5125):
             raise SceneError(f"{f}.indices.componentType", "must be an unsigned integer type")
-        idx = self._strided(ind.get("bufferView"), ind.get("byteOffset", 0), n, ind["componentType"], 1, f)[
-            :, 0
-        ]
-        values = self._strided(val.get("bufferView"), val.get("byteOffset", 0), n, ctype, width, f)
+        if n > len(arr):
+            raise SceneError(f"{f}.count", "is larger than the accessor's count")
+        ioff, voff = _count(ind, "byteOffset", f"{f}.indices", 0), _count(val, "byteOffset", f"{f}.values", 0)
+        idx = self._strided(ind.get("bufferView"), ioff, n, ind["componentType"], 1, f)[:, 0]
+        values = self._strided(val.get("bufferView"), voff, n, ctype, width, f)
         if n and int(idx.max()) >= len(arr):
             raise SceneError(f"{f}.indices", "an index lies past the accessor's count")
         arr = arr.copy()
@@ -444,6 +492,8 @@ class _Gltf:
 
     def material(self, index) -> int:
         """Index into parts.materials of glTF material `index` (None: the default), read on first use."""
+        if index is not None and not _is_index(index):
+            raise SceneError("material", f"must be an index into materials, got {index!r}")
         if index in self.material_index:
             return self.material_index[index]
         mat = default_material() if index is None else self._read_material(index)
@@ -454,7 +504,7 @@ class _Gltf:
     def _read_material(self, index: int) -> Material:
         mat = self.item("materials", index, "material")
         f = f"materials[{index}]"
-        pbr = mat.get("pbrMetallicRoughness", {})
+        pbr = _obj(mat, "pbrMetallicRoughness", f)
         factor = check_vector(
             pbr.get("baseColorFactor", [1, 1, 1, 1]), f"{f}.pbrMetallicRoughness.baseColorFactor", 4, 0.0, 1.0
         )
@@ -466,8 +516,8 @@ class _Gltf:
         emission = check_colour(mat.get("emissiveFactor", [0, 0, 0]), f"{f}.emissiveFactor")
         if "emissiveTexture" in mat and emission.any():
             emission = emission * self._texture_mean(mat["emissiveTexture"], f"{f}.emissiveTexture")
-        strength = (
-            mat.get("extensions", {}).get("KHR_materials_emissive_strength", {}).get("emissiveStrength", 1.0)
+        strength = _obj(_obj(mat, "extensions", f), "KHR_materials_emissive_strength", f"{f}.extensions").get(
+            "emissiveStrength", 1.0
         )
         f_strength = f"{f}.extensions.KHR_materials_emissive_strength.emissiveStrength"
         emission = emission * check_number(strength, f_strength, lo=0.0)
@@ -489,9 +539,12 @@ class _Gltf:
         tex = self.item("textures", info.get("index"), f"{f}.index")
         source = tex.get("source")
         for ext in ("EXT_texture_webp",):
-            source = tex.get("extensions", {}).get(ext, {}).get("source", source)
+            source = _obj(_obj(tex, "extensions", "textures"), ext, "textures.extensions").get(
+                "source", source
+            )
         if source is None:
             return np.ones(3)
+        self.item("images", source, f"textures[{info.get('index')}].source")
         srgb = True  # base colour and emissive textures are both sRGB-encoded (glTF 2.0 §3.9)
         key = (source, srgb)
         if key not in self._image_means:
@@ -508,7 +561,7 @@ class _Gltf:
             raw = _uri_bytes(img["uri"], f"{f}.uri", self.resolve)
         else:
             raise SceneError(f, "has neither a bufferView nor a uri")
-        label = img.get("name") or img.get("mimeType") or "image"
+        label = str(img.get("name") or img.get("mimeType") or "image")
         return image_mean(raw, f, label, srgb)
 
 
@@ -570,9 +623,13 @@ def _world_nodes(g: _Gltf) -> list[tuple[int, np.ndarray]]:
     scenes = g.items("scenes")
     if scenes:
         chosen = g.doc.get("scene", 0)
-        roots = g.item("scenes", chosen, "scene").get("nodes", [])
+        roots = _seq(g.item("scenes", chosen, "scene"), "nodes", f"scenes[{chosen}]")
     else:  # no scenes: every node that is nobody's child is a root
-        children = {c for n in nodes if isinstance(n, dict) for c in n.get("children", [])}
+        children = {
+            c
+            for i, n in enumerate(nodes)
+            for c in _seq(g.item("nodes", i, "nodes"), "children", f"nodes[{i}]")
+        }
         roots = [i for i in range(len(nodes)) if i not in children]
     out = []
     seen: set[int] = set()
@@ -588,7 +645,10 @@ def _world_nodes(g: _Gltf) -> list[tuple[int, np.ndarray]]:
         seen.add(index)
         world = parent @ _node_matrix(node, f"nodes[{index}]")
         out.append((index, world))
-        stack.extend((c, world, f"nodes[{index}].children") for c in reversed(node.get("children", [])))
+        stack.extend(
+            (c, world, f"nodes[{index}].children")
+            for c in reversed(_seq(node, "children", f"nodes[{index}]"))
+        )
     else:
         raise SceneError("nodes", "the node graph has a cycle")
     return out
@@ -613,10 +673,10 @@ def _primitive_triangles(mode: int, n: int, f: str) -> np.ndarray | None:
 
 
 def _read_gltf(doc: dict, binary: bytes | None, resolve: Resolver | None) -> _Parts:
-    version = str(doc.get("asset", {}).get("version", ""))
+    version = str(_obj(doc, "asset", "").get("version", ""))
     if not version.startswith("2."):
         raise SceneError("asset.version", f"glTF {version or '(missing)'} is not supported (only 2.x)")
-    required = doc.get("extensionsRequired", [])
+    required = _seq(doc, "extensionsRequired", "")
     for name in required:
         if name not in SUPPORTED_REQUIRED_EXTENSIONS:
             raise SceneError(
@@ -625,17 +685,25 @@ def _read_gltf(doc: dict, binary: bytes | None, resolve: Resolver | None) -> _Pa
             )
     g = _Gltf(doc, binary, resolve)
     parts = g.parts
-    lights_def = doc.get("extensions", {}).get("KHR_lights_punctual", {}).get("lights", [])
+    lights_def = _seq(
+        _obj(_obj(doc, "extensions", ""), "KHR_lights_punctual", "extensions"),
+        "lights",
+        "extensions.KHR_lights_punctual",
+    )
     skipped = 0
     for node_index, world in _world_nodes(g):
         node = g.doc["nodes"][node_index]
         if "mesh" in node:
             skipped += _add_mesh(g, node["mesh"], world, f"nodes[{node_index}].mesh")
-        light_ref = node.get("extensions", {}).get("KHR_lights_punctual")
-        if light_ref is not None:
+        light_ref = _obj(
+            _obj(node, "extensions", f"nodes[{node_index}]"),
+            "KHR_lights_punctual",
+            f"nodes[{node_index}].extensions",
+        )
+        if light_ref:
             li = light_ref.get("light")
             f = f"nodes[{node_index}].extensions.KHR_lights_punctual.light"
-            if isinstance(li, bool) or not isinstance(li, int) or not 0 <= li < len(lights_def):
+            if not _is_index(li) or not 0 <= li < len(lights_def):
                 raise SceneError(f, f"refers to light {li}, which does not exist")
             parts.lights.append(
                 _gltf_light(lights_def[li], world, f"extensions.KHR_lights_punctual.lights[{li}]")
@@ -651,9 +719,11 @@ def _add_mesh(g: _Gltf, mesh_index, world: np.ndarray, f: str) -> int:
     # a mirroring transform turns counter-clockwise into clockwise: swap two corners to keep the front face
     flip = np.linalg.det(linear) < 0
     skipped = 0
-    for p, prim in enumerate(mesh.get("primitives", [])):
+    for p, prim in enumerate(_seq(mesh, "primitives", f"meshes[{mesh_index}]")):
         fp = f"meshes[{mesh_index}].primitives[{p}]"
-        attrs = prim.get("attributes", {})
+        if not isinstance(prim, dict):
+            raise SceneError(fp, "must be an object")
+        attrs = _obj(prim, "attributes", fp)
         if "POSITION" not in attrs:
             raise SceneError(f"{fp}.attributes.POSITION", "is required")
         pos = g.accessor(attrs["POSITION"], f"{fp}.attributes.POSITION").astype(np.float64)
@@ -700,7 +770,7 @@ def _gltf_light(light, world: np.ndarray, f: str):
     if kind == "point":
         return PointLight(position, value, rng)
     if kind == "spot":
-        spot = light.get("spot", {})
+        spot = _obj(light, "spot", f)
         inner = check_number(spot.get("innerConeAngle", 0.0), f"{f}.spot.innerConeAngle", lo=0.0)
         outer = check_number(spot.get("outerConeAngle", math.pi / 4), f"{f}.spot.outerConeAngle", lo=0.0)
         inner_deg, outer_deg = math.degrees(inner), math.degrees(outer)
