@@ -97,27 +97,19 @@ def grid_arg(text: str) -> dict[str, Any]:
     return {"min": low, "max": high, "resolution": resolution}
 
 
-def _positive(kind: type, name: str):
+def _number(kind: type, name: str, allow_zero: bool = False):
+    """An argparse type: a finite `kind` above zero (or at least zero with `allow_zero`)."""
+
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {name}, got {text!r}") from None
-        if not (math.isfinite(value) and value > 0):
-            raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+        if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+            raise argparse.ArgumentTypeError(f"must be {'>= 0' if allow_zero else 'positive'}, got {text!r}")
         return value
 
     return parse
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
-    return value
 
 
 def _finite(text: str) -> float:
@@ -136,9 +128,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
     serve = commands.add_parser("serve", help="run the HTTP service")
     serve.add_argument("--host", default="127.0.0.1")
-    serve.add_argument("--port", type=_positive(int, "a port number"), default=8000)
+    serve.add_argument("--port", type=_number(int, "a port number"), default=8000)
     serve.add_argument("--data-dir", type=Path, default=Path(".probebake"))
-    serve.add_argument("--workers", type=_positive(int, "an integer"), default=None,
+    serve.add_argument("--workers", type=_number(int, "an integer"), default=None,
                        help="bake worker processes (default: one per core)")
     serve.set_defaults(run=_serve)
 
@@ -147,17 +139,17 @@ def _build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--settings", type=Path, help="JSON file: sky, sun, lights, material overrides")
     where = bake.add_mutually_exclusive_group(required=True)
     where.add_argument("--grid", type=grid_arg, metavar="MINX,MINY,MINZ:MAXX,MAXY,MAXZ:NX,NY,NZ")
-    where.add_argument("--spacing", type=_positive(float, "a number"), metavar="S",
+    where.add_argument("--spacing", type=_number(float, "a number"), metavar="S",
                        help="a grid with this spacing over the scene's bounds")
     where.add_argument("--points", type=Path, metavar="points.json", help="JSON list of [x, y, z]")
     bake.add_argument("--preset", choices=PRESETS)
-    bake.add_argument("--rays", type=_positive(int, "an integer"), help="rays per probe")
-    bake.add_argument("--bounces", type=_non_negative_int, help="maximum bounces")
-    bake.add_argument("--target-error", type=_positive(float, "a number"), metavar="E")
-    bake.add_argument("--seed", type=_non_negative_int)
+    bake.add_argument("--rays", type=_number(int, "an integer"), help="rays per probe")
+    bake.add_argument("--bounces", type=_number(int, "an integer", allow_zero=True), help="maximum bounces")
+    bake.add_argument("--target-error", type=_number(float, "a number"), metavar="E")
+    bake.add_argument("--seed", type=_number(int, "an integer", allow_zero=True))
     bake.add_argument("--url", help="a running service (default: start one in this process)")
     bake.add_argument("--token", help="bearer token for --url")
-    bake.add_argument("--workers", type=_positive(int, "an integer"), default=None,
+    bake.add_argument("--workers", type=_number(int, "an integer"), default=None,
                       help="worker processes of the in-process service")
     bake.add_argument("-o", "--output", type=Path, required=True, metavar="out.lpv")
     bake.add_argument("--quiet", action="store_true", help="no progress output")
@@ -165,7 +157,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     demo = commands.add_parser("demo", help="bake the bundled Cornell box and write demo/")
     demo.add_argument("--out", type=Path, default=Path("demo"))
-    demo.add_argument("--workers", type=_positive(int, "an integer"), default=None)
+    demo.add_argument("--workers", type=_number(int, "an integer"), default=None)
     demo.set_defaults(run=_demo)
 
     inspect = commands.add_parser("inspect", help="summarise a .lpv file")
@@ -384,6 +376,7 @@ def _vec(values: list[float] | None) -> str:
 
 def _sample(args: argparse.Namespace) -> int:
     import numpy as np
+
     from lightprobes.sampler import sample
 
     if not any(args.normal):
