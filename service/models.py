@@ -15,6 +15,10 @@ from service.store import BakeStatus
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
+# positions are stored as float32 (DESIGN §3): a coordinate beyond its range cannot be baked
+F32_MAX = 3.4028234663852886e38
+Coordinate = Annotated[float, Field(allow_inf_nan=False, ge=-F32_MAX, le=F32_MAX)]
+Position = tuple[Coordinate, Coordinate, Coordinate]
 Colour = tuple[Annotated[float, Field(ge=0, allow_inf_nan=False)], ...]
 RGB = Annotated[Colour, Field(min_length=3, max_length=3)]
 
@@ -129,8 +133,8 @@ class SceneInfo(Output):
 class GridSpec(Input):
     """Ranges (min < max, positive resolution or spacing) are checked by `lightprobes.layout`."""
 
-    min: Vec3
-    max: Vec3
+    min: Position
+    max: Position
     resolution: int | tuple[int, int, int] | None = Field(
         default=None, description="cells per axis (nx, ny, nz); probes sit on the (nx+1)(ny+1)(nz+1) corners")
     spacing: Finite | tuple[Finite, Finite, Finite] | None = Field(
@@ -141,7 +145,7 @@ class LayoutSpec(Input):
     """Any combination of a grid, explicit points and removals (indices into grid + points)."""
 
     grid: GridSpec | None = None
-    points: list[Vec3] = Field(default_factory=list)
+    points: list[Position] = Field(default_factory=list)
     remove: list[int] = Field(default_factory=list)
 
 
@@ -212,7 +216,7 @@ class TextureManifest(Output):
 
 
 class SampleRequest(Input):
-    points: list[Vec3] = Field(min_length=1)
+    points: list[Position] = Field(min_length=1)
     normals: list[Vec3] = Field(min_length=1, description="one per point; need not be unit length")
 
 

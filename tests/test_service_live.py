@@ -37,6 +37,7 @@ def read_events(client, path, headers=None, stop_after=None):
         assert response.status_code == 200, response.read()
         for event in sse_events(response.iter_lines()):
             if "id" in event:
+                event.pop("retry", None)  # sent on each connection's first event
                 events.append(event)
                 if stop_after is not None and len(events) >= stop_after:
                     break

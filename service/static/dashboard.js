@@ -25,7 +25,7 @@ async function api(path, options = {}) {
     let detail = `${res.status} ${res.statusText}`;
     try {
       const p = await res.json();
-      detail = [p.title, p.detail].filter(Boolean).join(": ") || detail;
+      detail = [`${res.status}`, p.title, p.detail].filter(Boolean).join(" ");
     } catch (_) { /* not problem+json */ }
     throw new Error(detail);
   }
@@ -191,7 +191,8 @@ function parseEvents(buffer, onEvent) {
 
 function bakeIdOf(data) {
   try {
-    const d = JSON.parse(data);
+    let d = JSON.parse(data);
+    if (typeof d === "string") d = JSON.parse(d);
     return d.bake_id || d.bake || (d.status && d.id) || null;
   } catch (_) { return null; }
 }
