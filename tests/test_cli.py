@@ -70,31 +70,52 @@ def test_spacing_alone_lays_a_grid_over_the_scene_bounds(live_service, tmp_path,
     assert summary["bounds"]["min"][0] >= 0.0 and summary["bounds"]["max"][0] <= 2.0
 
 
-@pytest.mark.parametrize(("args", "argument", "reason"), [
+BAD_INPUT = [
     (["missing.obj", "--spacing", "1"], "SCENE", "no such file"),
     (["{scene}", "--grid", "0,0,0:1,1"], "--grid", "expected MINX,MINY,MINZ:MAXX,MAXY,MAXZ:NX,NY,NZ"),
-    (["{scene}", "--grid", "0,0,0:1,1,1:2,0,2"], "--grid", "resolution must be three integers >= 1"),
-    (["{scene}", "--grid", "0,0,0:nan,1,1:2,2,2"], "--grid", "finite"),
     (["{scene}", "--spacing", "1", "--points", "p.json"], "--points", "not allowed with argument --spacing"),
     (["{scene}", "--spacing", "1", "--preset", "ultra"], "--preset", "invalid choice: 'ultra'"),
-    (["{scene}", "--spacing", "1", "--rays", "0"], "--rays", "must be positive"),
     (["{scene}", "--spacing", "1", "--settings", "{bad_json}"], "--settings", "is not valid JSON"),
+    # The same checks, run in this process (faster):
+    (["{scene}", "--grid", "0,0,0:1,1,1:2,0,2"], "--grid", "resolution must be three integers >= 1"),
+    (["{scene}", "--grid", "0,0,0:nan,1,1:2,2,2"], "--grid", "finite"),
+    (["{scene}", "--spacing", "1", "--rays", "0"], "--rays", "must be positive"),
     (["{scene}", "--points", "{bad_points}"], "--points", "point 1 is not three finite numbers"),
     (["{scene}", "--spacing", "1", "-o", "out.png"], "-o", "must be a .lpv file"),
-])
-def test_bad_input_is_one_line_naming_the_argument_with_exit_code_2(tmp_path, scene_files, args, argument,
-                                                                       reason):
+]
+SUBPROCESS_CASES = 5
+
+
+def run_in_process(args: list[str], cwd: Path, capsys, monkeypatch) -> tuple[int, str]:
+    from client.cli import main
+
+    monkeypatch.chdir(cwd)
+    try:
+        code = main(args)
+    except SystemExit as exit_:
+        code = exit_.code
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("case", range(len(BAD_INPUT)))
+def test_bad_input_is_one_line_naming_the_argument_with_exit_code_2(tmp_path, scene_files, case, capsys,
+                                                                       monkeypatch):
+    args, argument, reason = BAD_INPUT[case]
     scene, _ = scene_files
     (tmp_path / "bad.json").write_text("{sky: }")
     (tmp_path / "points.json").write_text("[[0, 0, 0], [1, 2]]")
     names = {"scene": str(scene), "bad_json": "bad.json", "bad_points": "points.json"}
-    args = [a.format(**names) for a in args]
+    args = ["bake", *(a.format(**names) for a in args)]
     if "-o" not in args:
         args += ["-o", "out.lpv"]
-    result = probebake("bake", *args, cwd=tmp_path, timeout=60)
-    assert result.returncode == 2, result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
+    if case < SUBPROCESS_CASES:
+        result = probebake(*args, cwd=tmp_path, timeout=60)
+        code, stderr = result.returncode, result.stderr
+    else:
+        code, stderr = run_in_process(args, tmp_path, capsys, monkeypatch)
+    assert code == 2, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
     assert argument in lines[0] and reason in lines[0]
     assert not (tmp_path / "out.lpv").exists()
 
