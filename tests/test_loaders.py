@@ -90,8 +90,9 @@ def test_cornell_box_light_is_the_last_quad_facing_down_with_its_mtl_emission():
     (mat,) = [m for m in scene.materials if m.name == "light"]
     np.testing.assert_array_equal(mat.emission, [17, 12, 4])
     np.testing.assert_array_equal(mat.albedo, [0.78, 0.78, 0.78])
+    assert mat.double_sided is False  # emits down only, not into the gap above it
     others = [m for m in scene.materials if m.name != "light"]
-    assert all(not m.emission.any() for m in others)
+    assert all(not m.emission.any() and m.double_sided for m in others)
 
 
 def test_cornell_box_albedo_is_the_mtl_kd_without_eight_bit_rounding():

@@ -7,7 +7,8 @@ materials) goes through trimesh.
 
 Materials are diffuse: albedo = baseColorFactor × mean of the baseColorTexture (metallic and
 roughness are ignored), emission = emissiveFactor × mean of the emissiveTexture × emissive strength;
-texture means are taken after sRGB decoding. OBJ: albedo = Kd (× mean of map_Kd), emission = Ke.
+texture means are taken after sRGB decoding. OBJ: albedo = Kd (× mean of map_Kd), emission = Ke;
+OBJ and PLY surfaces are two-sided except OBJ emitters, which emit from their front face only.
 Albedo is clamped to `ALBEDO_MAX`. glTF light intensities (lux, candela) are taken one to one as
 W/m² and W/sr (DESIGN §2).
 
@@ -944,7 +945,11 @@ def _read_mtl(
             "map_kd", 1.0
         )
         emission = v.get("ke", np.ones(3) if "map_ke" in v else np.zeros(3)) * v.get("map_ke", 1.0)
-        out[mat_name] = Material(mat_name, np.minimum(albedo, ALBEDO_MAX), emission, double_sided=True)
+        # OBJ has no sidedness: surfaces are two-sided, emitters emit from their front only, as area
+        # lights do in MTL-driven renderers (the Cornell box's light faces down, 1 cm under the ceiling)
+        out[mat_name] = Material(
+            mat_name, np.minimum(albedo, ALBEDO_MAX), emission, double_sided=not emission.any()
+        )
     return out
 
 
