@@ -1,0 +1,104 @@
+"""Bake from Python: a scene and a layout in, a `lightprobes.volume.Volume` out.
+
+    volume = bake(scene, layout, Quality.from_request("preview"))
+    bake_file("room.glb", layout, quality, "room.lpv")
+
+`bake` runs the task functions of `worker.tasks` in this process, one batch after another: the same
+functions, keyed by the same (seed, probe index), as the job graph runs on its workers, so the volume
+is bit-identical to one the service bakes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from lightprobes.layout import Layout
+from lightprobes.volume import Volume, write_volume
+from worker.quality import Quality
+from worker.scene import Scene
+from worker.tasks import assemble_volume, bake_metadata, depth_batch, irradiance_batch, prepare_probes
+
+#: Probes per batch: large enough that embree calls are long, small enough for prompt progress.
+BATCH_PROBES = 64
+
+ProgressCallback = Callable[[str, int, int], None]
+
+
+def bake(
+    scene: Scene,
+    layout: Layout,
+    quality: Quality | None = None,
+    workers: int = 1,
+    on_progress: ProgressCallback | None = None,
+    *,
+    batch_probes: int = BATCH_PROBES,
+    created: str | None = None,
+) -> Volume:
+    """Bake `scene` at the probes of `layout`.
+
+    quality     : default `production`; validated here
+    workers     : processes to bake with; this in-process path runs one
+    on_progress : called as ``on_progress(stage, done, total)`` with stage in prepare, irradiance,
+                  depth, assemble and done/total in probes
+    batch_probes: probes per irradiance and depth batch (never changes the result)
+    created     : the volume's ``created`` metadata (ISO 8601 UTC); default now. Pin it for byte-identical
+                  files.
+    """
+    from worker.integrator import BakeContext
+
+    quality = Quality.from_request() if quality is None else quality
+    quality.validate()
+    if workers != 1:
+        raise ValueError(f"workers: the in-process bake runs one worker, got {workers!r}")
+    if not isinstance(batch_probes, int) or batch_probes < 1:
+        raise ValueError(f"batch_probes: must be a positive integer, got {batch_probes!r}")
+    progress = on_progress or (lambda stage, done, total: None)
+    n = layout.probe_count
+
+    progress("prepare", 0, n)
+    ctx = BakeContext.from_scene(scene)
+    setup = prepare_probes(ctx, layout, quality)
+    progress("prepare", n, n)
+
+    sh, error = np.zeros((n, 9, 3)), np.zeros(n)
+    progress("irradiance", 0, n)
+    for a in range(0, n, batch_probes):
+        b = min(n, a + batch_probes)
+        irr = irradiance_batch(ctx, setup.positions[a:b], np.arange(a, b), quality)
+        sh[a:b], error[a:b] = irr.sh, irr.error
+        progress("irradiance", b, n)
+
+    r = quality.depth_resolution
+    depth = np.zeros((n, r, r, 2), dtype=np.float32)
+    progress("depth", 0, n)
+    for a in range(0, n, batch_probes):
+        b = min(n, a + batch_probes)
+        depth[a:b] = depth_batch(
+            ctx, setup.positions[a:b], np.arange(a, b), setup.depth_max[a:b], quality
+        ).depth
+        progress("depth", b, n)
+
+    progress("assemble", 0, n)
+    volume = assemble_volume(setup, sh, error, depth, bake_metadata(scene.sha256, quality, created))
+    progress("assemble", n, n)
+    return volume
+
+
+def bake_file(
+    scene_path: str | Path,
+    layout: Layout,
+    quality: Quality | None,
+    out_path: str | Path,
+    settings: dict | None = None,
+    **options,
+) -> Volume:
+    """Load the scene file (glb, gltf, obj, zip of obj+mtl, ply; `settings` as DESIGN §4), bake it and
+    write the `.lpv` to `out_path`. `options` go to `bake`. Returns the volume written."""
+    from worker.loaders import load_scene_file
+
+    volume = bake(load_scene_file(scene_path, settings), layout, quality, **options)
+    write_volume(out_path, volume)
+    return volume

@@ -1,0 +1,192 @@
+"""The pure, deterministic functions a bake is made of (DESIGN §6; contracts in docs/architecture.md).
+
+    setup  = prepare_probes(ctx, layout, quality)
+    irr    = irradiance_batch(ctx, positions, probe_indices, quality)
+    dep    = depth_batch(ctx, positions, probe_indices, depth_max, quality)
+    volume = assemble_volume(setup, sh, error, depth, metadata)
+
+Each is a function of its arguments alone (randomness is keyed by bake seed and probe index), so any
+batch split, worker count or retry gives the same bits. `ctx` is a `worker.integrator.BakeContext`; the
+tasks use its `tracer`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from importlib import metadata as _metadata
+
+import numpy as np
+
+from lightprobes.layout import Layout
+from lightprobes.lookup import build_lookup
+from lightprobes.octahedral import OCTAHEDRAL
+from lightprobes.tetmesh import TetMesh, build_mesh
+from lightprobes.volume import FLAG_VALID, FORMAT, FORMAT_VERSION, SH_BASIS, Volume
+from worker.classify import classify_probes
+from worker.depth import DEPTH_MAX_RULE, depth_maps, depth_max_per_probe
+from worker.quality import Quality
+
+
+@dataclass
+class ProbeSetup:
+    """What `prepare_probes` decides, for the batches and for assembly.
+
+    positions   : float64 (N, 3) after relocation, layout order
+    flags       : uint8 (N,) FLAG_VALID | FLAG_INSIDE | FLAG_RELOCATED
+    depth_max   : float64 (N,) distance at which each probe's depth map is clamped
+    mesh        : TetMesh over the valid probes (indices are into all N probes)
+    lookup      : uint32 (Dz, Dy, Dx); lookup_min, lookup_max : float64 (3,)
+    counts      : classification counts for the report (valid, inside, relocated, invalid, too_close)
+    rays_traced : rays the classification cast
+    """
+
+    positions: np.ndarray
+    flags: np.ndarray
+    depth_max: np.ndarray
+    mesh: TetMesh
+    lookup: np.ndarray
+    lookup_min: np.ndarray
+    lookup_max: np.ndarray
+    counts: dict[str, int]
+    rays_traced: int
+
+    @property
+    def probe_count(self) -> int:
+        return int(self.positions.shape[0])
+
+
+@dataclass
+class IrradianceBatch:
+    """sh : float64 (B, 9, 3) radiance SH; error : float64 (B,) relative standard error; rays_traced."""
+
+    sh: np.ndarray
+    error: np.ndarray
+    rays_traced: int
+
+
+@dataclass
+class DepthBatch:
+    """depth : float32 (B, R, R, 2) mean and mean² distance; rays_traced."""
+
+    depth: np.ndarray
+    rays_traced: int
+
+
+def prepare_probes(ctx, layout: Layout, quality: Quality) -> ProbeSetup:
+    """Classify and relocate the layout's probes, then mesh the valid ones and build the lookup grid."""
+    classified = classify_probes(ctx.tracer, layout.positions)
+    valid = (classified.flags & FLAG_VALID) != 0
+    # the grid split keeps its regular tets only while every probe is where the grid put it
+    untouched = np.array_equal(classified.positions, layout.positions) and valid.all()
+    grid_shape = layout.grid_shape if untouched else None
+    mesh = build_mesh(classified.positions, grid_shape=grid_shape, valid=valid)
+    lookup, lookup_min, lookup_max = build_lookup(mesh)
+    depth_max = depth_max_per_probe(classified.positions, mesh.vertices, classified.spacing)
+    return ProbeSetup(
+        positions=classified.positions,
+        flags=classified.flags,
+        depth_max=depth_max,
+        mesh=mesh,
+        lookup=lookup,
+        lookup_min=np.asarray(lookup_min, dtype=np.float64),
+        lookup_max=np.asarray(lookup_max, dtype=np.float64),
+        counts=classified.counts,
+        rays_traced=classified.rays_traced,
+    )
+
+
+def irradiance_batch(
+    ctx, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality
+) -> IrradianceBatch:
+    """Path-trace a batch of probes into radiance SH and their error estimates."""
+    from worker.integrator import trace_probes
+
+    start = ctx.tracer.rays_traced
+    sh, error = trace_probes(ctx, np.asarray(positions, np.float64), np.asarray(probe_indices), quality)
+    return IrradianceBatch(
+        np.asarray(sh, np.float64), np.asarray(error, np.float64), ctx.tracer.rays_traced - start
+    )
+
+
+def depth_batch(
+    ctx, positions: np.ndarray, probe_indices: np.ndarray, depth_max: np.ndarray, quality: Quality
+) -> DepthBatch:
+    """Octahedral depth moments of a batch of probes (`worker.depth`)."""
+    start = ctx.tracer.rays_traced
+    depth = depth_maps(
+        ctx.tracer, positions, probe_indices, depth_max, quality.depth_resolution, quality.seed
+    )
+    return DepthBatch(depth, ctx.tracer.rays_traced - start)
+
+
+def bake_metadata(scene_sha256: str, quality: Quality, created: str | None = None) -> dict[str, str]:
+    """The bake's part of the volume metadata: scene hash, quality as JSON, seed, creation time (UTC)."""
+    if created is None:
+        created = datetime.now(UTC).replace(microsecond=0).isoformat().replace("+00:00", "Z")
+    return {
+        "scene_sha256": scene_sha256,
+        "bake_params": json.dumps(quality.to_dict(), sort_keys=True),
+        "seed": str(quality.seed),
+        "created": created,
+    }
+
+
+def assemble_volume(
+    setup: ProbeSetup, sh: np.ndarray, error: np.ndarray, depth: np.ndarray, metadata: dict[str, str]
+) -> Volume:
+    """The volume of DESIGN §3 from the setup and every probe's results (all N, layout order).
+
+    sh : (N, 9, 3); error : (N,); depth : (N, R, R, 2); metadata : the bake's keys (`bake_metadata`),
+    to which the format keys are added. Invalid probes are in no tetrahedron, so no shader reads them:
+    they are stored with zero SH, zero depth and zero error, and only their flags speak for them.
+    Raises ValueError if any result is not finite (a bug upstream; a file must never hold NaN/Inf).
+    """
+    n = setup.probe_count
+    sh = np.asarray(sh, dtype=np.float64)
+    error = np.asarray(error, dtype=np.float64)
+    depth = np.asarray(depth, dtype=np.float64)
+    for name, arr, shape in (("sh", sh, (n, 9, 3)), ("error", error, (n,)), ("depth", depth, (n,))):
+        if arr.shape[: len(shape)] != shape:
+            raise ValueError(f"{name}: expected leading shape {shape}, got {arr.shape}")
+    invalid = (setup.flags & FLAG_VALID) == 0
+    with np.errstate(over="ignore", invalid="ignore"):  # caught just below, with the array named
+        sh = np.where(invalid[:, None, None], 0.0, sh).astype(np.float32)
+        error = np.where(invalid, 0.0, error).astype(np.float32)
+        depth = np.where(invalid[:, None, None, None], 0.0, depth).astype(np.float32)
+    # checked after rounding to float32, which turns a huge finite value into inf
+    for name, arr in (("sh", sh), ("error", error), ("depth", depth)):
+        if not np.isfinite(arr).all():
+            raise ValueError(f"{name}: {int((~np.isfinite(arr)).sum())} non-finite values")
+    meta = {
+        **{k: str(v) for k, v in metadata.items()},
+        "format": FORMAT,
+        "format_version": str(FORMAT_VERSION),
+        "sh_basis": SH_BASIS,
+        "octahedral": OCTAHEDRAL,
+        "lookup_min": json.dumps([float(x) for x in setup.lookup_min]),
+        "lookup_max": json.dumps([float(x) for x in setup.lookup_max]),
+        "depth_max": DEPTH_MAX_RULE,
+        "probebake_version": _version(),
+    }
+    return Volume(
+        probe_positions=setup.positions.astype(np.float32),
+        probe_sh=sh,
+        probe_depth=depth,
+        probe_flags=setup.flags.astype(np.uint8),
+        probe_error=error,
+        tet_vertices=np.ascontiguousarray(setup.mesh.vertices, dtype=np.uint32),
+        tet_neighbours=np.ascontiguousarray(setup.mesh.neighbours, dtype=np.uint32),
+        lookup=np.ascontiguousarray(setup.lookup, dtype=np.uint32),
+        lookup_min=setup.lookup_min.astype(np.float64),
+        lookup_max=setup.lookup_max.astype(np.float64),
+        metadata=meta,
+    )
+
+
+def _version() -> str:
+    try:
+        return _metadata.version("probebake")
+    except _metadata.PackageNotFoundError:
+        return "0+unknown"
