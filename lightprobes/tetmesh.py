@@ -36,7 +36,7 @@ FLATNESS = 1e-9
 #: Size of the lift that breaks Delaunay ties, relative to nn² (must stay below 1 to keep every probe).
 TIE_BREAK = 1e-3
 _TIE_SEED = 0x1B5
-#: Tets with d!·volume / (longest edge)^d below this are degenerate (a regular tet has ~0.12).
+#: Simplices whose solid sine at vertex 0 is below this are degenerate (a regular tet has ~0.69).
 SLIVER_QUALITY = 1e-10
 #: Barycentric tolerance for "inside" in the walk (coordinates are normalised to the probe bounds).
 INSIDE_TOLERANCE = 1e-12
@@ -262,15 +262,14 @@ def _regular_triangulation(coords: np.ndarray) -> np.ndarray:
 
 
 def _quality(coords: np.ndarray, simplices: np.ndarray) -> np.ndarray:
-    """d!·volume / (longest edge)^d: 0 for flat simplices, ~0.1–1 for well-shaped ones."""
+    """|det[e_1 … e_d]| / Π|e_k| over the edges at vertex 0 (the solid sine): 0 for flat simplices,
+    independent of size and of edge-length ratios (a needle to a distant probe is not degenerate)."""
     v = coords[simplices]
     edges = v[:, 1:] - v[:, :1]
     d = coords.shape[1]
     vol = np.abs(np.linalg.det(edges)) if d > 1 else np.abs(edges[:, 0, 0])
-    longest = np.zeros(len(simplices))
-    for a, b in itertools.combinations(range(d + 1), 2):
-        longest = np.maximum(longest, np.linalg.norm(v[:, a] - v[:, b], axis=1))
-    return vol / np.maximum(longest, np.finfo(float).tiny) ** d
+    scale = np.prod(np.linalg.norm(edges, axis=2), axis=1)
+    return vol / np.maximum(scale, np.finfo(float).tiny)
 
 
 def _drop_degenerate(coords: np.ndarray, simplices: np.ndarray, warnings: list[str]) -> np.ndarray:
@@ -305,6 +304,7 @@ class _Simplicial:
         self.origin, self.basis = origin, basis
         self.coords = (mesh.positions - origin) @ basis.T
         self.simp, self.nbr = simp, nbr
+        self._seed_grid = None
         if len(simp) == 0:
             raise MeshError("mesh: no simplices to locate points in")
         if self.d == 0:
@@ -338,6 +338,24 @@ class _Simplicial:
             self.bnd_tree = cKDTree(centroid)
             self.bnd_radius = float(np.linalg.norm(fv - centroid[:, None], axis=2).max())
             self.bnd_faces = faces
+
+    def seed(self, x: np.ndarray) -> np.ndarray:
+        """Start simplex (M,) for points x (M, d): from a grid of about one cell per vertex whose
+        cells hold the simplex reached from the vertex nearest their centre (built on first use)."""
+        if self._seed_grid is None:
+            lo, hi = self.coords[self.vertex_ids].min(axis=0), self.coords[self.vertex_ids].max(axis=0)
+            extent = np.maximum(hi - lo, 1e-300)
+            h = (float(np.prod(extent)) / len(self.vertex_ids)) ** (1.0 / self.d)
+            dims = np.clip(np.round(extent / h), 1, 256).astype(np.int64)
+            axes = [lo[a] + (np.arange(dims[a]) + 0.5) * extent[a] / dims[a] for a in range(self.d)]
+            centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, self.d)
+            _, nearest = self.vertex_tree.query(centres)
+            start = self.vertex_simplex[self.vertex_ids[nearest]]
+            tet, _, _ = walk_simplices(self, start, centres, LOCATE_STEPS)
+            self._seed_grid = (lo, extent, dims, tet.reshape(tuple(dims)))
+        lo, extent, dims, grid = self._seed_grid
+        cell = np.clip(np.floor((x - lo) / extent * dims), 0, dims - 1).astype(np.int64)
+        return grid[tuple(cell.T)]
 
     def barycentric(self, tets: np.ndarray, x: np.ndarray) -> np.ndarray:
         """float64 (M, d+1) weights of points x (M, d) in simplices tets (M,)."""
@@ -398,9 +416,10 @@ def _locate_unchecked(s: _Simplicial, p: np.ndarray) -> tuple[np.ndarray, np.nda
         w[:, 0] = 1.0
         return np.zeros(m, dtype=np.int64), w
     x = (p - s.origin) @ s.basis.T
-    _, nearest = s.vertex_tree.query(x)
-    start = s.vertex_simplex[s.vertex_ids[nearest]]
-    tet, bary, status = walk_simplices(s, start, x, LOCATE_STEPS)
+    tet, bary, status = walk_simplices(s, s.seed(x), x, LOCATE_STEPS)
+    slow = np.flatnonzero(status == 2)
+    if len(slow):  # long walks (thin fans of tets): let them finish, a walk visits each tet at most once
+        tet[slow], bary[slow], status[slow] = walk_simplices(s, tet[slow], x[slow], len(s.simp) + 1)
     lost = status != 0
     if lost.any():
         idx = np.flatnonzero(lost)
