@@ -232,3 +232,41 @@ def test_public_names_are_sorted_and_all_importable():
     assert client.__all__ == sorted(client.__all__)
     for name in client.__all__:
         assert getattr(client, name) is not None
+
+
+def progress_events(total: int = 40) -> list:
+    events = [parse_event("state", '{"status": "running"}', "1")]
+    for stage in ("prepare", "irradiance", "depth", "assemble"):
+        for done in range(total + 1):
+            events.append(parse_event("progress", json.dumps({"stage": stage, "done": done, "total": total}),
+                                      str(len(events) + 1)))
+    events.append(parse_event("done", '{"status": "succeeded"}', str(len(events) + 1)))
+    return events
+
+
+def test_progress_outside_a_terminal_is_a_few_plain_lines_per_stage():
+    from client._progress import ProgressDisplay
+
+    out = io.StringIO()
+    display = ProgressDisplay(out, tty=False)
+    for event in progress_events():
+        display.update(event)
+    lines = out.getvalue().splitlines()
+    assert lines[-1] == "bake succeeded"
+    for stage in ("prepare", "irradiance", "depth", "assemble"):
+        mine = [line for line in lines if line.startswith(stage + ":")]
+        assert mine[0] == f"{stage}: 0/40" and mine[-1] == f"{stage}: 40/40"
+        assert len(mine) <= 11, "at most one line per tenth"
+
+
+def test_progress_in_a_terminal_draws_one_bar_per_stage():
+    from client._progress import ProgressDisplay
+
+    out = io.StringIO()
+    display = ProgressDisplay(out, tty=True)
+    for event in progress_events(8)[:-1]:
+        display.update(event)
+    assert sorted(display._bars) == ["assemble", "depth", "irradiance", "prepare"]
+    assert all(bar.n == 8 for bar in display._bars.values())
+    display.update(progress_events(8)[-1])
+    assert display._bars == {} and "8/8" in out.getvalue() and "bake succeeded" in out.getvalue()
