@@ -143,7 +143,7 @@ document.getElementById("bake-form").addEventListener("submit", async (ev) => {
     const spacing = Number(document.getElementById("spacing").value);
     const body = {
       scene: scene.id,
-      layout: { grid: { min: scene.bounds[0], max: scene.bounds[1], spacing } },
+      layout: { grid: { min: scene.bounds.min, max: scene.bounds.max, spacing } },
       quality: { preset: document.getElementById("preset").value },
     };
     const bake = await (await api("/v1/bakes", {
