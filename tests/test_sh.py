@@ -255,3 +255,21 @@ def test_irradiance_property_is_linear_in_the_coefficients(c, n):
     n = np.where(norms[:, None] > 1e-3, n / np.maximum(norms[:, None], 1e-3), [0.0, 1.0, 0.0])
     e = sh.irradiance(c, n)
     np.testing.assert_allclose(sh.irradiance(2.0 * c - c[::-1], n), 2.0 * e - e[::-1], atol=1e-9)
+
+
+def test_the_shader_constants_in_the_docs_are_a_hat_times_the_basis_constants():
+    from pathlib import Path
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    folded = {
+        "0.886226925": np.pi * sh.Y00,
+        "1.023326708": 2 * np.pi / 3 * sh.Y1,
+        "0.858085531": np.pi / 4 * sh.Y2_ABS,
+        "0.247707956": np.pi / 4 * sh.Y20,
+        "0.429042765": np.pi / 4 * sh.Y22,
+    }
+    for page in ("sh-convention.md", "volume-format.md"):
+        text = (docs / page).read_text()
+        for digits, value in folded.items():
+            assert digits in text, (page, digits)
+            assert abs(float(digits) - value) < 5e-10

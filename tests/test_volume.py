@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import shutil
 import struct
 import subprocess
 import sys
@@ -12,6 +13,7 @@ import pytest
 import safetensors.numpy
 from lpv_factory import random_volume, tiny_volume
 
+from lightprobes import sh
 from lightprobes import volume as lpv
 from lightprobes.volume import NO_NEIGHBOUR, Volume, VolumeFormatError, read_volume, write_volume
 
@@ -290,3 +292,63 @@ def test_reader_refuses_truncated_and_garbage_files(tmp_path):
         with pytest.raises(VolumeFormatError, match=message):
             read_volume(data)
     assert issubclass(VolumeFormatError, ValueError)
+
+
+def docs_javascript_reader() -> str:
+    text = (Path(__file__).resolve().parents[1] / "docs" / "volume-format.md").read_text()
+    return text.split("```js\n", 1)[1].split("```", 1)[0]
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="needs Node.js")
+def test_the_javascript_reader_in_the_docs_reads_the_file_and_evaluates_irradiance(tmp_path):
+    v = random_volume(n_probes=6, n_tets=5, depth_resolution=3, lookup_shape=(2, 3, 4), seed=5)
+    write_volume(tmp_path / "v.lpv", v)
+    normal = [0.48, -0.6, 0.64]
+    driver = docs_javascript_reader() + (
+        "const fs = require('fs');\n"
+        "const b = fs.readFileSync(process.argv[2]);\n"
+        "const vol = readLpv(b.buffer.slice(b.byteOffset, b.byteOffset + b.byteLength));\n"
+        "const out = {meta: vol.meta, lookupMin: vol.lookupMin, tensors: {}, "
+        f"irradiance: probeIrradiance(vol, 4, {json.dumps(normal)})}};\n"
+        "for (const [k, t] of Object.entries(vol.tensors)) out.tensors[k] = {shape: t.shape, data: Array.from(t.data)};\n"
+        "console.log(JSON.stringify(out));\n"
+    )
+    (tmp_path / "read.js").write_text(driver)
+    run = subprocess.run(
+        ["node", str(tmp_path / "read.js"), str(tmp_path / "v.lpv")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    back = read_volume(tmp_path / "v.lpv")
+    assert out["meta"] == back.metadata
+    assert out["lookupMin"] == v.lookup_min.tolist()
+    for name in lpv.TENSORS:
+        array = getattr(v, name)
+        assert out["tensors"][name]["shape"] == list(array.shape)
+        np.testing.assert_array_equal(
+            np.array(out["tensors"][name]["data"], dtype=array.dtype), array.reshape(-1)
+        )
+    expected = sh.irradiance(v.probe_sh[4].astype(np.float64), [normal])[0]
+    # The docs' constants have 9 digits: agreement to ~1e-9 of the coefficients' size.
+    np.testing.assert_allclose(out["irradiance"], expected, rtol=0, atol=1e-8 * np.abs(v.probe_sh[4]).sum())
+
+
+@pytest.mark.skipif(shutil.which("node") is None, reason="needs Node.js")
+def test_the_javascript_reader_in_the_docs_refuses_a_newer_version(tmp_path):
+    data = rewrite(tiny_volume().to_bytes(), lambda h: h["__metadata__"].update(format_version="2"))
+    (tmp_path / "v.lpv").write_bytes(data)
+    driver = docs_javascript_reader() + (
+        "const b = require('fs').readFileSync(process.argv[2]);\n"
+        "readLpv(b.buffer.slice(b.byteOffset, b.byteOffset + b.byteLength));\n"
+    )
+    (tmp_path / "read.js").write_text(driver)
+    run = subprocess.run(
+        ["node", str(tmp_path / "read.js"), str(tmp_path / "v.lpv")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode != 0 and "format_version 2" in run.stderr
