@@ -3,7 +3,8 @@
 
 Resolution rule (when not given): about one cell per mesh vertex, cells as close to cubes as the
 bounds allow, each axis between 1 and ``MAX_AXIS`` cells and at most ``MAX_CELLS`` in all:
-``h = cbrt(volume / n)``, ``D_a = clamp(round(extent_a / h), 1, MAX_AXIS)``.
+``h = (Π extent_a / n)^(1/k)`` over the k axes at least h long (thinner axes get one cell),
+``D_a = clamp(round(extent_a / h), 1, MAX_AXIS)``.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from lightprobes.tetmesh import (
     _clean,
     _pad,
     _simplicial,
+    cell_counts,
     check_points,
     closest_in_simplices,
     locate,
@@ -32,14 +34,8 @@ WALK_STEPS = 64
 
 def lookup_resolution(extent: np.ndarray, vertex_count: int) -> tuple[int, int, int]:
     """(Dx, Dy, Dz) for bounds of size `extent` (3,) holding `vertex_count` mesh vertices."""
-    extent = np.maximum(np.asarray(extent, dtype=np.float64), 0.0)
-    target = min(max(int(vertex_count), 1), MAX_CELLS)
-    positive = extent[extent > 0]
-    if len(positive) == 0:
-        return (1, 1, 1)
-    h = (float(np.prod(positive)) / target) ** (1.0 / len(positive))
-    dims = [1 if e == 0 else int(min(max(round(e / h), 1), MAX_AXIS)) for e in extent]
-    while math.prod(dims) > MAX_CELLS:
+    dims = cell_counts(np.asarray(extent, dtype=np.float64), min(max(int(vertex_count), 1), MAX_CELLS), MAX_AXIS)
+    while math.prod(dims) > MAX_CELLS:  # rounding up on every axis can overshoot the cap
         dims = [max(1, d // 2) for d in dims]
     return (dims[0], dims[1], dims[2])
 

@@ -345,8 +345,7 @@ class _Simplicial:
         if self._seed_grid is None:
             lo, hi = self.coords[self.vertex_ids].min(axis=0), self.coords[self.vertex_ids].max(axis=0)
             extent = np.maximum(hi - lo, 1e-300)
-            h = (float(np.prod(extent)) / len(self.vertex_ids)) ** (1.0 / self.d)
-            dims = np.clip(np.round(extent / h), 1, 256).astype(np.int64)
+            dims = np.array(cell_counts(extent, min(len(self.vertex_ids), 1 << 21), 256))
             axes = [lo[a] + (np.arange(dims[a]) + 0.5) * extent[a] / dims[a] for a in range(self.d)]
             centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, self.d)
             _, nearest = self.vertex_tree.query(centres)
@@ -361,6 +360,26 @@ class _Simplicial:
         """float64 (M, d+1) weights of points x (M, d) in simplices tets (M,)."""
         lam = np.einsum("mij,mj->mi", self.inv[tets], x - self.v0[tets])
         return np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+
+
+def cell_counts(extent: np.ndarray, target: int, max_axis: int) -> list[int]:
+    """Cells per axis, about `target` in all, as close to cubes as `extent` (d,) allows.
+
+    h = (Π extent_a / target)^(1/k) over the k axes at least h long (thinner ones get one cell),
+    D_a = clamp(round(extent_a / h), 1, max_axis).
+    """
+    extent = np.maximum(np.asarray(extent, dtype=np.float64), 0.0)
+    spread = extent > 0
+    h = 1.0
+    for _axis in range(len(extent)):
+        if not spread.any():
+            return [1] * len(extent)
+        h = (float(np.prod(extent[spread])) / target) ** (1.0 / int(spread.sum()))
+        thin = spread & (extent < h)
+        if not thin.any():
+            break
+        spread &= ~thin
+    return [int(min(max(round(e / h), 1), max_axis)) if s else 1 for e, s in zip(extent, spread, strict=True)]
 
 
 def _facet_vertices(simp: np.ndarray, owner: np.ndarray, local: np.ndarray) -> np.ndarray:
