@@ -1,8 +1,8 @@
 """Octahedral depth maps: per probe, the mean and mean² distance to the first hit in each texel (DESIGN §3).
 
 Each texel of the R×R octahedral tile (`lightprobes.octahedral`) is covered by a stratified s×s set of
-rays, each jittered inside its stratum by uniforms hashed from (bake seed, probe index, texel, ray), so
-a probe's map never depends on the batch it was traced in. Distances are clamped to the probe's
+rays, each jittered inside its stratum by uniforms hashed from the bake seed, so a probe's map never
+depends on the batch it was traced in. Distances are clamped to the probe's
 `depth_max` and a ray that hits nothing counts as `depth_max`: the shader's visibility test then treats
 open space as far away, and the moments stay finite.
 
@@ -66,6 +66,22 @@ def texel_sample_points(resolution: int) -> tuple[np.ndarray, np.ndarray]:
     return centres, corners
 
 
+def texel_ray_directions(resolution: int, seed: int) -> np.ndarray:
+    """The depth rays of every texel: unit float64 (R, R, s², 3), indexed [v][u] like the tile.
+
+    Each texel's square is cut into s×s strata and one ray is jittered inside each, by uniforms hashed
+    from the bake seed; every probe uses the same set (the texel grid already fixes where a map's
+    detail lies, so varying the jitter per probe would buy nothing but cost).
+    """
+    r = int(resolution)
+    centres, corners = texel_sample_points(r)
+    per_texel = len(corners)
+    key = probe_keys(seed, np.array([0]))
+    u = hash_uniforms(np.repeat(key, r * r * per_texel), np.arange(r * r * per_texel), DEPTH_STREAM, 2)
+    jitter = u.reshape(r, r, per_texel, 2) * (2.0 / (r * STRATA))
+    return octahedral.decode(np.clip(centres[:, :, None, :] + corners + jitter, -1.0, 1.0))
+
+
 def depth_maps(
     tracer: Tracer,
     positions: np.ndarray,
@@ -76,29 +92,24 @@ def depth_maps(
 ) -> np.ndarray:
     """Depth moments of each probe: float32 (B, R, R, 2), [..., 0] mean, [..., 1] mean² distance.
 
-    positions : float64 (B, 3); probe_indices : int (B,) the probes' indices in the layout (they key the
-    jitter); depth_max : float64 (B,) positive; resolution : R.
+    positions : float64 (B, 3); probe_indices : int (B,) the probes' indices in the layout (the rays do
+    not depend on them: a probe's map is a function of its position, depth_max and the seed alone);
+    depth_max : float64 (B,) positive; resolution : R.
     """
     positions = np.asarray(positions, dtype=np.float64)
     depth_max = np.asarray(depth_max, dtype=np.float64)
     b, r = len(positions), int(resolution)
-    centres, corners = texel_sample_points(r)
-    per_texel = len(corners)
-    per_probe = r * r * per_texel
-    centres = centres.reshape(-1, 1, 2)
-    counters = np.arange(per_probe, dtype=np.uint64)
-    keys = probe_keys(seed, probe_indices)
+    dirs = texel_ray_directions(r, seed).reshape(-1, 3)
+    per_probe = len(dirs)
+    per_texel = per_probe // (r * r)
     out = np.empty((b, r, r, 2), dtype=np.float32)
     probes_per_call = max(1, MAX_RAYS_PER_CALL // per_probe)
     for start in range(0, b, probes_per_call):
         stop = min(b, start + probes_per_call)
         m = stop - start
-        u = hash_uniforms(np.repeat(keys[start:stop], per_probe), np.tile(counters, m), DEPTH_STREAM, 2)
-        jitter = u.reshape(m, r * r, per_texel, 2) * (2.0 / (r * STRATA))
-        p = np.clip(centres + corners + jitter, -1.0, 1.0)
-        dirs = octahedral.decode(p).reshape(-1, 3)
         dmax = np.repeat(depth_max[start:stop], per_probe)
-        hits = tracer.intersect(np.repeat(positions[start:stop], per_probe, axis=0), dirs, tmax=dmax)
+        origins = np.repeat(positions[start:stop], per_probe, axis=0)
+        hits = tracer.intersect(origins, np.tile(dirs, (m, 1)), tmax=dmax)
         t = np.minimum(hits.t, dmax).reshape(m, r, r, per_texel)
         out[start:stop, ..., 0] = t.mean(axis=-1)
         out[start:stop, ..., 1] = (t * t).mean(axis=-1)
