@@ -1,0 +1,171 @@
+"""The CPU sampler: interpolation invariants, depth visibility, lower-dimensional volumes."""
+
+import numpy as np
+import pytest
+
+from lightprobes import layout
+from lightprobes.lookup import build_lookup
+from lightprobes.sampler import sample
+from lightprobes.sh import A_HAT, Y00, Y1, Y2_ABS, Y20, Y22
+from lightprobes.tetmesh import build_mesh
+from lightprobes.volume import FLAG_VALID, Volume
+
+R = 4
+
+
+def make_volume(positions, sh, depth=None, valid=None, grid_shape=None):
+    """A Volume built by hand the way the bake assembles one (float32 storage)."""
+    positions = np.asarray(positions, dtype=np.float64)
+    n = len(positions)
+    flags = np.full(n, FLAG_VALID, dtype=np.uint8) if valid is None else np.where(valid, FLAG_VALID, 0).astype(np.uint8)
+    mesh = build_mesh(positions, grid_shape=grid_shape, valid=flags == FLAG_VALID)
+    lookup, lmin, lmax = build_lookup(mesh)
+    if depth is None:
+        depth = np.zeros((n, R, R, 2), np.float32)
+        depth[..., 0], depth[..., 1] = 1e6, 1e12  # nothing occludes
+    return Volume(positions.astype(np.float32), np.asarray(sh, np.float32), np.asarray(depth, np.float32),
+                  flags, np.zeros(n, np.float32), mesh.vertices, mesh.neighbours, lookup, lmin, lmax,
+                  {"mesh_dimension": str(mesh.dimension)})
+
+
+def linear_sh(positions, a=(1.0, -2.0, 0.5), b=3.0):
+    """SH whose every coefficient is an affine function of the probe position (a different one each)."""
+    base = positions @ np.asarray(a) + b
+    scale = np.arange(1, 28).reshape(9, 3)
+    return base[:, None, None] * scale[None] + scale[None] * 0.1
+
+
+GRID = layout.grid([0, 0, 0], [2, 1, 1], resolution=(4, 2, 2))
+UP = np.array([[0.0, 1.0, 0.0]])
+
+
+def random_volume(seed=0, n=60):
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0, 1, (n, 3))
+    return make_volume(pos, linear_sh(pos)), rng
+
+
+def test_weights_are_non_negative_and_sum_to_one_everywhere():
+    vol, rng = random_volume()
+    q = rng.uniform(-1, 2, (2000, 3))
+    s = sample(vol, q, np.repeat(UP, len(q), axis=0))
+    assert np.all(s.weights >= 0)
+    np.testing.assert_allclose(s.weights.sum(axis=1), 1.0, atol=1e-12)
+    assert np.all(np.isfinite(s.irradiance))
+
+
+def test_a_field_linear_in_position_is_reproduced_exactly_inside_the_hull():
+    vol, rng = random_volume(1)
+    q = rng.uniform(0.35, 0.65, (500, 3))
+    s = sample(vol, q, np.repeat(UP, len(q), axis=0), use_depth=False)
+    pos = vol.probe_positions.astype(np.float64)
+    expected = linear_sh(q)
+    np.testing.assert_allclose(s.sh, expected, rtol=1e-5)  # float32 storage of the probe SH
+    np.testing.assert_allclose(np.einsum("mk,mkj->mj", s.weights, pos[s.probes]), q, atol=1e-6)
+
+
+def test_sampling_at_a_probe_returns_that_probe():
+    vol = make_volume(GRID.positions, linear_sh(GRID.positions), grid_shape=GRID.grid_shape)
+    idx = np.array([0, 7, 22, GRID.probe_count - 1])
+    s = sample(vol, GRID.positions[idx], np.repeat(UP, len(idx), axis=0))
+    np.testing.assert_allclose(s.sh, vol.probe_sh[idx].astype(np.float64), rtol=1e-6)
+    for row, i in enumerate(idx):
+        assert s.weights[row, s.probes[row] == i].sum() == pytest.approx(1.0)
+
+
+def test_uniform_sky_gives_pi_times_radiance_for_every_normal_with_intensity_scale():
+    sh = np.zeros((GRID.probe_count, 9, 3))
+    sh[:, 0, :] = 2 * np.sqrt(np.pi) * np.array([1.0, 0.5, 0.25])
+    vol = make_volume(GRID.positions, sh, grid_shape=GRID.grid_shape)
+    rng = np.random.default_rng(2)
+    normals = rng.normal(size=(100, 3))
+    q = rng.uniform(0, 1, (100, 3)) * [2, 1, 1]
+    s = sample(vol, q, normals, intensity=2.0)
+    np.testing.assert_allclose(s.irradiance, np.tile(2.0 * np.pi * np.array([1.0, 0.5, 0.25]), (100, 1)), rtol=1e-6)
+
+
+def test_irradiance_is_the_convolved_sh_at_the_normal():
+    vol, rng = random_volume(3)
+    q = rng.uniform(0.4, 0.6, (10, 3))
+    n = rng.normal(size=(10, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    s = sample(vol, q, n * 5.0, use_depth=False)
+    x, y, z = n.T
+    basis = np.stack([np.full_like(x, Y00), -Y1 * y, Y1 * z, -Y1 * x, Y2_ABS * x * y, -Y2_ABS * y * z,
+                      Y20 * (3 * z * z - 1), -Y2_ABS * x * z, Y22 * (x * x - y * y)], axis=1)
+    np.testing.assert_allclose(s.irradiance, np.einsum("mi,i,mic->mc", basis, A_HAT, s.sh), rtol=1e-5)
+
+
+def test_an_occluded_probe_loses_its_weight_and_the_others_are_renormalised():
+    pos = GRID.positions
+    depth = np.zeros((len(pos), R, R, 2), np.float32)
+    depth[..., 0], depth[..., 1] = 100.0, 100.0**2
+    blocked = 0
+    depth[blocked, ..., 0], depth[blocked, ..., 1] = 0.01, 0.01**2  # a wall right next to probe 0
+    vol = make_volume(pos, linear_sh(pos), depth=depth, grid_shape=GRID.grid_shape)
+    q = np.array([[0.2, 0.1, 0.15]])
+    plain = sample(vol, q, UP, use_depth=False)
+    seen = sample(vol, q, UP, use_depth=True)
+    k = list(plain.probes[0]).index(blocked)
+    assert plain.weights[0, k] > 0.1
+    assert seen.weights[0, k] < 1e-3
+    others = np.arange(4) != k
+    np.testing.assert_allclose(seen.weights[0, others] / seen.weights[0, others].sum(),
+                               plain.weights[0, others] / plain.weights[0, others].sum(), rtol=1e-3)
+    np.testing.assert_allclose(seen.weights.sum(), 1.0)
+
+
+def test_visible_probes_keep_plain_barycentric_weights():
+    vol, rng = random_volume(4)
+    q = rng.uniform(0.3, 0.7, (50, 3))
+    a = sample(vol, q, np.repeat(UP, 50, axis=0), use_depth=True)
+    b = sample(vol, q, np.repeat(UP, 50, axis=0), use_depth=False)
+    np.testing.assert_allclose(a.weights, b.weights)
+
+
+def test_coplanar_volume_has_no_tets_and_samples_the_triangulated_floor():
+    rng = np.random.default_rng(5)
+    pos = np.column_stack([rng.uniform(0, 1, 30), np.zeros(30), rng.uniform(0, 1, 30)])
+    vol = make_volume(pos, linear_sh(pos))
+    assert vol.tet_vertices.shape == (0, 4) and vol.metadata["mesh_dimension"] == "2"
+    q = np.column_stack([rng.uniform(0.4, 0.6, 20), rng.uniform(-1, 1, 20), rng.uniform(0.4, 0.6, 20)])
+    s = sample(vol, q, np.repeat(UP, 20, axis=0), use_depth=False)
+    on_floor = q * [1, 0, 1]
+    np.testing.assert_allclose(s.sh, linear_sh(on_floor), rtol=1e-5)
+
+
+def test_invalid_probes_are_never_blended():
+    valid = np.ones(GRID.probe_count, dtype=bool)
+    valid[[3, 10, 30]] = False
+    vol = make_volume(GRID.positions, linear_sh(GRID.positions), valid=valid)
+    q = np.random.default_rng(6).uniform(0, 1, (500, 3)) * [2, 1, 1]
+    s = sample(vol, q, np.repeat(UP, 500, axis=0))
+    used = s.probes[s.weights > 0]
+    assert not np.isin(used, [3, 10, 30]).any()
+
+
+def test_single_probe_volume_is_constant():
+    vol = make_volume([[1.0, 2.0, 3.0]], linear_sh(np.array([[1.0, 2.0, 3.0]])))
+    s = sample(vol, np.array([[0.0, 0.0, 0.0], [9.0, 9.0, 9.0]]), np.repeat(UP, 2, axis=0))
+    np.testing.assert_allclose(s.sh, np.repeat(vol.probe_sh.astype(np.float64), 2, axis=0))
+
+
+@pytest.mark.parametrize(("field", "points", "normals"), [
+    ("points", [[0.0, np.nan, 0.0]], [[0, 1, 0]]),
+    ("normals", [[0.0, 0.0, 0.0]], [[0, np.inf, 0]]),
+    ("normals", [[0.0, 0.0, 0.0]], [[0, 0, 0]]),
+    ("normals", [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], [[0, 1, 0]]),
+])
+def test_bad_queries_are_refused_naming_the_field(field, points, normals):
+    vol, _ = random_volume(7, n=10)
+    with pytest.raises(ValueError, match=rf"^{field}"):
+        sample(vol, np.array(points), np.array(normals))
+
+
+def test_small_volume_far_from_the_origin_samples_without_nan():
+    pos = GRID.positions * 1e-2 + 1e5  # float32 keeps ~1e-2 here: the stored probes are coarse
+    vol = make_volume(pos, linear_sh(GRID.positions))
+    q = 1e5 + np.random.default_rng(8).uniform(0, 0.02, (100, 3))
+    s = sample(vol, q, np.repeat(UP, 100, axis=0))
+    assert np.all(np.isfinite(s.irradiance)) and np.all(s.weights >= 0)
+    np.testing.assert_allclose(s.weights.sum(axis=1), 1.0)
