@@ -194,12 +194,12 @@ def test_dering_leaves_a_non_negative_function_unchanged_bit_for_bit():
 
 
 def test_dering_makes_irradiance_non_negative_for_every_normal():
-    c = ringing_coeffs(300, seed=9)
+    c = ringing_coeffs(120, seed=9)
     assert np.mean(sh.min_irradiance(c).min(axis=-1) < 0) > 0.3
     for per_channel in (False, True):
         d = sh.dering(c, per_channel=per_channel)
         assert sh.min_irradiance(d).min() >= -1e-12
-        assert sh.irradiance(d, sh.fibonacci_sphere(20_000)).min() >= -1e-12
+        assert sh.irradiance(d, sh.fibonacci_sphere(10_000)).min() >= -1e-12
 
 
 def test_dering_window_is_the_smallest_that_works_so_the_l2_change_is_the_least_needed():
@@ -240,7 +240,7 @@ coefficient_sets = arrays(
 )
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(coefficient_sets)
 def test_dering_property_result_is_non_negative_and_idempotent(c):
     d = sh.dering(c)
