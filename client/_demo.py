@@ -103,9 +103,15 @@ def write_preview(volume: Any, path: Path) -> Path:
 
     view = slice_irradiance(volume)
     probes = probe_irradiance(volume)
+    positions = np.asarray(volume.probe_positions, dtype=np.float64)
     valid = (np.asarray(volume.probe_flags) & FLAG_VALID) != 0
-    lit = view["image"][view["inside"]]
-    white = float(np.percentile(lit, 99)) if lit.size and np.percentile(lit, 99) > 0 else 1.0
+    # The probes next to the slice get colours; the other layers are drawn faintly behind them.
+    depth = np.abs(positions[:, 2] - positions[:, 2].mean())
+    layer_gap = np.ptp(positions[:, 2]) / max(1, round(len(positions) ** (1 / 3)) - 1)
+    near = depth <= depth.min() + 0.5 * layer_gap
+    lit = np.concatenate([view["image"][view["inside"]].ravel(), probes[valid & near].ravel()])
+    white = float(np.percentile(lit, 99)) if lit.size else 0.0
+    white = white if white > 0 else 1.0
     image = _tonemap(view["image"], white)
     image[~view["inside"]] = 0.15
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -116,20 +122,21 @@ def write_preview(volume: Any, path: Path) -> Path:
         import matplotlib.pyplot as plt
     except ImportError:
         return _write_preview_pillow(image, path)
-    positions = np.asarray(volume.probe_positions, dtype=np.float64)
     u_axis, v_axis = view["axes"]
     names = "xyz"
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4.8), constrained_layout=True)
     left.imshow(image, extent=view["extent"], interpolation="bilinear")
     left.set_title("irradiance on the middle slice (normal +z)")
     right.set_facecolor((0.15, 0.15, 0.15))
-    right.scatter(positions[valid, u_axis], positions[valid, v_axis], c=_tonemap(probes[valid], white),
-                  s=40, edgecolors="white", linewidths=0.4)
-    if (~valid).any():
-        right.scatter(positions[~valid, u_axis], positions[~valid, v_axis], marker="x", c="red", s=30,
-                      label="invalid")
+    right.scatter(positions[~near, u_axis], positions[~near, v_axis], c="grey", s=6, alpha=0.5)
+    shown = near & valid
+    right.scatter(positions[shown, u_axis], positions[shown, v_axis], c=_tonemap(probes[shown], white),
+                  s=60, edgecolors="white", linewidths=0.4)
+    if (near & ~valid).any():
+        right.scatter(positions[near & ~valid, u_axis], positions[near & ~valid, v_axis], marker="x", c="red",
+                      s=30, label="invalid")
         right.legend(loc="upper right")
-    right.set_title(f"{int(valid.sum())} probes (irradiance, normal +z)")
+    right.set_title(f"middle layer: {int(near.sum())} of {len(positions)} probes (normal +z)")
     right.set_aspect("equal")
     for axes in (left, right):
         axes.set_xlabel(names[u_axis])

@@ -24,8 +24,9 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 # Seconds the CLI waits, after Ctrl-C, for the service to confirm the bake stopped.
 CANCEL_WAIT = 30.0
-DEMO_GRID = (4, 4, 4)
-DEMO_PRESET = "preview"
+# Measured: about 25 s on 2 busy cores, most of it tracing; fine enough for a readable preview.
+DEMO_GRID = (8, 8, 8)
+DEMO_PRESET = "draft"
 
 
 class UsageError(Exception):

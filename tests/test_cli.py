@@ -191,3 +191,18 @@ def test_serve_runs_the_service_on_the_given_port_and_data_dir(tmp_path):
     finally:
         process.send_signal(signal.SIGINT)
         process.wait(30)
+
+
+@pytest.mark.slow
+def test_demo_bakes_the_cornell_box_into_a_volume_textures_report_and_preview(tmp_path):
+    result = probebake("demo", "--out", "demo", cwd=tmp_path, timeout=300)
+    assert result.returncode == 0, result.stderr
+    demo = tmp_path / "demo"
+    summary = json.loads(probebake("inspect", str(demo / "cornell-box.lpv"), "--json", cwd=tmp_path).stdout)
+    assert summary["probes"] == 9 ** 3 and summary["valid"] > 0
+    manifest = json.loads((demo / "textures" / "manifest.json").read_text())
+    assert {"lpv_t_mesh_vertices", "lpv_t_probe_data", "lpv_t_probe_depth"} <= {t["name"] for t in manifest}
+    assert json.loads((demo / "report.json").read_text())["rays_traced"] > 0
+    assert (demo / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for name in ("cornell-box.lpv", "textures", "report.json", "preview.png"):
+        assert str(Path("demo") / name) in result.stdout, "the demo says where each file went"
