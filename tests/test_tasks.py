@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from probe_scenes import room_scene
 
-from lightprobes.layout import grid, points
+from lightprobes.layout import LayoutError, grid, points
 from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID, NO_NEIGHBOUR
 from worker.integrator import BakeContext
 from worker.quality import Quality
@@ -146,3 +146,15 @@ def test_prepare_on_explicit_points_without_a_grid(room):
     s = prepare_probes(room, p, PREVIEW)
     assert np.all(s.flags == FLAG_VALID) and len(s.mesh.vertices) >= 1
     assert s.lookup.ndim == 3
+
+
+def test_prepare_refuses_a_layout_whose_probes_are_all_inside_geometry(room):
+    inside_block = points([[5.0, 2.0, 5.0], [5.1, 2.0, 5.0], [5.0, 2.1, 5.0], [5.0, 2.0, 5.1]])
+    with pytest.raises(LayoutError, match="inside geometry"):
+        prepare_probes(room, inside_block, PREVIEW)
+
+
+def test_prepare_on_too_few_probes_for_a_tetrahedron_gives_an_empty_mesh(room):
+    s = prepare_probes(room, points([[2.0, 5, 2], [8, 5, 2], [2, 5, 8]]), PREVIEW)
+    assert s.mesh.vertices.shape == (0, 4) and np.all(s.flags == FLAG_VALID)
+    assert np.all(np.isfinite(s.depth_max)) and np.all(s.depth_max > 0)

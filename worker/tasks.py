@@ -19,7 +19,7 @@ from importlib import metadata as _metadata
 
 import numpy as np
 
-from lightprobes.layout import Layout
+from lightprobes.layout import Layout, LayoutError
 from lightprobes.lookup import build_lookup
 from lightprobes.octahedral import OCTAHEDRAL
 from lightprobes.tetmesh import TetMesh, build_mesh
@@ -75,9 +75,17 @@ class DepthBatch:
 
 
 def prepare_probes(ctx, layout: Layout, quality: Quality) -> ProbeSetup:
-    """Classify and relocate the layout's probes, then mesh the valid ones and build the lookup grid."""
+    """Classify and relocate the layout's probes, then mesh the valid ones and build the lookup grid.
+
+    Raises LayoutError("layout", ...) when no probe is valid. Fewer than four valid probes, or valid
+    probes on one plane, give a mesh with no tetrahedra (the mesh's warnings say so).
+    """
     classified = classify_probes(ctx.tracer, layout.positions)
     valid = (classified.flags & FLAG_VALID) != 0
+    if not valid.any():
+        raise LayoutError(
+            "layout", f"all {len(valid)} probes are inside geometry and none could be moved out of it"
+        )
     # the grid split keeps its regular tets only while every probe is where the grid put it
     untouched = np.array_equal(classified.positions, layout.positions) and valid.all()
     grid_shape = layout.grid_shape if untouched else None
