@@ -1,0 +1,167 @@
+"""Does per-hit texture lookup change probe irradiance enough to matter, against mean-of-texture albedo?
+
+The loader gives each material one albedo: baseColorFactor × the mean of its texture. Per-hit lookup
+is emulated exactly here by splitting a textured floor into one quad per texel, each quad carrying
+its texel's (sRGB-decoded) colour; the mean-albedo scene has the same triangles, all with the mean
+colour. Both are baked with the same seed, so the paths share their directions and the difference is
+the model's, not noise; the noise floor (mean-albedo scene, two seeds) is printed beside it.
+
+Room: 4 × 3 × 4, grey walls (albedo 0.7), a 1 × 1 emitter under the ceiling, the textured floor.
+Probes: a 3 × 3 × 3 grid from 0.3 to 2.5 above the floor. Irradiance: 64 normals rebuilt from the SH,
+compared per RGB channel and on luminance.
+
+    .venv/bin/python bench/texture_lookup.py [--rays 8192] [--texels 32]
+
+Writes bench/out/texture_lookup.png (relative difference against probe height, per texture).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lightprobes.sh import fibonacci_sphere, irradiance
+from worker.integrator import BakeContext, trace_probes
+from worker.quality import Quality
+from worker.scene import Material, Scene
+
+OUT = Path(__file__).resolve().parent / "out"
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def textures(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Linear RGB (n, n, 3) floor textures, from fine detail to one colour split across the floor."""
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    checker = np.where(((i + j) % 2 == 0)[..., None], 0.9, 0.05) * np.ones(3)
+    tile = max(1, n // 8)
+    palette = srgb_to_linear(rng.uniform(0.2, 0.9, size=(n // tile + 1, n // tile + 1, 3)))
+    tiles = palette[i // tile, j // tile]
+    tiles[(i % tile == 0) | (j % tile == 0)] = srgb_to_linear(np.array([0.85, 0.85, 0.8]))  # grout
+    halves = np.where((i < n // 2)[..., None], [0.8, 0.1, 0.05], [0.05, 0.15, 0.8])
+    return {"fine checker": checker, "random tiles": tiles, "two halves": halves}
+
+
+def _quad(a, b, c, d):
+    return [a, b, c], [a, c, d]
+
+
+def room(texture: np.ndarray, per_texel: bool) -> Scene:
+    """The room with a floor of n × n quads; per_texel: quad (i, j) has texel (i, j)'s albedo."""
+    n = texture.shape[0]
+    size = np.array([4.0, 3.0, 4.0])
+    verts: list[list[float]] = []
+    faces: list[list[int]] = []
+    face_material: list[int] = []
+    materials = [
+        Material("walls", np.full(3, 0.7), np.zeros(3), double_sided=True),
+        Material("light", np.full(3, 0.7), np.full(3, 12.0), double_sided=False),
+    ]
+
+    def add(points, material):
+        base = len(verts)
+        verts.extend(points)
+        for tri in _quad(base, base + 1, base + 2, base + 3):
+            faces.append(tri)
+            face_material.append(material)
+
+    x, y, z = size
+    add([[0, y, 0], [x, y, 0], [x, y, z], [0, y, z]], 0)  # ceiling, facing down
+    add([[0, 0, 0], [0, y, 0], [0, y, z], [0, 0, z]], 0)  # x = 0, facing +x
+    add([[x, 0, 0], [x, 0, z], [x, y, z], [x, y, 0]], 0)
+    add([[0, 0, 0], [x, 0, 0], [x, y, 0], [0, y, 0]], 0)  # z = 0, facing +z
+    add([[0, 0, z], [0, y, z], [x, y, z], [x, 0, z]], 0)
+    ly = y - 0.01
+    add([[1.5, ly, 1.5], [2.5, ly, 1.5], [2.5, ly, 2.5], [1.5, ly, 2.5]], 1)  # light, facing down
+    mean = texture.reshape(-1, 3).mean(axis=0)
+    if not per_texel:
+        materials.append(Material("floor", mean, np.zeros(3)))
+    for i in range(n):
+        for j in range(n):
+            x0, x1 = x * i / n, x * (i + 1) / n
+            z0, z1 = z * j / n, z * (j + 1) / n
+            if per_texel:
+                materials.append(Material(f"texel{i},{j}", texture[i, j], np.zeros(3)))
+            add([[x0, 0, z0], [x0, 0, z1], [x1, 0, z1], [x1, 0, z0]], len(materials) - 1)  # facing up
+    return Scene(
+        np.array(verts, float), np.array(faces, np.int32), np.array(face_material, np.int32), materials
+    )
+
+
+def bake(scene: Scene, positions: np.ndarray, quality: Quality) -> np.ndarray:
+    ctx = BakeContext.from_scene(scene)
+    sh, _ = trace_probes(ctx, positions, np.arange(len(positions)), quality)
+    return sh
+
+
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+
+
+def rel_rms(a: np.ndarray, b: np.ndarray) -> float:
+    """RMS over probes, normals and channels of (a − b) / b."""
+    return float(np.sqrt(np.mean(((a - b) / b) ** 2)))
+
+
+def lum_rms(a: np.ndarray, b: np.ndarray) -> float:
+    """The same on luminance (the brightness error, with colour shifts left out)."""
+    return rel_rms(a @ LUMINANCE, b @ LUMINANCE)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rays", type=int, default=8192)
+    parser.add_argument("--texels", type=int, default=32)
+    args = parser.parse_args()
+    rng = np.random.default_rng(1)
+    g = np.linspace(0, 1, 3)
+    px, py, pz = np.meshgrid(0.6 + 2.8 * g, 0.3 + 2.2 * g, 0.6 + 2.8 * g, indexing="ij")
+    positions = np.stack([px.ravel(), py.ravel(), pz.ravel()], axis=1)
+    normals = fibonacci_sphere(64)
+    quality = Quality(rays_per_probe=args.rays, max_bounces=8, seed=0)
+    other_seed = Quality(rays_per_probe=args.rays, max_bounces=8, seed=1)
+    print(f"{len(positions)} probes, {args.rays} rays, {args.texels}x{args.texels} texels, 64 normals")
+    print("relative irradiance difference, RMS over probes x normals (x channels for RGB):")
+    print(
+        f"{'texture':>14} {'RGB':>8} {'max':>8} {'luminance':>10} | {'noise RGB':>9} {'noise lum':>9} {'seconds':>8}"
+    )
+    by_height = {}
+    for name, tex in textures(args.texels, rng).items():
+        start = time.perf_counter()
+        e_mean = irradiance(bake(room(tex, per_texel=False), positions, quality), normals)
+        e_texel = irradiance(bake(room(tex, per_texel=True), positions, quality), normals)
+        e_noise = irradiance(bake(room(tex, per_texel=False), positions, other_seed), normals)
+        seconds = time.perf_counter() - start
+        rel = np.abs(e_mean - e_texel) / e_texel
+        print(
+            f"{name:>14} {rel_rms(e_mean, e_texel):>8.2%} {rel.max():>8.2%} {lum_rms(e_mean, e_texel):>10.2%} |"
+            f" {rel_rms(e_noise, e_mean):>9.2%} {lum_rms(e_noise, e_mean):>9.2%} {seconds:>8.1f}"
+        )
+        heights = positions[:, 1]
+        by_height[name] = [float(np.sqrt(np.mean(rel[heights == h] ** 2))) for h in np.unique(heights)]
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    OUT.mkdir(exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, values in by_height.items():
+        ax.plot(np.unique(positions[:, 1]), np.array(values) * 100, marker="o", label=name)
+    ax.set_xlabel("probe height above the textured floor")
+    ax.set_ylabel("RMS relative irradiance difference (%)")
+    ax.set_title("per-texel albedo vs mean-of-texture albedo")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(OUT / "texture_lookup.png", dpi=120)
+    print(f"plot: {OUT / 'texture_lookup.png'}")
+
+
+if __name__ == "__main__":
+    main()
