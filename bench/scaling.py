@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import statistics
 import tempfile
 import threading
@@ -74,20 +75,27 @@ def _return_array(ctx, nbytes: int):
     return np.zeros(nbytes // 8)
 
 
-def speedup(make, label: str, request: BakeRequest, tmp: Path) -> dict:
-    rows = {}
-    for workers in (1, 2):
-        with make(workers) as executor:
-            warm(executor, request)
-            wall, report, data = timed_bake(request, executor, tmp / f"{label}-{workers}")
-        rows[workers] = (wall, report, data)
-        stages = ", ".join(f"{k} {v:.2f}s" for k, v in report["stage_seconds"].items())
-        print(f"  {label:5s} {workers} worker(s): {wall:6.2f} s wall  ({stages}; "
-              f"{report['rays_traced'] / wall / 1e6:.2f} M rays/s)")
-    ratio = rows[1][0] / rows[2][0]
-    same = rows[1][2] == rows[2][2]
-    print(f"  {label:5s} speed-up 2 over 1: {ratio:.2f}x   volumes equal bytes: {same}")
-    return {"walls": {w: r[0] for w, r in rows.items()}, "speedup": ratio, "volume": rows[2][2]}
+def speedup(make, label: str, request: BakeRequest, tmp: Path, repeats: int) -> dict:
+    """1 and 2 workers, interleaved `repeats` times; the best wall of each (others share this machine,
+    and interference only ever adds time)."""
+    rows = {1: [], 2: []}
+    for rep in range(repeats):
+        for workers in (1, 2):
+            with make(workers) as executor:
+                warm(executor, request)
+                load = os.getloadavg()[0]
+                wall, report, data = timed_bake(request, executor, tmp / f"{label}-{workers}-{rep}")
+            rows[workers].append((wall, report, data))
+            busy = report["task_seconds"]["irradiance"] / (workers * report["stage_seconds"]["irradiance"])
+            stages = ", ".join(f"{k} {v:.2f}s" for k, v in report["stage_seconds"].items())
+            print(f"  {label:5s} {workers} worker(s): {wall:6.2f} s wall  ({stages}; "
+                  f"{report['rays_traced'] / wall / 1e6:.2f} M rays/s; workers busy {busy:.1%} of irradiance; "
+                  f"load average before {load:.1f})")
+    best = {w: min(r, key=lambda row: row[0]) for w, r in rows.items()}
+    ratio = best[1][0] / best[2][0]
+    same = len({row[2] for r in rows.values() for row in r}) == 1
+    print(f"  {label:5s} speed-up 2 over 1 (best of {repeats}): {ratio:.2f}x   all volumes equal bytes: {same}")
+    return {"walls": {w: b[0] for w, b in best.items()}, "speedup": ratio, "volume": best[2][2]}
 
 
 def overhead(make, label: str, request: BakeRequest, sizes: dict[str, int], repeats: int = 60) -> dict:
@@ -118,12 +126,13 @@ def rss_kib(pid: int) -> int:
 def memory(make, label: str, tmp: Path) -> None:
     import trimesh
 
-    from worker.scene import Material, Scene
+    from worker.scene import Material, PointLight, Scene
 
     sphere = trimesh.creation.icosphere(subdivisions=8, radius=10.0)
     scene = Scene(vertices=np.asarray(sphere.vertices, np.float64), faces=np.asarray(sphere.faces, np.int32),
                   face_material=np.zeros(len(sphere.faces), np.int32),
-                  materials=[Material("white", np.full(3, 0.5), np.full(3, 0.1))])
+                  materials=[Material("white", np.full(3, 0.5), np.zeros(3))], lights=[PointLight(
+                      np.zeros(3), np.full(3, 10.0))])
     path = tmp / "sphere.scene"
     path.write_bytes(scene.to_bytes())
     spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, _build_bake_context)
@@ -174,7 +183,8 @@ def plot(results: dict) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--probes-per-axis", type=int, default=8)
+    parser.add_argument("--probes-per-axis", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--no-ray", action="store_true")
     parser.add_argument("--skip-memory", action="store_true")
     args = parser.parse_args()
@@ -201,7 +211,7 @@ def main() -> None:
         print(f"Cornell box, {request.layout.probe_count} probes, production quality "
               f"({request.quality.rays_per_probe} rays per probe)")
         for label, make in executors.items():
-            results[label] = {"speedup": speedup(make, label, request, tmp)}
+            results[label] = {"speedup": speedup(make, label, request, tmp, args.repeats)}
         if len(results) == 2:
             same = results["local"]["speedup"]["volume"] == results["ray"]["speedup"]["volume"]
             print(f"  local and ray volumes equal bytes: {same}")

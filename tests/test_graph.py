@@ -5,12 +5,13 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path
 
 import graph_tasks
 import pytest
 
 from worker.executors.local import LocalExecutor
-from worker.graph import STAGES, BatchSizing, RetryPolicy
+from worker.graph import STAGES, BakeRequest, BatchSizing, RetryPolicy, run_bake
 from worker.quality import Quality
 from worker.store import BatchStore
 
@@ -143,3 +144,36 @@ def test_retry_policy_refuses_a_bound_below_one():
 def test_batch_sizing_refuses_a_non_positive_target():
     with pytest.raises(ValueError, match="target_seconds"):
         BatchSizing(target_seconds=0)
+
+
+@pytest.fixture(scope="module")
+def cornell(tmp_path_factory):
+    """The bundled Cornell box as scene bytes on disk, a 27-probe grid inside it, preview quality."""
+    from lightprobes.layout import grid
+    from worker.loaders import load_scene_file
+
+    root = Path(__file__).resolve().parents[1]
+    scene = load_scene_file(root / "examples" / "cornell-box" / "CornellBox-Original.obj")
+    path = tmp_path_factory.mktemp("cornell") / "cornell.scene"
+    path.write_bytes(scene.to_bytes())
+    lo, hi = scene.bounds
+    layout = grid(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), resolution=(2, 2, 2))
+    quality = Quality.from_request("preview")
+    return scene, BakeRequest(path, layout, quality, metadata={"created": "2026-01-01T00:00:00Z"})
+
+
+def test_a_real_bake_through_the_graph_matches_the_in_process_bake_byte_for_byte(pool, cornell, tmp_path):
+    from lightprobes.volume import write_volume
+    from worker.api import bake as serial_bake
+
+    scene, request = cornell
+    result = run_bake(request, tmp_path / "graph", pool, lambda e: None, threading.Event())
+    assert result.status == "succeeded", result.error
+    with LocalExecutor(workers=1) as single:
+        one = run_bake(request, tmp_path / "one", single, lambda e: None, threading.Event(),
+                       sizing=BatchSizing(fixed=5))
+    serial = serial_bake(scene, request.layout, request.quality, created=request.metadata["created"])
+    write_volume(tmp_path / "serial.lpv", serial)
+    assert result.volume_path.read_bytes() == one.volume_path.read_bytes()
+    assert result.volume_path.read_bytes() == (tmp_path / "serial.lpv").read_bytes()
+    assert result.report["rays_traced"] > 0 and result.report["probes"]["total"] == 27

@@ -252,6 +252,7 @@ class _Bake:
         self.total = request.layout.probe_count
         self.in_flight: dict[Future, tuple[int, int, int]] = {}
         self.retries = 0
+        self.task_seconds = {"irradiance": 0.0, "depth": 0.0}  # this run's, summed over batches
         self.volume_sha256 = None
         self.report = None
         payload = Path(request.scene_path).read_bytes()
@@ -387,6 +388,7 @@ class _Bake:
                 except (TaskFailed, TaskAborted) as exc:
                     raise BakeFailed(stage, (a, b), str(exc)) from exc
                 self.store.put_batch(stage, a, b, outcome.value)
+                self.task_seconds[stage] += outcome.seconds
                 self.done += b - a
                 measured = (b - a) / max(outcome.seconds, 1e-6)
                 rate = measured if rate is None else 0.5 * rate + 0.5 * measured
@@ -430,12 +432,15 @@ class _Bake:
 
         timings = {**timings, "assemble": time.perf_counter() - t0}
         self.report = build_report(volume, setup, timings, irr_rays + dep_rays, self.executor.workers,
-                                   self.retries)
+                                   self.retries, self.task_seconds)
         write_atomic(self.workdir / "report.json", json.dumps(self.report, indent=2).encode())
 
 
-def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: int, retries: int) -> dict:
-    """The quality report of DESIGN §4 ``/report``."""
+def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: int, retries: int,
+                 task_seconds: dict) -> dict:
+    """The quality report of DESIGN §4 ``/report``. `stage_seconds` is wall time per stage (summed over
+    resumed runs); `task_seconds` the time workers spent in batches of this run (over `workers` × the
+    stage's wall time, the share of the pool the graph kept busy)."""
     flags = np.asarray(volume.probe_flags)
     valid = (flags & FLAG_VALID) != 0
     error = np.asarray(volume.probe_error, np.float64)[valid]
@@ -455,6 +460,7 @@ def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: i
         "classification": {k: int(v) for k, v in counts.items()},
         "error": stats,
         "stage_seconds": {s: round(float(stage_seconds.get(s, 0.0)), 6) for s in STAGES},
+        "task_seconds": {s: round(float(v), 6) for s, v in task_seconds.items()},
         "rays_traced": batch_rays + int(setup.rays_traced),
         "workers": int(workers),
         "retries": int(retries),
