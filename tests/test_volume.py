@@ -11,6 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import safetensors.numpy
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from lpv_factory import random_volume, tiny_volume
 
 from lightprobes import sh
@@ -352,3 +355,27 @@ def test_the_javascript_reader_in_the_docs_refuses_a_newer_version(tmp_path):
         timeout=60,
     )
     assert run.returncode != 0 and "format_version 2" in run.stderr
+
+
+f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)  # subnormals, ±0 and ±max included
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.integers(1, 6),
+    st.integers(0, 5),
+    st.integers(1, 4),
+    st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 3)),
+    st.data(),
+)
+def test_round_trip_property_any_sizes_and_float_values(n, t, r, lookup_shape, data):
+    v = random_volume(n_probes=n, n_tets=max(t, 1), depth_resolution=r, lookup_shape=lookup_shape, seed=n)
+    if t == 0:
+        v.tet_vertices = np.zeros((0, 4), np.uint32)
+        v.tet_neighbours = np.zeros((0, 4), np.uint32)
+        v.lookup[:] = NO_NEIGHBOUR
+    v.probe_sh = data.draw(arrays(np.float32, (n, 9, 3), elements=f32))
+    v.probe_positions = data.draw(arrays(np.float32, (n, 3), elements=f32))
+    back = read_volume(v.to_bytes())
+    assert_same_volume(v, back)
+    assert back.to_bytes() == v.to_bytes()
