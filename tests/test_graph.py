@@ -177,3 +177,23 @@ def test_a_real_bake_through_the_graph_matches_the_in_process_bake_byte_for_byte
     assert result.volume_path.read_bytes() == one.volume_path.read_bytes()
     assert result.volume_path.read_bytes() == (tmp_path / "serial.lpv").read_bytes()
     assert result.report["rays_traced"] > 0 and result.report["probes"]["total"] == 27
+
+
+def test_the_python_bake_with_workers_or_an_executor_runs_the_graph_and_equals_the_serial_bake(pool, cornell,
+                                                                                              tmp_path):
+    from lightprobes.volume import write_volume
+    from worker.api import bake as python_bake
+
+    scene, request = cornell
+    created = request.metadata["created"]
+    stages = []
+    volumes = {
+        "serial": python_bake(scene, request.layout, request.quality, created=created),
+        "two workers": python_bake(scene, request.layout, request.quality, workers=2, created=created,
+                                   on_progress=lambda stage, done, total: stages.append(stage)),
+        "executor": python_bake(scene, request.layout, request.quality, executor=pool, created=created),
+    }
+    data = {name: (write_volume(tmp_path / f"{name}.lpv", v), (tmp_path / f"{name}.lpv").read_bytes())[1]
+            for name, v in volumes.items()}
+    assert data["two workers"] == data["serial"] == data["executor"]
+    assert list(dict.fromkeys(stages)) == list(STAGES)

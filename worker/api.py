@@ -36,26 +36,31 @@ def bake(
     *,
     batch_probes: int = BATCH_PROBES,
     created: str | None = None,
+    executor=None,
 ) -> Volume:
     """Bake `scene` at the probes of `layout`.
 
     quality     : default `production`; validated here
-    workers     : processes to bake with; this in-process path runs one
+    workers     : processes to bake with: 1 runs here, in this process; more run the job graph
+                  (`worker.graph.run_bake`) on a local pool of that many processes
     on_progress : called as ``on_progress(stage, done, total)`` with stage in prepare, irradiance,
                   depth, assemble and done/total in probes
     batch_probes: probes per irradiance and depth batch (never changes the result)
     created     : the volume's ``created`` metadata (ISO 8601 UTC); default now. Pin it for byte-identical
                   files.
+    executor    : run the job graph on this executor (`worker.executors.make_executor`) instead
     """
     from worker.integrator import BakeContext
 
     quality = Quality.from_request() if quality is None else quality
     quality.validate()
-    if workers != 1:
-        raise ValueError(f"workers: the in-process bake runs one worker, got {workers!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: must be a positive integer, got {workers!r}")
     if not isinstance(batch_probes, int) or batch_probes < 1:
         raise ValueError(f"batch_probes: must be a positive integer, got {batch_probes!r}")
     progress = on_progress or (lambda stage, done, total: None)
+    if workers != 1 or executor is not None:
+        return _bake_on_graph(scene, layout, quality, workers, executor, progress, created)
     n = layout.probe_count
 
     progress("prepare", 0, n)
@@ -85,6 +90,35 @@ def bake(
     volume = assemble_volume(setup, sh, error, depth, bake_metadata(scene.sha256, quality, created))
     progress("assemble", n, n)
     return volume
+
+
+def _bake_on_graph(scene, layout, quality, workers, executor, progress, created) -> Volume:
+    """`bake` through the job graph, in a temporary workdir; raises `worker.graph.BakeFailed`."""
+    import tempfile
+    import threading
+
+    from lightprobes.volume import read_volume
+    from worker.executors import make_executor
+    from worker.graph import BakeFailed, BakeRequest, run_bake
+
+    def on_event(event):
+        if event.kind in ("stage_started", "progress", "stage_done"):
+            progress(event.stage, event.done, event.total)
+
+    with tempfile.TemporaryDirectory(prefix="probebake-") as tmp:
+        scene_path = Path(tmp) / "scene.bin"
+        scene_path.write_bytes(scene.to_bytes())
+        request = BakeRequest(scene_path, layout, quality, {"created": created} if created else {})
+        pool = executor or make_executor("local", workers=workers)
+        try:
+            result = run_bake(request, Path(tmp) / "bake", pool, on_event, threading.Event())
+        finally:
+            if executor is None:
+                pool.close()
+        if result.status != "succeeded":
+            error = result.error
+            raise BakeFailed(error["stage"], tuple(error["batch"]) if error["batch"] else None, error["message"])
+        return read_volume(result.volume_path)
 
 
 def bake_file(
