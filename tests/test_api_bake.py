@@ -10,7 +10,7 @@ from lightprobes.sh import irradiance
 from lightprobes.volume import FLAG_VALID, NO_NEIGHBOUR, read_volume
 from worker.api import bake, bake_file
 from worker.loaders import load_scene_file
-from worker.quality import Quality
+from worker.quality import Quality, QualityError
 
 ROOT = Path(__file__).resolve().parents[1]
 CORNELL = ROOT / "examples" / "cornell-box" / "CornellBox-Original.obj"
@@ -123,3 +123,7 @@ def test_bad_arguments_are_refused_with_the_field_named(cornell):
         bake(cornell, CORNELL_GRID, PREVIEW, workers=0)
     with pytest.raises(ValueError, match="batch_probes"):
         bake(cornell, CORNELL_GRID, PREVIEW, batch_probes=0)
+    with pytest.raises(TypeError, match="layout"):
+        bake(cornell, CORNELL_GRID.positions, PREVIEW)
+    with pytest.raises(QualityError, match="quality.rays_per_probe"):
+        bake(cornell, CORNELL_GRID, Quality(rays_per_probe=0))

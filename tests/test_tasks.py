@@ -158,3 +158,21 @@ def test_prepare_on_too_few_probes_for_a_tetrahedron_gives_an_empty_mesh(room):
     s = prepare_probes(room, points([[2.0, 5, 2], [8, 5, 2], [2, 5, 8]]), PREVIEW)
     assert s.mesh.vertices.shape == (0, 4) and np.all(s.flags == FLAG_VALID)
     assert np.all(np.isfinite(s.depth_max)) and np.all(s.depth_max > 0)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1e4])
+def test_prepare_and_depth_scale_with_the_scene(room_setup, scale):
+    scene = room_scene(emission_top=[4.0, 4.0, 4.0])
+    scene.vertices = scene.vertices * scale
+    ctx = BakeContext.from_scene(scene)
+    layout = grid([0, 0, 0], [10 * scale] * 3, resolution=(4, 5, 4))
+    s = prepare_probes(ctx, layout, PREVIEW)
+    assert np.array_equal(s.flags, room_setup.flags)
+    assert np.allclose(s.positions / scale, room_setup.positions, rtol=1e-9, atol=1e-9)
+    assert np.allclose(s.depth_max / scale, room_setup.depth_max, rtol=1e-9)
+    idx = np.arange(0, 150, 7)
+    base = depth_batch(BakeContext.from_scene(room_scene()), room_setup.positions[idx], idx,
+                       room_setup.depth_max[idx], PREVIEW).depth  # fmt: skip
+    scaled = depth_batch(ctx, s.positions[idx], idx, s.depth_max[idx], PREVIEW).depth
+    assert np.allclose(scaled[..., 0] / scale, base[..., 0], rtol=1e-4)
+    assert np.allclose(scaled[..., 1] / scale**2, base[..., 1], rtol=2e-4)

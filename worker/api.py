@@ -52,7 +52,13 @@ def bake(
     """
     from worker.integrator import BakeContext
 
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene: expected a worker.scene.Scene, got {type(scene).__name__}")
+    if not isinstance(layout, Layout):
+        raise TypeError(f"layout: expected a lightprobes.layout.Layout, got {type(layout).__name__}")
     quality = Quality.from_request() if quality is None else quality
+    if not isinstance(quality, Quality):
+        raise TypeError(f"quality: expected a worker.quality.Quality, got {type(quality).__name__}")
     quality.validate()
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers: must be a positive integer, got {workers!r}")
