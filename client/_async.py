@@ -227,7 +227,7 @@ class AsyncBake:
                         await response.aread()
                     target.start(response)
                     try:
-                        async for chunk in response.aiter_bytes(_base.CHUNK_SIZE):
+                        async for chunk in response.aiter_raw():
                             target.write(chunk)
                     finally:
                         target.abort()

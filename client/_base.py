@@ -232,7 +232,11 @@ class PartialFile:
             file_sha256(self.path) == self.expected_sha256
 
     def request_headers(self) -> dict[str, str]:
-        return {"Range": f"bytes={self.offset}-"} if self.offset > 0 else {}
+        # Raw bytes as stored: ranges and the sha256 refer to the file, not to an encoding of it.
+        headers = {"Accept-Encoding": "identity"}
+        if self.offset > 0:
+            headers["Range"] = f"bytes={self.offset}-"
+        return headers
 
     def start(self, response: httpx.Response) -> None:
         """Check the response against what is on disk: a 206 continues the part, a 200 restarts it."""

@@ -263,7 +263,7 @@ class Bake:
                         response.read()
                     target.start(response)
                     try:
-                        for chunk in response.iter_bytes(_base.CHUNK_SIZE):
+                        for chunk in response.iter_raw():
                             target.write(chunk)
                     finally:
                         target.abort()

@@ -212,7 +212,7 @@ def test_partial_file_resumes_from_the_bytes_on_disk_and_refuses_a_wrong_sha256(
     target = tmp_path / "v.lpv"
     (tmp_path / "v.lpv.part").write_bytes(content[:1000])
     part = PartialFile(target, digest)
-    assert part.request_headers() == {"Range": "bytes=1000-"}
+    assert part.request_headers()["Range"] == "bytes=1000-"
     part.start(httpx.Response(206, headers={"content-range": f"bytes 1000-{len(content) - 1}/{len(content)}",
                                             "etag": f'"{digest}"'}))
     part.write(content[1000:])
