@@ -172,23 +172,46 @@ def _orient(positions: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 def _face_neighbours(simplices: np.ndarray) -> np.ndarray:
-    """int64 (K, m): the simplex sharing the facet opposite vertex k, −1 where none does."""
+    """int64 (K, m): the simplex sharing the facet opposite vertex k, −1 where none does.
+
+    A facet shared by more than two simplices (a broken mesh) links only its first two.
+    """
     k, m = simplices.shape
     nb = np.full((k, m), -1, dtype=np.int64)
     if k == 0 or m == 1:
         return nb
-    faces = np.concatenate([np.delete(simplices, j, axis=1) for j in range(m)], axis=0)
-    faces = np.sort(faces, axis=1)
+    faces = np.sort(np.concatenate([np.delete(simplices, j, axis=1) for j in range(m)], axis=0), axis=1)
     owner = np.tile(np.arange(k), m)
     local = np.repeat(np.arange(m), k)
-    order = np.lexsort(faces.T[::-1])
-    f = faces[order]
+    order, f = _sorted_rows(faces)
     same = np.all(f[1:] == f[:-1], axis=1)
-    first = np.flatnonzero(same)
+    first = np.flatnonzero(same & ~np.concatenate([[False], same[:-1]]))
     a, b = order[first], order[first + 1]
     nb[owner[a], local[a]] = owner[b]
     nb[owner[b], local[b]] = owner[a]
     return nb
+
+
+def _sorted_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Order that sorts integer rows lexicographically, and the sorted rows (one int64 key if it fits)."""
+    width = max(int(rows.max()).bit_length(), 1) if rows.size else 1
+    if width * rows.shape[1] <= 63:
+        key = np.zeros(len(rows), dtype=np.int64)
+        for j in range(rows.shape[1]):
+            key = (key << width) | rows[:, j].astype(np.int64)
+        order = np.argsort(key, kind="stable")
+    else:
+        order = np.lexsort(rows.T[::-1])
+    return order, rows[order]
+
+
+def _count_overshared(simplices: np.ndarray) -> int:
+    m = simplices.shape[1]
+    if m < 2 or len(simplices) < 3:
+        return 0
+    faces = np.sort(np.concatenate([np.delete(simplices, j, axis=1) for j in range(m)], axis=0), axis=1)
+    _, f = _sorted_rows(faces)
+    return int(np.count_nonzero(np.all(f[2:] == f[:-2], axis=1)))
 
 
 def _frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -223,7 +246,7 @@ def _delaunay_mesh(positions: np.ndarray, used: np.ndarray) -> TetMesh:
             local = _orient(coords, local)
         simplices = used[local]
         neighbours = _face_neighbours(local)
-        missing = np.setdiff1d(np.arange(len(used)), np.unique(local))
+        missing = np.flatnonzero(np.bincount(local.ravel(), minlength=len(used)) == 0)
         if len(missing):
             warnings.append(f"{len(missing)} probes (e.g. {used[missing[0]]}) are not mesh vertices: they "
                             "coincide with others to working precision")
@@ -235,13 +258,6 @@ def _delaunay_mesh(positions: np.ndarray, used: np.ndarray) -> TetMesh:
     return TetMesh(positions, np.zeros((0, 4), np.uint32), np.zeros((0, 4), np.uint32), dimension=d,
                    lower_simplices=simplices.astype(np.int64), lower_neighbours=neighbours,
                    frame_origin=origin, frame_basis=basis, warnings=warnings)
-
-
-def _count_overshared(simplices: np.ndarray) -> int:
-    m = simplices.shape[1]
-    faces = np.sort(np.concatenate([np.delete(simplices, j, axis=1) for j in range(m)], axis=0), axis=1)
-    _, counts = np.unique(faces, axis=0, return_counts=True)
-    return int(np.count_nonzero(counts > 2))
 
 
 def _regular_triangulation(coords: np.ndarray) -> np.ndarray:
