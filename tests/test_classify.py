@@ -115,3 +115,15 @@ def test_bad_positions_are_refused_with_the_field_named():
         classify_probes(tracer, np.array([[np.nan, 0, 0]]))
     with pytest.raises(ValueError, match="positions"):
         classify_probes(tracer, np.zeros((2, 2)))
+
+
+def test_splitting_the_rays_into_smaller_embree_calls_changes_nothing(monkeypatch):
+    import worker.classify as classify
+
+    tracer = room_with_block()
+    p = np.random.default_rng(1).uniform(0.0, 10.0, (600, 3))
+    whole = classify_probes(tracer, p)
+    monkeypatch.setattr(classify, "MAX_RAYS_PER_CALL", 1000)
+    split = classify_probes(tracer, p)
+    assert np.array_equal(whole.flags, split.flags) and np.array_equal(whole.positions, split.positions)
+    assert whole.counts == split.counts and whole.counts["invalid"] > 0 and whole.counts["relocated"] > 0

@@ -122,3 +122,14 @@ def test_depth_max_is_one_and_a_half_times_the_longest_incident_edge():
     longest = np.array([2.0, np.sqrt(5), np.sqrt(5), np.sqrt(5), np.nan])
     assert np.allclose(dmax[:4], 1.5 * longest[:4])
     assert dmax[4] == pytest.approx(3.0 * 4.0)  # in no tetrahedron: 3 × its spacing
+
+
+def test_splitting_the_rays_into_smaller_embree_calls_changes_nothing(monkeypatch):
+    import worker.depth as depth
+
+    tracer = plane_tracer(0.5, half_size=3.0)
+    positions = np.random.default_rng(2).uniform(-1, 1, (7, 3))
+    args = (tracer, positions, np.arange(7), np.full(7, 2.0), R, 4)
+    whole = depth_maps(*args)
+    monkeypatch.setattr(depth, "MAX_RAYS_PER_CALL", 1000)
+    assert depth_maps(*args).tobytes() == whole.tobytes()

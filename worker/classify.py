@@ -39,6 +39,8 @@ CLEARANCE = 0.05
 MAX_MOVE = 0.5
 #: A probe in a room corner is near three surfaces; each round moves it off one.
 RELOCATION_ROUNDS = 3
+#: Bound on rays per embree call, to keep a large layout's memory flat.
+MAX_RAYS_PER_CALL = 1 << 18
 #: Classification rays start this fraction of the tracer's ray offset behind the probe (see `_trace`).
 BACK_OFF = 0.1
 
@@ -164,6 +166,17 @@ def classify_probes(
 
 
 def _trace(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float) -> _Probe:
+    """Cast the classification rays of every probe, `MAX_RAYS_PER_CALL` rays at a time."""
+    step = max(1, MAX_RAYS_PER_CALL // len(directions))
+    starts = range(0, max(len(pos), 1), step)  # an empty set still gives one (empty) part
+    parts = [_trace_chunk(tracer, pos[a : a + step], directions, inside_share) for a in starts]
+    if len(parts) == 1:
+        return parts[0]
+    names = _Probe.__dataclass_fields__
+    return _Probe(*(np.concatenate([getattr(p, f) for p in parts]) for f in names))
+
+
+def _trace_chunk(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float) -> _Probe:
     n, k = len(pos), len(directions)
     d = np.broadcast_to(directions, (n, k, 3)).reshape(-1, 3)
     # start a hair behind the probe so a surface through the probe itself is hit (at t = 0) from both
