@@ -130,3 +130,28 @@ def test_an_unreadable_scene_file_fails_the_bake_at_prepare(pool, tmp_path):
     assert result.status == "failed" and result.error["stage"] == "prepare"
     assert "FileNotFoundError" in result.error["message"]
     assert [e.kind for e in events] == ["failed"]
+
+
+def test_an_interrupted_bake_keeps_its_batches_sends_no_final_event_and_resumes(pool, tmp_path, reference):
+    scene = graph_tasks.write_scene(tmp_path / "scene.json", seconds_per_probe=0.02)
+    request = BakeRequest(scene, graph_tasks.grid_layout(), Quality(depth_resolution=4),
+                          metadata={"created": "2026-01-01T00:00:00"})
+    interrupt = threading.Event()
+    events = []
+
+    def on_event(event):
+        events.append(event)
+        if event.kind == "progress" and event.stage == "irradiance" and event.done >= 8:
+            interrupt.set()
+
+    first = run_bake(request, tmp_path / "bake", pool, on_event, threading.Event(), tasks=graph_tasks.TASKS,
+                     sizing=BatchSizing(fixed=4), interrupt=interrupt)
+    assert first.status == "interrupted"
+    assert events[-1].kind == "progress"  # no succeeded, failed or cancelled
+    assert len(list((tmp_path / "bake" / "batches").glob("irradiance-*.npz"))) >= 2
+    again = []
+    second = run_bake(request, tmp_path / "bake", pool, again.append, threading.Event(), tasks=graph_tasks.TASKS,
+                      sizing=BatchSizing(fixed=4))
+    assert second.status == "succeeded", second.error
+    assert [e for e in again if e.stage == "irradiance" and e.kind == "progress"][0].done >= 8
+    assert graph_tasks.volume_content(second.volume_path) == reference

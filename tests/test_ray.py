@@ -116,3 +116,24 @@ def test_cancel_on_ray_kills_running_actors_and_cleans_the_store(ray_executor, t
     assert result.status == "cancelled" and events[-1].kind == "cancelled"
     assert not (tmp_path / "bake" / "batches").exists()
     assert busy_at_cancel and not set(busy_at_cancel) & set(ray_executor.worker_pids())
+
+
+def test_a_real_cornell_bake_on_ray_equals_the_local_pool_byte_for_byte(ray_executor, tmp_path):
+    from lightprobes.layout import grid
+    from worker.graph import BakeRequest, run_bake
+    from worker.loaders import load_scene_file
+    from worker.quality import Quality
+
+    root = Path(__file__).resolve().parents[1]
+    scene = load_scene_file(root / "examples" / "cornell-box" / "CornellBox-Original.obj")
+    path = tmp_path / "cornell.scene"
+    path.write_bytes(scene.to_bytes())
+    lo, hi = scene.bounds
+    layout = grid(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), resolution=(2, 2, 2))
+    request = BakeRequest(path, layout, Quality.from_request("preview"), metadata={"created": "2026-01-01T00:00:00Z"})
+    on_ray = run_bake(request, tmp_path / "ray", ray_executor, lambda e: None, threading.Event())
+    with LocalExecutor(workers=2) as pool:
+        on_pool = run_bake(request, tmp_path / "local", pool, lambda e: None, threading.Event(),
+                           sizing=BatchSizing(fixed=3))
+    assert on_ray.status == on_pool.status == "succeeded", (on_ray.error, on_pool.error)
+    assert on_ray.volume_path.read_bytes() == on_pool.volume_path.read_bytes()

@@ -142,8 +142,8 @@ def _build_bake_context(payload: bytes):
 
 @dataclass
 class BakeResult:
-    """status: "succeeded" | "failed" | "cancelled". On success the paths and `report` are set; on failure
-    `error` is ``{"stage", "batch": [start, stop] or None, "message"}``."""
+    """status: "succeeded" | "failed" | "cancelled" | "interrupted". On success the paths and `report`
+    are set; on failure `error` is ``{"stage", "batch": [start, stop] or None, "message"}``."""
 
     status: str
     workdir: Path
@@ -161,6 +161,10 @@ class BakeFailed(Exception):
 
 
 class _Cancelled(Exception):
+    pass
+
+
+class _Interrupted(Exception):
     pass
 
 
@@ -206,18 +210,25 @@ def run_bake(
     retry: RetryPolicy = RetryPolicy(),
     sizing: BatchSizing = BatchSizing(),
     cancel_grace_s: float = 0.5,
+    interrupt: threading.Event | None = None,
 ) -> BakeResult:
     """Run (or resume) the bake of `request` in `workdir` on `executor`.
 
     workdir receives ``batches/`` (the stored task results), then ``volume.lpv``, ``textures/<name>.bin``,
     ``textures/manifest.json`` and ``report.json``. Never raises for a failing task or a cancel: the result
-    and the last event say how the bake ended. On cancel, running tasks get `cancel_grace_s` to finish
-    before their workers are stopped, and the stored batches are removed.
+    and the last event say how the bake ended. On `cancel`, running tasks get `cancel_grace_s` to finish
+    before their workers are stopped, the stored batches are removed and the bake ends `cancelled`.
+    `interrupt` (a service shutting down) stops the same way but keeps the stored batches and sends no
+    final event: the result's status is ``"interrupted"`` and a later call on `workdir` resumes.
     """
     bake = None
     try:
         bake = _Bake(request, Path(workdir), executor, on_event, cancel, tasks or default_tasks(), retry, sizing)
+        bake.interrupt = interrupt or threading.Event()
         bake.run()
+    except _Interrupted:
+        bake.stop_in_flight(cancel_grace_s)
+        return BakeResult("interrupted", bake.workdir)
     except _Cancelled:
         bake.stop_in_flight(cancel_grace_s)
         bake.store.clear()
@@ -246,6 +257,7 @@ class _Bake:
     def __init__(self, request, workdir, executor, on_event, cancel, tasks, retry, sizing):
         self.request, self.workdir, self.executor = request, workdir, executor
         self.on_event, self.cancel, self.tasks = on_event, cancel, tasks
+        self.interrupt = threading.Event()
         self.retry, self.sizing = retry, sizing
         self.stage = "prepare"
         self.done = 0
@@ -322,6 +334,8 @@ class _Bake:
     def check_cancel(self) -> None:
         if self.cancel.is_set():
             raise _Cancelled()
+        if self.interrupt.is_set():
+            raise _Interrupted()
 
     def wait_one(self, future: Future):
         """The value of one task (prepare), watching the cancel flag."""
