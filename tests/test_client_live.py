@@ -112,9 +112,12 @@ def test_events_survive_a_service_killed_and_restarted_mid_bake(live_service, tm
         bake = pb.bake(scene, {"grid": BOX_GRID}, {"preset": "draft", "rays_per_probe": 4096})
         ids, restarted = [], threading.Event()
 
+        killed_while = []
+
         def restart_when_running():
             while not any(s.done for s in bake.refresh().stages if s.name == "irradiance"):
                 time.sleep(0.05)
+            killed_while.append(bake.refresh().status)
             service.kill()
             time.sleep(1.0)
             service.start()
@@ -126,7 +129,7 @@ def test_events_survive_a_service_killed_and_restarted_mid_bake(live_service, tm
             ids = [event.id for event in bake.events()]
         finally:
             thread.join()
-        assert restarted.is_set()
+        assert restarted.is_set() and killed_while == [client.BakeStatus.RUNNING]
         assert_contiguous(ids)
         assert bake.wait(progress=False).status is client.BakeStatus.SUCCEEDED
 
@@ -179,3 +182,30 @@ def test_service_problems_raise_the_matching_exception_with_the_field(live_servi
         with pytest.raises(client.BadRequestError) as info:
             pb.create_layout(grid={**GRID, "resolution": [0, 1, 1]})
         assert info.value.field is not None and info.value.field.startswith("grid")
+
+
+def test_lost_responses_are_retried_only_for_idempotent_requests_and_bake_stays_single(live_service, tmp_path):
+    service = live_service()
+    with Client(service.url) as direct:
+        scene = direct.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+    proxy = CuttingProxy(service.port)
+    try:
+        # The service handles each request, but every response is lost on the way back.
+        proxy.cut_responses_after(0)
+        with Client(proxy.url, retries=2) as pb:
+            with pytest.raises(client.TransportError):
+                pb.get_bake("bk_0000000000000000")
+            with pytest.raises(client.TransportError):
+                pb.upload_scene(write_scene(tmp_path / "again"), settings=UNIFORM_SKY)
+            with pytest.raises(client.TransportError):
+                pb.bake(scene, {"grid": GRID}, FAST)
+        sent = [head.split(" ", 2)[:2] for head in proxy.requests]
+        assert sent == [["GET", "/v1/bakes/bk_0000000000000000"]] * 3 + [["POST", "/v1/scenes"]] + \
+            [["POST", "/v1/bakes"]] * 3
+        keys = {line for head in proxy.requests for line in head.splitlines()
+                if line.lower().startswith("idempotency-key")}
+        assert len(keys) == 1, "the retried bake carries one Idempotency-Key"
+    finally:
+        proxy.close()
+    with Client(service.url) as direct:
+        assert len(direct.list_bakes()) == 1, "three deliveries of one keyed bake made one bake"
