@@ -34,8 +34,14 @@ from worker.tracer import Tracer
 #: Rays per probe: at 128 the back-face share is resolved to under 1%, and the angular gap between rays
 #: (about 18°) still finds a wall near a probe at a small fraction of the spacing.
 CLASSIFY_RAYS = 128
+#: A probe on a wall sees half its rays leave through the back (0.5), inside a box standing on a floor
+#: about 0.5 too, inside a closed mesh 1.0; open space with a few flipped faces stays well below 0.25.
 INSIDE_SHARE = 0.25
+#: Too close: nearer to a surface than this fraction of the local spacing. Such a probe sits in the
+#: surface's ray offset and float32 noise at extreme scales, and half its depth map reads zero.
 CLEARANCE = 0.05
+#: A probe moves at most this fraction of its spacing: beyond it, it would trespass on a neighbour's
+#: cell and the tetrahedral mesh would no longer follow the layout.
 MAX_MOVE = 0.5
 #: A probe in a room corner is near three surfaces; each round moves it off one.
 RELOCATION_ROUNDS = 3
@@ -105,6 +111,7 @@ def classify_probes(
 
     positions : float (N, 3) world positions in layout order.
     spacing   : float (N,) local spacing; default the nearest-neighbour distance in `positions`.
+    Raises ValueError naming the argument that is malformed.
     """
     positions = np.ascontiguousarray(positions, dtype=np.float64)
     if positions.ndim != 2 or positions.shape[1] != 3:
@@ -114,6 +121,10 @@ def classify_probes(
     if spacing is None:
         spacing = local_spacing(positions, fallback=tracer.extent)
     spacing = np.asarray(spacing, dtype=np.float64)
+    if spacing.shape != (len(positions),):
+        raise ValueError(f"spacing: expected shape ({len(positions)},), got {spacing.shape}")
+    if not (np.isfinite(spacing).all() and (spacing > 0).all()):
+        raise ValueError("spacing: must be finite and positive")
     if not 0.0 < inside_share < 1.0:
         raise ValueError(f"inside_share: must be in (0, 1), got {inside_share}")
     if rays < 1:
