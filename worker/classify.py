@@ -38,7 +38,7 @@ CLASSIFY_RAYS = 128
 #: about 0.5 too, inside a closed mesh 1.0; open space with a few flipped faces stays well below 0.25.
 INSIDE_SHARE = 0.25
 #: Too close: nearer to a surface than this fraction of the local spacing. Such a probe sits in the
-#: surface's ray offset and float32 noise at extreme scales, and half its depth map reads zero.
+#: surface's ray offset and float32 noise at extreme scales, and the texels facing it read a depth near 0.
 CLEARANCE = 0.05
 #: A probe moves at most this fraction of its spacing: beyond it, it would trespass on a neighbour's
 #: cell and the tetrahedral mesh would no longer follow the layout.
