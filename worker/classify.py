@@ -37,8 +37,8 @@ CLASSIFY_RAYS = 128
 #: A probe on a wall sees half its rays leave through the back (0.5), inside a box standing on a floor
 #: about 0.5 too, inside a closed mesh 1.0; open space with a few flipped faces stays well below 0.25.
 INSIDE_SHARE = 0.25
-#: Too close: nearer to a surface than this fraction of the local spacing. Such a probe sits in the
-#: surface's ray offset and float32 noise at extreme scales, and the texels facing it read a depth near 0.
+#: Too close: nearer to a surface than this fraction of the local spacing. Such a probe sees that one
+#: surface fill half its sphere, and the texels facing it read a depth near 0.
 CLEARANCE = 0.05
 #: A probe moves at most this fraction of its spacing: beyond it, it would trespass on a neighbour's
 #: cell and the tetrahedral mesh would no longer follow the layout.
