@@ -61,8 +61,6 @@ MIN_ROUNDS = 8
 ERROR_NORMALS = 64
 #: Probe light samples per camera ray, when the scene has emissive triangles.
 LIGHT_SAMPLE_RATIO = 1.0
-#: Path vertices whose random numbers are stratified lattices rather than plain hashes.
-STRATIFIED_BOUNCES = 1
 #: Cone samples per round for a sun with a disc (a delta sun needs one).
 SUN_DISC_SAMPLES = 4
 
@@ -71,7 +69,6 @@ _S_ROTATION = 1
 _S_PROBE_LIGHT = 2
 _S_PROBE_SUN_BASE = 1 << 20  # + directional light index
 _S_BOUNCE = 16  # + bounce: continuation, roulette, emitter choice, sun cone
-_S_LATTICE = 1 << 16  # + 2·bounce + {0, 1}
 
 
 @dataclass
@@ -82,6 +79,7 @@ class BakeContext:
     face_albedo       : float64 (F, 3) diffuse reflectance per face
     face_emission     : float64 (F, 3) emitted radiance per face
     face_double_sided : bool (F,)
+    face_emissive     : bool (F,) any emission channel > 0
     emitters          : emissive triangles (`EmitterTable`)
     punctual          : point and spot lights; directional : directional lights and suns
     sky               : radiance of escaping directions, (n, 3) unit → (n, 3) float64
@@ -92,6 +90,7 @@ class BakeContext:
     face_albedo: np.ndarray
     face_emission: np.ndarray
     face_double_sided: np.ndarray
+    face_emissive: np.ndarray
     emitters: EmitterTable
     punctual: PunctualLights
     directional: DirectionalLights
@@ -128,6 +127,7 @@ class BakeContext:
             face_albedo=face_albedo,
             face_emission=face_emission,
             face_double_sided=face_double,
+            face_emissive=face_emission.max(axis=1) > 0,
             emitters=emitters,
             punctual=punctual,
             directional=directional,
@@ -193,6 +193,16 @@ def trace_probes(
     return sh, error
 
 
+def _max3(a: np.ndarray) -> np.ndarray:
+    """Row-wise maximum of a (k, 3) array (numpy's reduce over a length-3 axis is slow)."""
+    return np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of (k, 3) arrays → (k,)."""
+    return np.einsum("ij,ij->i", a, b)
+
+
 def _error_matrix() -> np.ndarray:
     """(9, M): SH coefficients → luminance-free irradiance at the fixed error normals."""
     return (sh_basis(spherical_fibonacci(ERROR_NORMALS)) * A_HAT[None, :]).T
@@ -242,12 +252,6 @@ def _trace_rounds(
         probe_pmf = probe_emitter_pmf(ctx.emitters, positions)  # (B, E)
         m = max(1, int(round(n * LIGHT_SAMPLE_RATIO)))
 
-    def vertex_lattice(bounce: int) -> np.ndarray:
-        """Stratified uniforms (q·n, 4) of path vertex `bounce`: continuation (2), emitter sample (2)."""
-        stream = _S_LATTICE + 2 * bounce
-        parts = [lattice_uniforms(group_key, group_round, stream + k, n, permute=True) for k in (0, 1)]
-        return np.concatenate(parts, axis=2).reshape(-1, 4)
-
     radiance = _trace_paths(
         ctx,
         positions[group_probe][ray_group],
@@ -255,7 +259,6 @@ def _trace_rounds(
         ray_key,
         ray_counter,
         group_probe[ray_group],
-        vertex_lattice,
         probe_pmf,
         n_pdf,
         m,
@@ -286,22 +289,21 @@ def _probe_light_samples(ctx, positions, group_probe, group_round, group_key, pr
     y = sample_triangle(u_point, tri[:, 0], tri[:, 1], tri[:, 2])
     origin = positions[probe]
     to = y - origin
-    d2 = (to * to).sum(1)
+    d2 = _dot(to, to)
     dist = np.sqrt(d2)
     ok &= dist > 0
     w = to / np.where(ok, dist, 1.0)[:, None]
-    cos_l = -(w * em.normal[j]).sum(1)
+    cos_l = -_dot(w, em.normal[j])
     ok &= (cos_l > 0) | (em.double_sided[j] & (cos_l != 0))
     p_light = probe_pmf[probe, j] * d2 / (em.area[j] * np.where(ok, np.abs(cos_l), 1.0))
     ok &= p_light > 0
     idx = np.flatnonzero(ok)
     visible = ~tracer.occluded(origin[idx], w[idx], dist[idx] - tracer.shadow_shorten)
     idx = idx[visible]
-    value = em.radiance[j[idx]] / (n_pdf + m * p_light[idx])[:, None]  # (k, 3)
-    out = np.zeros((q, 9, 3))
-    contrib = sh_basis(w[idx])[:, :, None] * value[:, None, :]
-    np.add.at(out, sample_group[idx], contrib)
-    return out
+    # Samples are grouped (q, m): a reshape and sum projects them, no scatter needed.
+    value = np.zeros((len(u), 3))
+    value[idx] = em.radiance[j[idx]] / (n_pdf + m * p_light[idx])[:, None]
+    return np.einsum("qmi,qmc->qic", sh_basis(w).reshape(q, m, 9), value.reshape(q, m, 3))
 
 
 def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
@@ -336,12 +338,9 @@ def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
     return out
 
 
-def _trace_paths(
-    ctx, origins, dirs, ray_key, ray_counter, ray_probe, vertex_lattice, probe_pmf, n_pdf, m, quality
-):
+def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf, n_pdf, m, quality):
     """Radiance (N, 3) arriving along each camera ray, direct emission MIS-weighted against the probe's
-    light samples (m per n camera rays; n_pdf = n · p_dir). vertex_lattice(bounce) gives the stratified
-    uniforms (N, 4) of the first `STRATIFIED_BOUNCES` vertices."""
+    light samples (m per n camera rays; n_pdf = n · p_dir)."""
     tracer, em = ctx.tracer, ctx.emitters
     total = origins.shape[0]
     radiance = np.zeros((total, 3))
@@ -357,10 +356,10 @@ def _trace_paths(
     t = hits.t[live]
     wo = dirs[live]
     normal = tracer.face_normals[face]
-    cos_in = -(normal * wo).sum(1)
+    cos_in = -_dot(normal, wo)
     keep = (cos_in > 0) | ctx.face_double_sided[face]
     emission = ctx.face_emission[face]
-    lit = np.flatnonzero(keep & (emission.max(1) > 0))
+    lit = np.flatnonzero(keep & ctx.face_emissive[face])
     if len(lit):
         weight = np.ones(len(lit))
         if m:
@@ -379,13 +378,7 @@ def _trace_paths(
         if len(live) == 0:
             break
         albedo = ctx.face_albedo[face]
-        u = hash_uniforms(ray_key[live], ray_counter[live], _S_BOUNCE + bounce, 8)
-        if bounce <= STRATIFIED_BOUNCES:
-            # The first vertices carry most of the indirect light: stratify their continuation and
-            # emitter sample across the round (padded lattices); deeper ones use plain hashing.
-            lattice = vertex_lattice(bounce)[live]
-            u[:, 0:2] = lattice[:, 0:2]
-            u[:, 5:7] = lattice[:, 2:4]
+        u = hash_uniforms(ray_key[live], ray_counter[live], _S_BOUNCE + bounce, 7)
         f_beta = beta * albedo / np.pi  # throughput × BRDF
 
         # Next-event estimation: punctual lights, suns, one emissive triangle by power.
@@ -398,9 +391,9 @@ def _trace_paths(
         beta = beta * albedo
 
         # Possibly terminate the path with Russian roulette (survivors reweighted: unbiased).
-        alive = beta.max(1) > 0
+        alive = _max3(beta) > 0
         if bounce >= quality.min_bounces_rr:
-            survive = np.minimum(beta.max(1), 1.0)
+            survive = np.minimum(_max3(beta), 1.0)
             alive &= u[:, 2] < survive
             beta = beta / np.where(alive, survive, 1.0)[:, None]
         alive &= pdf_bsdf > 0
@@ -419,10 +412,10 @@ def _trace_paths(
         h = np.flatnonzero(hit)
         nface = hits.prim[h]
         normal = tracer.face_normals[nface]
-        cos_in = -(normal * wi[h]).sum(1)
+        cos_in = -_dot(normal, wi[h])
         keep = (cos_in > 0) | ctx.face_double_sided[nface]
         emission = ctx.face_emission[nface]
-        lit = np.flatnonzero(keep & (emission.max(1) > 0))
+        lit = np.flatnonzero(keep & ctx.face_emissive[nface])
         if len(lit):
             # Emission found by the continuation, balance-weighted against the emitter NEE at the vertex.
             j = em.of_face[nface[lit]]
@@ -447,7 +440,7 @@ def _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u):
         to = pl.position[light][None] - point
         dist = np.linalg.norm(to, axis=1)
         w = to / np.maximum(dist, 1e-300)[:, None]
-        cos_s = (w * shade_n).sum(1)
+        cos_s = _dot(w, shade_n)
         ok = np.flatnonzero((cos_s > 0) & (dist > 0))
         inten = pl.radiant_intensity(light, -w[ok], dist[ok])
         contrib = f_beta[ok] * inten * (cos_s[ok] / dist[ok] ** 2)[:, None]
@@ -459,7 +452,7 @@ def _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u):
         else:
             axis = np.broadcast_to(dl.to_light[s], point.shape)
             w = to_world(sample_uniform_cone(u[:, :2], dl.cos_half[s]), axis)
-        cos_s = (w * shade_n).sum(1)
+        cos_s = _dot(w, shade_n)
         ok = np.flatnonzero(cos_s > 0)
         contrib = f_beta[ok] * dl.irradiance[s][None] * cos_s[ok, None]
         groups.append((ok, np.ascontiguousarray(w[ok]), np.full(len(ok), np.inf), contrib))
@@ -469,11 +462,11 @@ def _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u):
         tri = em.vertices[j]
         y = sample_triangle(np.stack([u_point, u[:, 3]], axis=1), tri[:, 0], tri[:, 1], tri[:, 2])
         to = y - point
-        d2 = (to * to).sum(1)
+        d2 = _dot(to, to)
         dist = np.sqrt(d2)
         w = to / np.maximum(dist, 1e-300)[:, None]
-        cos_s = (w * shade_n).sum(1)
-        cos_l = -(w * em.normal[j]).sum(1)
+        cos_s = _dot(w, shade_n)
+        cos_l = -_dot(w, em.normal[j])
         ok = (
             (cos_s > 0)
             & (dist > 0)

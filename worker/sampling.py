@@ -15,7 +15,8 @@ import numpy as np
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
-_INV_2_53 = 1.0 / 9007199254740992.0
+_MASK21 = np.uint64((1 << 21) - 1)
+_INV_2_21 = 1.0 / (1 << 21)
 #: The golden angle, the azimuth step of the spherical Fibonacci set.
 _GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 
@@ -39,18 +40,22 @@ def _mix64(z: np.ndarray) -> np.ndarray:
 
 
 def hash_uniforms(keys: np.ndarray, counters: np.ndarray, stream: int, dims: int) -> np.ndarray:
-    """Uniforms in [0, 1) for each (key, counter): float64 (n, dims).
+    """Uniforms in [0, 1) for each (key, counter): float64 (n, dims), 21 bits each.
 
     keys     : uint64 (n,) the probe's stream key (`probe_keys`), one per sample
     counters : uint64/int (n,) which sample of the probe (e.g. its ray number)
     stream   : small int naming the use (camera direction, bounce k, light choice...), so uses never share
+    One 64-bit hash gives three 21-bit uniforms (resolution 4.8e-7, finer than any pdf here resolves),
+    which keeps the hashing a small share of a bounce.
     """
+    words = -(-dims // 3)
     with np.errstate(over="ignore"):
         h = _mix64(keys.astype(np.uint64) + np.asarray(counters).astype(np.uint64) * _GOLDEN)
         h = h ^ np.uint64((stream * 0x632BE59BD9B4E019) & 0xFFFFFFFFFFFFFFFF)
-        d = (np.arange(dims, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
-        out = _mix64(h[:, None] + d[None, :])
-    return (out >> np.uint64(11)).astype(np.float64) * _INV_2_53
+        d = (np.arange(words, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
+        out = _mix64(h[:, None] + d[None, :])  # (n, words)
+    parts = np.stack([out & _MASK21, (out >> np.uint64(21)) & _MASK21, out >> np.uint64(43)], axis=2)
+    return parts.reshape(len(h), 3 * words)[:, :dims].astype(np.float64) * _INV_2_21
 
 
 # Frames and rotations -------------------------------------------------------------------------------

@@ -8,6 +8,7 @@ fixed fraction of the scene's extent.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,7 +52,9 @@ class Tracer:
 
     vertices : float (V, 3), world units; faces : int (F, 3), counter-clockwise front faces.
     `face_normals` are unit geometric normals (front side), float64 (F, 3); `face_areas` float64 (F,).
-    `rays_traced` counts every ray passed to embree (closest hit and occlusion), for the bake report.
+    `rays_traced` counts every ray passed to embree (closest hit and occlusion), for the bake report;
+    `embree_seconds` is the CPU time spent inside embree itself (closest hit, occlusion), for the
+    ray-rate bench; CPU rather than wall time so that a busy machine does not skew the split.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
@@ -75,7 +78,12 @@ class Tracer:
         norm = np.linalg.norm(cross, axis=1)
         self.face_areas = norm / 2.0
         self.face_normals = cross / np.where(norm > 0, norm, 1.0)[:, None]
+        # Hit points are rebuilt from these (one gather each) rather than from faces → vertices.
+        self._v0 = np.ascontiguousarray(tri[:, 0])
+        self._e1 = np.ascontiguousarray(tri[:, 1] - tri[:, 0])
+        self._e2 = np.ascontiguousarray(tri[:, 2] - tri[:, 0])
         self.rays_traced = 0
+        self.embree_seconds = {"intersect": 0.0, "occluded": 0.0}
         self._scene = None
         if len(faces):
             self._scene = _rtcs.EmbreeScene()
@@ -103,7 +111,13 @@ class Tracer:
             self.rays_traced += n
             return Hits(np.full(n, np.inf), np.full(n, -1, np.int64), np.zeros(n), np.zeros(n))
         o, d, dist = self._prepare(origins, directions, tmax)
-        r = self._scene.run(o, d, dists=dist, output=1) if dist is not None else self._scene.run(o, d, output=1)
+        t0 = time.process_time()
+        r = (
+            self._scene.run(o, d, dists=dist, output=1)
+            if dist is not None
+            else self._scene.run(o, d, output=1)
+        )
+        self.embree_seconds["intersect"] += time.process_time() - t0
         prim = r["primID"].astype(np.int64)
         hit = prim >= 0
         t = np.where(hit, r["tfar"].astype(np.float64), np.inf)
@@ -116,15 +130,17 @@ class Tracer:
             self.rays_traced += n
             return np.zeros(n, dtype=bool)
         o, d, dist = self._prepare(origins, directions, tmax)
-        return self._scene.run(o, d, dists=dist, query="OCCLUDED") >= 0
+        t0 = time.process_time()
+        occluded = self._scene.run(o, d, dists=dist, query="OCCLUDED") >= 0
+        self.embree_seconds["occluded"] += time.process_time() - t0
+        return occluded
 
     def hit_points(self, hits: Hits, mask: np.ndarray | None = None) -> np.ndarray:
         """World positions of the hits (where `mask`, default every hit), float64 (k, 3), from the
         float64 triangle and the barycentrics rather than origin + t·d, so error does not grow with t."""
         m = hits.hit if mask is None else mask
-        tri = self.vertices[self.faces[hits.prim[m]]]
-        u, v = hits.u[m, None], hits.v[m, None]
-        return (1.0 - u - v) * tri[:, 0] + u * tri[:, 1] + v * tri[:, 2]
+        prim = hits.prim[m]
+        return self._v0[prim] + hits.u[m, None] * self._e1[prim] + hits.v[m, None] * self._e2[prim]
 
     def offset_origins(self, points: np.ndarray, normals: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """Push `points` off their surface along the normal, to the side that `directions` leave by."""
