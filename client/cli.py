@@ -191,6 +191,8 @@ def _build_parser() -> argparse.ArgumentParser:
 
     worker = commands.add_parser("worker", help="join a Ray cluster as a bake worker")
     worker.add_argument("--address", required=True, help="the Ray head, host:port")
+    worker.add_argument("--num-cpus", type=_number(int, "an integer"), default=None,
+                        help="cores to offer (default: all)")
     worker.set_defaults(run=_worker)
 
     for sub in commands.choices.values():
@@ -209,12 +211,14 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _worker(args: argparse.Namespace) -> int:
-    try:
-        from worker.executors.ray_executor import run_worker
-    except ImportError as exc:
-        print(f"{args.prog_name}: Ray is not installed ({exc}); pip install 'probebake[ray]'", file=sys.stderr)
+    import importlib.util
+
+    if importlib.util.find_spec("ray") is None:
+        print(f"{args.prog_name}: Ray is not installed; pip install 'probebake[ray]'", file=sys.stderr)
         return EXIT_FAILED
-    run_worker(args.address)
+    from worker.executors.ray_executor import run_worker
+
+    run_worker(args.address, num_cpus=args.num_cpus)
     return 0
 
 
