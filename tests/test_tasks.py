@@ -124,7 +124,7 @@ def test_assemble_writes_the_metadata_of_design_section_3(room_setup):
     assert m["scene_sha256"] == "cd" * 32 and m["seed"] == str(PREVIEW.seed)
     assert json.loads(m["bake_params"]) == PREVIEW.to_dict()
     assert np.allclose(json.loads(m["lookup_min"]), room_setup.lookup_min)
-    assert "1.5" in m["depth_max"]
+    assert "1.5" in m["depth_max"] and m["mesh_dimension"] == "3"
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, 1e39])
@@ -154,10 +154,14 @@ def test_prepare_refuses_a_layout_whose_probes_are_all_inside_geometry(room):
         prepare_probes(room, inside_block, PREVIEW)
 
 
-def test_prepare_on_too_few_probes_for_a_tetrahedron_gives_an_empty_mesh(room):
+def test_prepare_on_too_few_probes_for_a_tetrahedron_gives_a_flat_mesh(room):
     s = prepare_probes(room, points([[2.0, 5, 2], [8, 5, 2], [2, 5, 8]]), PREVIEW)
     assert s.mesh.vertices.shape == (0, 4) and np.all(s.flags == FLAG_VALID)
     assert np.all(np.isfinite(s.depth_max)) and np.all(s.depth_max > 0)
+    # the triangle's edges set depth_max: 1.5 × the hypotenuse for the two acute corners
+    assert s.depth_max[1] == pytest.approx(1.5 * np.sqrt(72.0)) and s.depth_max[2] == s.depth_max[1]
+    v = assemble_volume(s, *fake_results(s), bake_metadata("ef" * 32, PREVIEW))
+    assert v.metadata["mesh_dimension"] == "2" and v.tet_vertices.shape == (0, 4)
 
 
 @pytest.mark.parametrize("scale", [1e-3, 1e4])

@@ -7,8 +7,9 @@ depends on the batch it was traced in. Distances are clamped to the probe's
 open space as far away, and the moments stay finite.
 
 `depth_max` is per probe: 1.5 × the longest edge of the tetrahedra the probe belongs to (every point
-the probe shades lies within that edge, so nothing it needs is clipped), and 3 × the probe's local
-spacing for a probe in no tetrahedron (an invalid probe, whose map no shader reads).
+the probe shades lies within that edge, so nothing it needs is clipped; the triangles or segments of a
+lower-dimensional mesh count the same way), and 3 × the probe's local spacing for a probe in none (an
+invalid probe, whose map no shader reads).
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ STRATA = 3
 DEPTH_MAX_EDGE_FACTOR = 1.5
 DEPTH_MAX_SPACING_FACTOR = 3.0
 DEPTH_MAX_RULE = (
-    "per probe: 1.5 x the longest edge of the probe's tetrahedra; 3 x the distance to the nearest other "
-    "probe for a probe in no tetrahedron; misses count as depth_max"
+    "per probe: 1.5 x the longest edge of the probe's tetrahedra (triangles, segments in a lower-dimensional "
+    "mesh); 3 x the distance to the nearest other probe for a probe in none; misses count as depth_max"
 )
 #: Stream id of the depth jitter in `hash_uniforms` (the integrator uses small ids).
 DEPTH_STREAM = 0xDE9
@@ -37,7 +38,8 @@ MAX_RAYS_PER_CALL = 1 << 18
 def depth_max_per_probe(positions: np.ndarray, tet_vertices: np.ndarray, spacing: np.ndarray) -> np.ndarray:
     """`depth_max` of every probe (see the module docstring), float64 (N,).
 
-    positions : float64 (N, 3); tet_vertices : uint32/int (T, 4); spacing : float64 (N,).
+    positions : float64 (N, 3); tet_vertices : uint32/int (T, 4) probe indices (a lower-dimensional
+    simplex repeats a vertex, which adds only zero-length edges); spacing : float64 (N,).
     """
     positions = np.asarray(positions, dtype=np.float64)
     n = len(positions)

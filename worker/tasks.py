@@ -91,7 +91,8 @@ def prepare_probes(ctx, layout: Layout, quality: Quality) -> ProbeSetup:
     grid_shape = layout.grid_shape if untouched else None
     mesh = build_mesh(classified.positions, grid_shape=grid_shape, valid=valid)
     lookup, lookup_min, lookup_max = build_lookup(mesh)
-    depth_max = depth_max_per_probe(classified.positions, mesh.vertices, classified.spacing)
+    # simplices: the tets, or the triangles / segments of a lower-dimensional mesh
+    depth_max = depth_max_per_probe(classified.positions, mesh.simplices, classified.spacing)
     return ProbeSetup(
         positions=classified.positions,
         flags=classified.flags,
@@ -176,6 +177,8 @@ def assemble_volume(
         "lookup_min": json.dumps([float(x) for x in setup.lookup_min]),
         "lookup_max": json.dumps([float(x) for x in setup.lookup_max]),
         "depth_max": DEPTH_MAX_RULE,
+        # a coplanar, collinear or single-probe layout has no tets; readers rebuild its lower mesh
+        "mesh_dimension": str(setup.mesh.dimension),
         "probebake_version": _version(),
     }
     return Volume(
