@@ -50,7 +50,9 @@ class GltfBuilder:
         self.blob.extend(data)
         return self._append("bufferViews", view)
 
-    def mesh(self, positions: np.ndarray, triangles: np.ndarray, material: int | None, name: str) -> int:
+    def mesh(
+        self, positions: np.ndarray, triangles: np.ndarray, material: int | None, name: str, uv=None
+    ) -> int:
         positions = np.asarray(positions, dtype="<f4")
         indices = np.asarray(triangles, dtype="<u4").ravel()
         pos = self._append(
@@ -74,12 +76,25 @@ class GltfBuilder:
             },
         )
         primitive = {"attributes": {"POSITION": pos}, "indices": idx}
+        if uv is not None:
+            uv = np.asarray(uv, dtype="<f4")
+            view = self.view(uv.tobytes(), 34962)
+            primitive["attributes"]["TEXCOORD_0"] = self._append(
+                "accessors", {"bufferView": view, "componentType": 5126, "count": len(uv), "type": "VEC2"}
+            )
         if material is not None:
             primitive["material"] = material
         return self._append("meshes", {"name": name, "primitives": [primitive]})
 
     def material(
-        self, name: str, base_colour, emissive=(0, 0, 0), strength=None, double_sided=False, texture=None
+        self,
+        name: str,
+        base_colour,
+        emissive=(0, 0, 0),
+        strength=None,
+        double_sided=False,
+        texture=None,
+        transform=None,
     ):
         mat = {
             "name": name,
@@ -93,15 +108,23 @@ class GltfBuilder:
             self._used("KHR_materials_emissive_strength")
         if texture is not None:
             mat["pbrMetallicRoughness"]["baseColorTexture"] = {"index": texture}
+        if transform is not None:
+            mat["pbrMetallicRoughness"]["baseColorTexture"]["extensions"] = {
+                "KHR_texture_transform": transform
+            }
+            self._used("KHR_texture_transform")
         return self._append("materials", mat)
 
-    def texture_png(self, pixels: np.ndarray, name: str) -> int:
+    def texture_png(self, pixels: np.ndarray, name: str, wrap=None) -> int:
         out = io.BytesIO()
         Image.fromarray(np.asarray(pixels, dtype=np.uint8), "RGB").save(out, format="PNG")
         image = self._append(
             "images", {"name": name, "mimeType": "image/png", "bufferView": self.view(out.getvalue())}
         )
-        return self._append("textures", {"source": image})
+        texture = {"source": image}
+        if wrap is not None:
+            texture["sampler"] = self._append("samplers", {"wrapS": wrap[0], "wrapT": wrap[1]})
+        return self._append("textures", texture)
 
     def light(self, light: dict) -> int:
         self._used("KHR_lights_punctual")
@@ -238,13 +261,14 @@ def make_gltf_features() -> bytes:
     """Every number here is read back by tests/test_loaders.py, which recomputes the expected scene."""
     g = GltfBuilder()
     # 2×2 sRGB texels; the loader must average them after sRGB decoding
-    texture = g.texture_png(
-        np.array([[[255, 128, 0], [64, 255, 32]], [[0, 0, 255], [200, 100, 50]]]), "checker"
-    )
-    painted = g.material("painted", (0.065, 0.5, 1.0), texture=texture)
+    texels = np.array([[[255, 128, 0], [64, 255, 32]], [[0, 0, 255], [200, 100, 50]]])
+    texture = g.texture_png(texels, "checker", wrap=(33648, 33071))  # mirrored repeat in u, clamp in v
+    transform = {"offset": [0.5, 0.0], "scale": [2.0, 1.0]}
+    painted = g.material("painted", (0.065, 0.5, 1.0), texture=texture, transform=transform)
     glow = g.material("glow", (0.2, 0.2, 0.2), emissive=(1.0, 0.5, 0.25), strength=40.0, double_sided=True)
     tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)  # counter-clockwise seen from +Z
-    painted_mesh = g.mesh(tri, np.array([[0, 1, 2]]), painted, "painted")
+    uv = [[0.0, 0.0], [0.25, 0.0], [0.0, 0.5]]
+    painted_mesh = g.mesh(tri, np.array([[0, 1, 2]]), painted, "painted", uv=uv)
     glow_mesh = g.mesh(tri + [0, 0, 0.5], np.array([[0, 1, 2]]), glow, "glow")
     sun = g.light({"type": "directional", "name": "sun", "color": [1.0, 0.9, 0.8], "intensity": 3.0})
     bulb = g.light(

@@ -36,12 +36,14 @@ import numpy as np
 from worker.scene import (
     ALBEDO_MAX,
     DEFAULT_ALBEDO,
+    MAX_TEXTURE_SIZE,
     DirectionalLight,
     Material,
     PointLight,
     Scene,
     SceneError,
     SpotLight,
+    Texture,
 )
 from worker.settings import (
     apply_settings,
@@ -84,11 +86,15 @@ class _Parts:
     lights: list = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     vertex_count: int = 0
+    textures: list[Texture] = field(default_factory=list)
+    uv: list[np.ndarray] = field(default_factory=list)  # float64 (m, 3, 2) blocks, zeros where unused
+    uv_missing: set[int] = field(default_factory=set)  # textured materials with faces that lack UVs
 
-    def add(self, vertices: np.ndarray, faces: np.ndarray, material: int | np.ndarray) -> None:
+    def add(self, vertices: np.ndarray, faces: np.ndarray, material, uv: np.ndarray | None = None) -> None:
         self.vertices.append(vertices)
         self.faces.append(faces + self.vertex_count)
         self.face_material.append(np.broadcast_to(np.asarray(material, dtype=np.int64), (len(faces),)))
+        self.uv.append(np.zeros((len(faces), 3, 2)) if uv is None else uv)
         self.vertex_count += len(vertices)
 
 
@@ -180,17 +186,28 @@ def _finish(parts: _Parts) -> Scene:
         raise SceneError(
             "file", f"the scene has no triangles of non-zero area (all {dropped} are degenerate)"
         )
+    uv = np.concatenate(parts.uv)
     if dropped:
         warnings.append(f"dropped {dropped} zero-area triangle{'s' if dropped > 1 else ''}")
-        faces, face_material = faces[keep], face_material[keep]
-    # keep only the vertices and materials that faces use, in their original order
+        faces, face_material, uv = faces[keep], face_material[keep], uv[keep]
+    # keep only the vertices, materials and textures that faces use, in their original order
     used_v, faces = np.unique(faces, return_inverse=True)
     used_m, face_material = np.unique(face_material, return_inverse=True)
+    for i in sorted(parts.uv_missing):
+        if parts.materials[i].texture is not None and i in used_m:
+            warnings.append(
+                f"material {parts.materials[i].name!r}: faces without texture coordinates, mean albedo used"
+            )
+        parts.materials[i].texture = None
     materials = [parts.materials[i] for i in used_m]
+    used_t = sorted({m.texture for m in materials if m.texture is not None})
     for m in materials:
         m.albedo = np.minimum(np.asarray(m.albedo, dtype=np.float64), ALBEDO_MAX)
         m.emission = np.asarray(m.emission, dtype=np.float64)
+        m.texture = None if m.texture is None else used_t.index(m.texture)
     return Scene(
+        textures=[parts.textures[t] for t in used_t],
+        face_uv=uv.astype(np.float32) if used_t else None,
         vertices=np.ascontiguousarray(vertices[used_v], dtype=np.float64),
         faces=faces.reshape(-1, 3).astype(np.int32),
         face_material=face_material.astype(np.int32),
@@ -386,7 +403,9 @@ class _Gltf:
         self.binary = binary
         self.resolve = resolve
         self._buffers: dict[int, bytes] = {}
-        self._image_means: dict[tuple[int, bool], np.ndarray] = {}
+        self._images: dict[int, np.ndarray] = {}
+        self._textures: dict[tuple, int] = {}
+        self.uv_spec: dict[int, tuple[int, np.ndarray]] = {}  # glTF material → (TEXCOORD set, 3×3 transform)
         self.material_index: dict[int | None, int] = {}
         self.parts = _Parts()
 
@@ -510,13 +529,20 @@ class _Gltf:
             pbr.get("baseColorFactor", [1, 1, 1, 1]), f"{f}.pbrMetallicRoughness.baseColorFactor", 4, 0.0, 1.0
         )
         albedo = factor[:3].copy()
+        texture = None
         if "baseColorTexture" in pbr:
-            albedo *= self._texture_mean(
-                pbr["baseColorTexture"], f"{f}.pbrMetallicRoughness.baseColorTexture"
-            )
+            info = pbr["baseColorTexture"]
+            f_tex = f"{f}.pbrMetallicRoughness.baseColorTexture"
+            linear = self._texture_image(info, f_tex)
+            if linear is not None:
+                albedo *= linear.reshape(-1, 3).mean(axis=0)
+                texture = self._albedo_texture(info, linear)
+                self.uv_spec[index] = _uv_transform(info, f_tex)
         emission = check_colour(mat.get("emissiveFactor", [0, 0, 0]), f"{f}.emissiveFactor")
         if "emissiveTexture" in mat and emission.any():
-            emission = emission * self._texture_mean(mat["emissiveTexture"], f"{f}.emissiveTexture")
+            linear = self._texture_image(mat["emissiveTexture"], f"{f}.emissiveTexture")
+            if linear is not None:
+                emission = emission * linear.reshape(-1, 3).mean(axis=0)
         strength = _obj(_obj(mat, "extensions", f), "KHR_materials_emissive_strength", f"{f}.extensions").get(
             "emissiveStrength", 1.0
         )
@@ -532,9 +558,10 @@ class _Gltf:
         unique, k = name, 1
         while unique in taken:
             unique, k = f"{name}.{k}", k + 1
-        return Material(unique, np.minimum(albedo, ALBEDO_MAX), emission, double_sided)
+        return Material(unique, np.minimum(albedo, ALBEDO_MAX), emission, double_sided, texture)
 
-    def _texture_mean(self, info, f: str) -> np.ndarray:
+    def _texture_image(self, info, f: str) -> np.ndarray | None:
+        """Linear float64 (H, W, 3) image of a textureInfo (None: the texture names no image)."""
         if not isinstance(info, dict):
             raise SceneError(f, "must be an object")
         tex = self.item("textures", info.get("index"), f"{f}.index")
@@ -544,15 +571,29 @@ class _Gltf:
                 "source", source
             )
         if source is None:
-            return np.ones(3)
+            return None
         self.item("images", source, f"textures[{info.get('index')}].source")
-        srgb = True  # base colour and emissive textures are both sRGB-encoded (glTF 2.0 §3.9)
-        key = (source, srgb)
-        if key not in self._image_means:
-            self._image_means[key] = self._image_mean(source, srgb)
-        return self._image_means[key]
+        if source not in self._images:
+            self._images[source] = self._decode(source)
+        return self._images[source]
 
-    def _image_mean(self, index, srgb: bool) -> np.ndarray:
+    def _albedo_texture(self, info: dict, linear: np.ndarray) -> int:
+        """Index into parts.textures of the texture `info` names, with its sampler's wrap modes."""
+        tex = self.item("textures", info.get("index"), "texture")
+        wrap = ("repeat", "repeat")
+        if tex.get("sampler") is not None:
+            sampler = self.item("samplers", tex["sampler"], f"textures[{info['index']}].sampler")
+            wrap = (
+                _WRAP.get(sampler.get("wrapS", 10497), "repeat"),
+                _WRAP.get(sampler.get("wrapT", 10497), "repeat"),
+            )
+        key = (info["index"], wrap)
+        if key not in self._textures:
+            self.parts.textures.append(albedo_texture(linear, *wrap))
+            self._textures[key] = len(self.parts.textures) - 1
+        return self._textures[key]
+
+    def _decode(self, index) -> np.ndarray:
         img = self.item("images", index, "texture.source")
         f = f"images[{index}]"
         if "bufferView" in img:
@@ -563,7 +604,8 @@ class _Gltf:
         else:
             raise SceneError(f, "has neither a bufferView nor a uri")
         label = str(img.get("name") or img.get("mimeType") or "image")
-        return image_mean(raw, f, label, srgb)
+        # base colour and emissive textures are both sRGB-encoded (glTF 2.0 §3.9)
+        return decode_image(raw, f, label)
 
 
 def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
@@ -573,25 +615,57 @@ def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
 _SRGB_LUT = _srgb_to_linear(np.arange(256) / 255.0)
 
 
-def image_mean(raw: bytes, field_name: str, label: str, srgb: bool = True) -> np.ndarray:
-    """Mean linear RGB, float64 (3,), of an encoded image (PNG, JPEG, WebP... whatever pillow reads)."""
+def decode_image(raw: bytes, field_name: str, label: str) -> np.ndarray:
+    """Linear RGB float64 (H, W, 3) of an sRGB-encoded image (PNG, JPEG, WebP: whatever pillow reads)."""
     from PIL import Image
 
     try:
         with Image.open(io.BytesIO(raw)) as im:
             im.load()
             if im.mode.startswith("I"):  # 16-bit greyscale
-                grey = np.asarray(im, dtype=np.float64) / 65535.0
-                values = np.repeat(grey.reshape(-1, 1), 3, axis=1)
-                values = _srgb_to_linear(values) if srgb else values
+                grey = _srgb_to_linear(np.asarray(im, dtype=np.float64) / 65535.0)
+                values = np.repeat(grey[..., None], 3, axis=2)
             else:
-                rgb = np.asarray(im.convert("RGB"), dtype=np.uint8).reshape(-1, 3)
-                values = _SRGB_LUT[rgb] if srgb else rgb / 255.0
+                values = _SRGB_LUT[np.asarray(im.convert("RGB"), dtype=np.uint8)]
     except Exception as exc:  # pillow raises many types for bad data; all mean "cannot decode"
         raise SceneError(field_name, f"could not decode {label}: {exc}") from exc
-    if len(values) == 0:
+    if values.size == 0:
         raise SceneError(field_name, f"{label} has no pixels")
-    return values.mean(axis=0)
+    return values
+
+
+def albedo_texture(linear: np.ndarray, wrap_s: str = "repeat", wrap_t: str = "repeat") -> Texture:
+    """A `Texture` of a linear image: box-filtered to at most MAX_TEXTURE_SIZE a side, divided by its mean."""
+    from PIL import Image
+
+    h, w = linear.shape[:2]
+    scale = max(h, w) / MAX_TEXTURE_SIZE
+    if scale > 1:
+        size = (max(1, round(w / scale)), max(1, round(h / scale)))
+        channels = [
+            Image.fromarray(linear[..., c].astype(np.float32), "F").resize(size, Image.BOX) for c in range(3)
+        ]
+        linear = np.stack([np.asarray(c, dtype=np.float64) for c in channels], axis=2)
+    mean = linear.reshape(-1, 3).mean(axis=0)
+    image = np.where(mean > 0, linear / np.where(mean > 0, mean, 1.0), 0.0)
+    return Texture(image.astype(np.float32), wrap_s, wrap_t)
+
+
+_WRAP = {10497: "repeat", 33071: "clamp", 33648: "mirror"}
+
+
+def _uv_transform(info: dict, f: str) -> tuple[int, np.ndarray]:
+    """(TEXCOORD set, 3×3 matrix) of a textureInfo, with KHR_texture_transform (offset · rotation · scale)."""
+    ext = _obj(_obj(info, "extensions", f), "KHR_texture_transform", f"{f}.extensions")
+    fe = f"{f}.extensions.KHR_texture_transform"
+    texcoord = _count(ext, "texCoord", fe, _count(info, "texCoord", f, 0))
+    offset = check_vector(ext.get("offset", [0, 0]), f"{fe}.offset", 2)
+    rotation = check_number(ext.get("rotation", 0.0), f"{fe}.rotation")
+    scale = check_vector(ext.get("scale", [1, 1]), f"{fe}.scale", 2)
+    c, s = math.cos(rotation), math.sin(rotation)
+    t = np.array([[1, 0, offset[0]], [0, 1, offset[1]], [0, 0, 1.0]])
+    r = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]])
+    return texcoord, t @ r @ np.diag([scale[0], scale[1], 1.0])
 
 
 def _node_matrix(node: dict, f: str) -> np.ndarray:
@@ -749,8 +823,28 @@ def _add_mesh(g: _Gltf, mesh_index, world: np.ndarray, f: str) -> int:
         if flip:
             faces = faces[:, [0, 2, 1]]
         world_pos = pos @ linear.T + world[:3, 3]
-        g.parts.add(world_pos, faces, g.material(prim.get("material")))
+        material = g.material(prim.get("material"))
+        g.parts.add(world_pos, faces, material, _primitive_uv(g, prim, attrs, faces, len(pos), material, fp))
     return skipped
+
+
+def _primitive_uv(g: _Gltf, prim: dict, attrs: dict, faces: np.ndarray, n: int, material: int, fp: str):
+    """Per-corner UVs (m, 3, 2) of a primitive whose material has a texture, else None."""
+    spec = g.uv_spec.get(prim.get("material"))
+    if spec is None:
+        return None
+    texcoord, transform = spec
+    key = f"TEXCOORD_{texcoord}"
+    if key not in attrs:
+        g.parts.uv_missing.add(material)
+        return None
+    uv = np.asarray(g.accessor(attrs[key], f"{fp}.attributes.{key}"), dtype=np.float64)
+    if uv.shape != (n, 2):
+        raise SceneError(f"{fp}.attributes.{key}", f"must be VEC2 with one entry per vertex ({n})")
+    if not np.isfinite(uv).all():
+        raise SceneError(f"{fp}.attributes.{key}", "holds a non-finite texture coordinate")
+    uv = uv @ transform[:2, :2].T + transform[:2, 2]
+    return uv[faces]
 
 
 def _gltf_light(light, world: np.ndarray, f: str):
@@ -818,7 +912,9 @@ def _floats(tokens: list[str], n: int, where: str) -> np.ndarray:
 def _read_obj(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
     text = data.decode("utf-8", errors="replace")
     vertices: list[np.ndarray] = []
+    texcoords: list[np.ndarray] = []
     faces: list[tuple[int, int, int]] = []
+    face_texcoords: list[tuple[int, int, int]] = []  # vt indices of each face's corners, -1 where none
     face_material: list[int] = []
     positive_refs: list[tuple[int, int]] = []  # (largest positive index, line) to check once all v are read
     material_ids: dict[str | None, int] = {}
@@ -829,30 +925,28 @@ def _read_obj(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
         where = f"{name}:{number}"
         if keyword == "v":
             vertices.append(_floats(rest.split(), 3, where))
+        elif keyword == "vt":
+            tokens = rest.split()
+            texcoords.append(_floats(tokens[:2] if len(tokens) > 1 else tokens + ["0"], 2, where))
         elif keyword == "f":
             refs = rest.split()
             if len(refs) < 3:
                 raise SceneError(where, "a face needs at least 3 vertices")
-            count = len(vertices)
-            corners = []
+            corners, tcs = [], []
             for ref in refs:
-                head = ref.split("/", 1)[0]
-                try:
-                    i = int(head)
-                except ValueError as exc:
-                    raise SceneError(where, f"bad vertex reference {ref!r}") from exc
-                if i == 0:
-                    raise SceneError(where, "vertex index 0 (OBJ indices start at 1)")
-                if i < 0:  # relative to the vertices read so far
-                    if -i > count:
-                        raise SceneError(where, f"relative index {i} reaches before the first vertex")
-                    corners.append(count + i)
-                else:
-                    corners.append(i - 1)
-                    positive_refs.append((i, number))
+                head, _, tail = ref.partition("/")
+                i = _obj_index(head, len(vertices), where, ref)
+                corners.append(i)
+                if i >= len(vertices):
+                    positive_refs.append((i + 1, number))
+                vt = tail.partition("/")[0]
+                tcs.append(_obj_index(vt, len(texcoords), where, ref) if vt else -1)
+            if any(t >= len(texcoords) for t in tcs):
+                raise SceneError(where, f"texture coordinate index past the {len(texcoords)} read so far")
             mid = material_ids.setdefault(current, len(material_ids))
             for k in range(1, len(corners) - 1):
                 faces.append((corners[0], corners[k], corners[k + 1]))
+                face_texcoords.append((tcs[0], tcs[k], tcs[k + 1]))
                 face_material.append(mid)
         elif keyword == "usemtl":
             current = rest.strip()
@@ -880,12 +974,32 @@ def _read_obj(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
         parts.warnings.append(
             f"no MTL file found for {name}: every material gets the default albedo {DEFAULT_ALBEDO}"
         )
-    parts.add(
-        np.array(vertices).reshape(-1, 3),
-        np.array(faces, dtype=np.int64).reshape(-1, 3),
-        np.array(face_material),
-    )
+    fm = np.array(face_material)
+    uv = None
+    if parts.textures:
+        # OBJ's v grows upwards from the image's bottom; Scene.face_uv is glTF's (down from the top)
+        table = np.concatenate([np.array(texcoords).reshape(-1, 2), np.zeros((1, 2))]) * [1, -1] + [0, 1]
+        tc = np.array(face_texcoords, dtype=np.int64).reshape(-1, 3)
+        uv = table[tc]  # -1 picks the padding row; those faces are caught below
+        textured = np.array([m.texture is not None for m in parts.materials])[fm]
+        parts.uv_missing.update(int(m) for m in np.unique(fm[textured & (tc < 0).any(axis=1)]))
+    parts.add(np.array(vertices).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3), fm, uv)
     return parts
+
+
+def _obj_index(token: str, count: int, where: str, ref: str) -> int:
+    """0-based index of an OBJ reference: positive from 1, negative relative to the `count` read so far."""
+    try:
+        i = int(token)
+    except ValueError as exc:
+        raise SceneError(where, f"bad vertex reference {ref!r}") from exc
+    if i == 0:
+        raise SceneError(where, "vertex index 0 (OBJ indices start at 1)")
+    if i < 0:
+        if -i > count:
+            raise SceneError(where, f"relative index {i} reaches before the first vertex")
+        return count + i
+    return i - 1
 
 
 def _read_mtl_libraries(libraries: list[str], resolve: Resolver | None, parts: _Parts) -> tuple[dict, bool]:
@@ -938,17 +1052,22 @@ def _read_mtl(
             if data is None:
                 parts.warnings.append(f"{where}: texture {texture!r} is not in the upload, ignored")
                 continue
-            current[keyword] = image_mean(data, where, texture, srgb=True)
+            linear = decode_image(data, where, texture)
+            current[keyword] = linear.reshape(-1, 3).mean(axis=0)
+            if keyword == "map_kd":
+                parts.textures.append(albedo_texture(linear))
+                current["texture"] = len(parts.textures) - 1
     out = {}
     for mat_name, v in raw.items():
         albedo = v.get("kd", np.ones(3) if "map_kd" in v else np.full(3, DEFAULT_ALBEDO)) * v.get(
             "map_kd", 1.0
         )
         emission = v.get("ke", np.ones(3) if "map_ke" in v else np.zeros(3)) * v.get("map_ke", 1.0)
+        texture = v.get("texture")
         # OBJ has no sidedness: surfaces are two-sided, emitters emit from their front only, as area
         # lights do in MTL-driven renderers (the Cornell box's light faces down, 1 cm under the ceiling)
         out[mat_name] = Material(
-            mat_name, np.minimum(albedo, ALBEDO_MAX), emission, double_sided=not emission.any()
+            mat_name, np.minimum(albedo, ALBEDO_MAX), emission, not emission.any(), texture
         )
     return out
 

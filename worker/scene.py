@@ -36,6 +36,28 @@ class Material:
     albedo: np.ndarray  # float64 (3,) diffuse reflectance in [0, ALBEDO_MAX]
     emission: np.ndarray  # float64 (3,) radiance W/m²/sr, emitted from the front face (both if double_sided)
     double_sided: bool = True
+    texture: int | None = None  # index into Scene.textures: albedo varies over the surface around `albedo`
+
+
+#: Albedo textures are box-filtered down to at most this many texels a side: irradiance integrates
+#: over the hemisphere, so detail finer than this never shows in a probe (bench/texture_lookup.py).
+MAX_TEXTURE_SIZE = 256
+WRAP_MODES = ("repeat", "clamp", "mirror")
+
+
+@dataclass
+class Texture:
+    """A material's albedo texture for per-hit lookup (`worker.surface`).
+
+    image : float32 (H, W, 3), linear texel colour divided by the texture's mean per channel (0 where
+            that mean is 0), so the albedo at a hit is `Material.albedo × image(uv)` and its average
+            over the texture is the material's albedo. Row 0 is the image's top (v = 0, glTF's UVs).
+    wrap_s, wrap_t : one of WRAP_MODES, glTF's sampler modes (REPEAT, CLAMP_TO_EDGE, MIRRORED_REPEAT).
+    """
+
+    image: np.ndarray
+    wrap_s: str = "repeat"
+    wrap_t: str = "repeat"
 
 
 @dataclass
@@ -87,6 +109,9 @@ class Scene:
 
     Degenerate (zero-area) triangles are already dropped by the loader and counted in `warnings`.
     `lights` holds punctual lights and the sun (a DirectionalLight with angular_diameter_deg > 0 is the sun).
+    textures: albedo textures that materials point at; face_uv: float32 (F, 3, 2) texture coordinates of
+    each face's corners (glTF convention: u right, v down from the image's top-left), or None when no
+    material has a texture; only the faces of textured materials use theirs.
     """
 
     vertices: np.ndarray
@@ -96,6 +121,8 @@ class Scene:
     lights: list[PointLight | SpotLight | DirectionalLight] = field(default_factory=list)
     sky: Sky = field(default_factory=Sky)
     warnings: list[str] = field(default_factory=list)
+    textures: list[Texture] = field(default_factory=list)
+    face_uv: np.ndarray | None = None
 
     @property
     def triangle_count(self) -> int:
@@ -130,12 +157,17 @@ class Scene:
         }
         if self.sky.image is not None:
             tensors["sky_image"] = np.ascontiguousarray(self.sky.image, dtype="<f4")
+        if self.face_uv is not None:
+            tensors["face_uv"] = np.ascontiguousarray(self.face_uv, dtype="<f4")
+        for i, texture in enumerate(self.textures):
+            tensors[f"texture_{i}"] = np.ascontiguousarray(texture.image, dtype="<f4")
         header = {
             "format": SCENE_FORMAT,
             "materials": [_fields_to_json(m) for m in self.materials],
             "lights": [_light_to_json(light) for light in self.lights],
             "sky": _fields_to_json(self.sky, skip=("image",)),
             "warnings": list(self.warnings),
+            "textures": [_fields_to_json(t, skip=("image",)) for t in self.textures],
         }
         text = json.dumps(header, sort_keys=True, separators=(",", ":"), allow_nan=False)
         return save(tensors, metadata={"probebake_scene": text})
@@ -165,7 +197,16 @@ class Scene:
             raise SceneError("scene", "face_material must have one entry per face")
         image = tensors.get("sky_image")
         sky = _fields_from_json(Sky, header["sky"], image=None if image is None else image.astype(np.float32))
+        textures = [
+            _fields_from_json(Texture, t, image=tensors[f"texture_{i}"].astype(np.float32))
+            for i, t in enumerate(header.get("textures", []))
+        ]
+        face_uv = tensors.get("face_uv")
+        if face_uv is not None and face_uv.shape != (faces.shape[0], 3, 2):
+            raise SceneError("scene", "face_uv must have shape (F, 3, 2)")
         return cls(
+            textures=textures,
+            face_uv=None if face_uv is None else face_uv.astype(np.float32),
             vertices=vertices.astype(np.float64),
             faces=faces.astype(np.int32),
             face_material=face_material.astype(np.int32),

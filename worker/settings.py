@@ -267,7 +267,8 @@ def apply_settings(scene: Scene, parsed: SceneSettings) -> None:
                 f"settings.materials.{name}", f"the scene has no material of that name (it has: {known})"
             )
         for i in by_name[name]:
-            if override.albedo is not None:
+            if override.albedo is not None:  # a flat albedo replaces the texture too
                 scene.materials[i].albedo = override.albedo.copy()
+                scene.materials[i].texture = None
             if override.emission is not None:
                 scene.materials[i].emission = override.emission.copy()
