@@ -52,6 +52,7 @@ from worker.sampling import (
 )
 from worker.scene import Scene
 from worker.sky import sky_radiance
+from worker.surface import SurfaceAlbedo
 from worker.tracer import Tracer
 
 #: Adaptive sampling looks at its error estimate only after this many rounds: fewer make the
@@ -84,6 +85,7 @@ class BakeContext:
     punctual          : point and spot lights; directional : directional lights and suns
     sky               : radiance of escaping directions, (n, 3) unit → (n, 3) float64
     sky_is_black      : skip sky lookups entirely
+    surface           : per-hit albedo of textured faces, or None (then `face_albedo` is exact)
     """
 
     tracer: Tracer
@@ -96,6 +98,7 @@ class BakeContext:
     directional: DirectionalLights
     sky: Callable[[np.ndarray], np.ndarray]
     sky_is_black: bool
+    surface: SurfaceAlbedo | None = None
 
     @classmethod
     def from_scene(cls, scene: Scene) -> BakeContext:
@@ -133,6 +136,7 @@ class BakeContext:
             directional=directional,
             sky=lambda dirs: sky_radiance(sky, dirs),
             sky_is_black=sky.type == "black",
+            surface=SurfaceAlbedo.from_scene(scene),
         )
 
 
@@ -378,6 +382,8 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf,
         if len(live) == 0:
             break
         albedo = ctx.face_albedo[face]
+        if ctx.surface is not None:  # textured faces: the texel under the hit, not the texture's mean
+            albedo = ctx.surface.modulate(face, point, albedo)
         u = hash_uniforms(ray_key[live], ray_counter[live], _S_BOUNCE + bounce, 7)
         f_beta = beta * albedo / np.pi  # throughput × BRDF
 

@@ -78,7 +78,11 @@ class SurfaceAlbedo:
 
     def albedo(self, face: np.ndarray, point: np.ndarray) -> np.ndarray:
         """float64 (n, 3) albedo of faces `face` (n,) at world points `point` (n, 3) on them."""
-        out = self.face_albedo[face]
+        return self.modulate(face, point, self.face_albedo[face])
+
+    def modulate(self, face: np.ndarray, point: np.ndarray, albedo: np.ndarray) -> np.ndarray:
+        """`albedo` float (n, 3) of faces `face` (n,) with textured faces' texture at `point` applied."""
+        out = np.array(albedo, dtype=np.float64)
         tex = self.face_texture[face]
         for t in np.unique(tex[tex >= 0]):
             sel = np.flatnonzero(tex == t)
