@@ -49,7 +49,7 @@ class ProgressDisplay:
 
         bar = self._bars.get(name)
         if bar is None:
-            bar = tqdm(total=total, desc=name, unit="batch", file=self._stream, position=len(self._bars),
+            bar = tqdm(total=total, desc=name, unit="probe", file=self._stream, position=len(self._bars),
                        leave=True, dynamic_ncols=True)
             self._bars[name] = bar
         bar.total = total

@@ -34,7 +34,7 @@ def scene_files(tmp_path: Path) -> tuple[Path, Path]:
     return write_scene(tmp_path / "scene"), settings
 
 
-def test_bake_without_url_writes_a_volume_that_inspect_and_sample_read(tmp_path, scene_files):
+def test_bake_without_url_writes_a_volume_that_inspect_and_sample_read(tmp_path, scene_files, capsys):
     scene, settings = scene_files
     result = probebake("bake", str(scene), "--settings", str(settings), "--grid", "-1,0,-1:1,1,1:1,1,1",
                        *quality_args(), "-o", "out.lpv", cwd=tmp_path)
@@ -48,6 +48,12 @@ def test_bake_without_url_writes_a_volume_that_inspect_and_sample_read(tmp_path,
     assert summary["probes"] == 8 and summary["valid"] == 8
     assert summary["bounds"] == {"min": [-1.0, 0.0, -1.0], "max": [1.0, 1.0, 1.0]}
     assert summary["metadata"]["format"] == "probebake.lpv"
+
+    from client.cli import main
+
+    assert main(["inspect", str(tmp_path / "out.lpv")]) == 0
+    human = capsys.readouterr().out
+    assert "8 probes (8 valid" in human and "sh_basis" in human and "meep-l2-cs" in human
 
     sampled = probebake("sample", "out.lpv", "0", "0.5", "0", "--normal", "1", "0", "0", "--json", cwd=tmp_path)
     assert sampled.returncode == 0, sampled.stderr

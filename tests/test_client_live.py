@@ -104,6 +104,38 @@ def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_
         proxy.close()
 
 
+def test_async_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_service, tmp_path):
+    service = live_service()
+    proxy = CuttingProxy(service.port)
+
+    async def follow() -> tuple[list[int], list[int]]:
+        async with AsyncClient(proxy.url) as pb:
+            scene = await pb.upload_scene(write_scene(tmp_path / "box", BOX_OBJ, "box.obj"), settings=BOX_LIGHT)
+            bake = await pb.bake(scene, {"grid": BOX_GRID}, {"preset": "draft", "rays_per_probe": 1024})
+
+            async def keep_cutting():
+                while True:
+                    await asyncio.sleep(0.3)
+                    proxy.cut()
+
+            cutter = asyncio.create_task(keep_cutting())
+            try:
+                ids = [event.id async for event in bake.events()]
+            finally:
+                cutter.cancel()
+        async with AsyncClient(service.url) as direct:
+            replay = [event.id async for event in (await direct.get_bake(bake.id)).events()]
+        return ids, replay
+
+    try:
+        ids, replay = asyncio.run(follow())
+    finally:
+        proxy.close()
+    assert any("last-event-id" in r.lower() for r in proxy.requests)
+    assert_contiguous(ids)
+    assert ids == replay
+
+
 @pytest.mark.slow
 def test_events_survive_a_service_killed_and_restarted_mid_bake(live_service, tmp_path):
     service = live_service()
