@@ -140,8 +140,8 @@ def irradiance_paired(coeffs, normals) -> np.ndarray:
 # E(n) = a + b·n + nᵀ Q n with Q symmetric and traceless (band 0 → a, band 1 → b, band 2 → Q), so its
 # minimum over all normals is a trust-region subproblem with a closed dual: for every μ ≤ λ_min(Q),
 # g(μ) = a + μ − ¼ Σ_k β_k² / (λ_k − μ) (β = b in Q's eigenbasis) is a lower bound of min E, and the
-# maximum of g is min E itself (strong duality of the S-lemma). Bisection on g' gives the exact
-# minimum, with every iterate a certified lower bound: no sampling of normals can miss a dip.
+# maximum of g is min E itself (strong duality of the S-lemma). Newton on the secular equation gives
+# the exact minimum, every iterate a certified lower bound: no sampling of normals can miss a dip.
 #
 # Sloan, "Deringing Spherical Harmonics" (SIGGRAPH Asia 2017): multiplying band l by a window h_l
 # shrinks the ringing lobes that make L2 irradiance negative, without any rotation. We use the
@@ -150,7 +150,7 @@ def irradiance_paired(coeffs, normals) -> np.ndarray:
 # monotonically in σ, so the L2 change grows with σ and the smallest σ that makes the irradiance
 # non-negative is the least change the window family allows; it is found per probe by bisection.
 
-_MU_ITERATIONS = 52  # bisection on the dual: the interval |b|/2 shrinks to float64 resolution
+_MU_ITERATIONS = 12  # Newton steps: 10 reach float64 precision on 100k random and near-hard-case probes
 DERING_ITERATIONS = 32  # σ to 2e-10: far below float32 storage precision
 
 
@@ -196,24 +196,30 @@ def _quadratic_form(c: np.ndarray):
 
 
 def _sphere_min(lam: np.ndarray, beta: np.ndarray) -> np.ndarray:
-    """min over |y| = 1 of Σ λ_k y_k² + β_k y_k, λ ascending (..., 3), β (..., 3); a lower bound ≤ 1e-15."""
+    """min over |y| = 1 of Σ λ_k y_k² + β_k y_k, λ ascending (..., 3), β (..., 3).
+
+    Newton on ψ(μ) = 1/‖y(μ)‖ − 1, ‖y(μ)‖² = Σ β_k² / (4(λ_k − μ)²) (Moré & Sorensen 1983): ψ is
+    concave and decreasing for μ < λ_min, so after the first step the iterates approach the root
+    from the right, quadratically. Every μ < λ_min gives the lower bound
+    g(μ) = μ − Σ β_k² / (4(λ_k − μ)), equal to the minimum at the root. In the hard case (no root
+    below λ_min) μ is held just below λ_min, where g is the exact minimum.
+    """
     lam_min = lam[..., 0]
-    lo = lam_min - 0.5 * np.sqrt(np.sum(beta * beta, axis=-1))  # here Σ β²/(4(λ−μ)²) ≤ 1
-    hi = lam_min.copy()
     b2 = 0.25 * beta * beta
-
-    def slack(mu):  # −g'(μ) = Σ β²/(4(λ−μ)²) − 1, increasing on μ < λ_min
-        gap = lam - mu[..., None]
-        return np.sum(np.divide(b2, gap * gap, out=np.zeros_like(gap), where=gap > 0.0), axis=-1) - 1.0
-
+    # μ must stay strictly below λ_min for the bound to hold, unless β = 0 (then min = λ_min exactly).
+    top = np.where(np.any(b2 > 0.0, axis=-1), np.nextafter(lam_min, -np.inf), lam_min)
+    mu = np.minimum(lam_min - np.sqrt(np.sum(b2, axis=-1)), top)  # ‖y(μ)‖ ≤ 1: left of the root
     for _ in range(_MU_ITERATIONS):
-        mid = 0.5 * (lo + hi)
-        below = slack(mid) <= 0.0
-        lo = np.where(below, mid, lo)
-        hi = np.where(below, hi, mid)
-    gap = lam - lo[..., None]
-    terms = np.divide(b2, gap, out=np.zeros_like(gap), where=gap > 0.0)
-    return lo - np.sum(terms, axis=-1)
+        gap = lam - mu[..., None]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # β = 0: no step
+            s = np.sum(b2 / (gap * gap), axis=-1)
+            ds = np.sum(2.0 * b2 / (gap * gap * gap), axis=-1)
+            step = (1.0 - np.sqrt(s)) * 2.0 * s / ds  # −ψ/ψ', ψ' = −½ s^-3/2 ds
+        mu = np.minimum(np.where(np.isfinite(step), mu + step, mu), top)
+    gap = lam - mu[..., None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        terms = np.where(b2 > 0.0, b2 / gap, 0.0)
+    return mu - np.sum(terms, axis=-1)
 
 
 def min_irradiance(coeffs) -> np.ndarray:

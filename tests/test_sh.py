@@ -273,3 +273,17 @@ def test_the_shader_constants_in_the_docs_are_a_hat_times_the_basis_constants():
         for digits, value in folded.items():
             assert digits in text, (page, digits)
             assert abs(float(digits) - value) < 5e-10
+
+
+@pytest.mark.parametrize("bz", [0.0, 0.3, 1.0, -2.5, 12.0])
+def test_min_irradiance_in_the_degenerate_hard_case_matches_the_closed_form(bz):
+    # E(n) = a + bz·z + q·(3z² − 1): Q's smallest eigenvalue is double and b is orthogonal to its
+    # eigenvectors (the trust-region "hard case" for small bz). On the sphere the minimum is over z alone.
+    a, q = 2.0, 0.4
+    c = np.zeros((9, 1))
+    c[0, 0] = a / (np.pi * sh.Y00)
+    c[2, 0] = bz / (2 * np.pi / 3 * sh.Y1)
+    c[6, 0] = q / (np.pi / 4 * sh.Y20)
+    z = np.clip(-bz / (6 * q), -1.0, 1.0)
+    expected = min(a + bz * z + q * (3 * z * z - 1), a + abs(bz) * -1 + 2 * q)
+    np.testing.assert_allclose(sh.min_irradiance(c)[0], expected, rtol=0, atol=1e-12)
