@@ -47,6 +47,11 @@ def test_upload_bake_follow_download_and_sample_give_pi_under_a_uniform_sky(live
 
         volume = Volume.load(files.volume)
         assert volume.positions.shape == (8, 3) and volume.sh.shape == (8, 9, 3)
+        assert volume.flags.shape == (8,) and volume.error.shape == (8,)
+        local_textures = volume.textures()
+        assert set(local_textures) == set(files.textures)
+        for name, texture in local_textures.items():
+            assert texture.data == files.textures[name].read_bytes(), f"{name} differs from the service's"
         points = np.array([[0.0, 0.5, 0.0], [0.3, 0.2, -0.4]])
         normals = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
         local = volume.sample(points, normals)
