@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import select
+import signal
 import socket
 import time
 
@@ -270,3 +272,60 @@ def test_a_declared_oversized_upload_is_refused_before_its_body_is_read(live_ser
     assert answer.startswith(b"HTTP/1.1 413")
     body = json.loads(raw)
     assert body["limit"] == "max_upload_bytes" and body["field"] == "file"
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        with open(f"/proc/{pid}/task/{pid}/children") as f:
+            return [int(p) for p in f.read().split()]
+    except FileNotFoundError:
+        return []
+
+
+@pytest.mark.slow
+def test_a_bake_killed_mid_way_resumes_after_restart_with_continuing_event_ids(live_service):
+    from lightprobes.volume import read_volume
+
+    service = live_service()
+    client = api(service)
+    scene = upload_floor(client)
+    layout = {"grid": {"min": [-0.5, 0.1, -0.5], "max": [0.5, 0.6, 0.5], "resolution": [2, 2, 2]}}
+    quality = {"preset": "draft", "rays_per_probe": 32768, "depth_resolution": 4}
+    bake = start_bake(client, scene, quality=quality, layout=layout)
+    path = f"/v1/bakes/{bake}/events"
+    before = []
+    with client.stream("GET", path) as response:
+        for event in sse_events(response.iter_lines()):
+            if "id" in event:
+                event.pop("retry", None)
+                before.append(event)
+                data = json.loads(event["data"])
+                if data.get("stage") == "irradiance" and data["done"] > 0:
+                    break
+    stored_before_kill = json.loads(before[-1]["data"])["done"]
+    workers = _children(service.process.pid)
+    service.kill()
+    for pid in workers:  # the pool's processes die with their parent's pipes; make sure of it
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    service.start()
+    after = read_events(client, path, headers={"Last-Event-ID": before[-1]["id"]})
+    full = read_events(client, path)
+    assert before + after == full
+    assert [int(e["id"]) for e in full] == list(range(1, len(full) + 1))
+    done = json.loads(full[-1]["data"])
+    assert full[-1]["event"] == "done" and done["status"] == "succeeded", done
+    resumed = [json.loads(e["data"]) for e in after if "resumed" in json.loads(e["data"]).get("message", "")]
+    assert resumed and resumed[0]["stage"] == "irradiance" and resumed[0]["done"] >= stored_before_kill
+    # the resumed bake holds the same numbers as one that ran without interruption
+    again = start_bake(client, scene, quality=quality, layout=layout)
+    read_events(client, f"/v1/bakes/{again}/events")
+    volumes = []
+    for bake_id in (bake, again):
+        file = service.data_dir.parent / f"{bake_id}.lpv"
+        file.write_bytes(client.get(f"/v1/bakes/{bake_id}/volume").content)
+        volumes.append(read_volume(file))
+    np.testing.assert_array_equal(volumes[0].probe_sh, volumes[1].probe_sh)
+    np.testing.assert_array_equal(volumes[0].probe_depth, volumes[1].probe_depth)

@@ -43,7 +43,14 @@ async def stream_bake_events(bake: OwnedBake, service: ServiceDep,
                 seq = row.seq
                 if row.kind == "done":
                     return
-            if not rows and not await sub.wait(service.settings.sse_ping_seconds):
+            if rows:
+                continue
+            if service.store.bake(bake.id).status.terminal:
+                # read again: the `done` event may have landed since; if not, the client has seen it
+                if not service.store.events_after(bake.id, seq, limit=1):
+                    return
+                continue
+            if not await sub.wait(service.settings.sse_ping_seconds):
                 yield ServerSentEvent(comment="ping")
 
 
