@@ -127,3 +127,20 @@ def test_bad_arguments_are_refused_with_the_field_named(cornell):
         bake(cornell, CORNELL_GRID.positions, PREVIEW)
     with pytest.raises(QualityError, match="quality.rays_per_probe"):
         bake(cornell, CORNELL_GRID, Quality(rays_per_probe=0))
+
+
+def test_white_furnace_bakes_to_emission_times_one_plus_albedo_at_one_bounce():
+    # closed box, albedo 0.5, emission 1 everywhere: radiance Le (1 + a) = 1.5 with max_bounces = 1,
+    # in every direction, so c_0 = 2√π · 1.5 and E(n) = π · 1.5 for every normal
+    scene = load_scene_file(ROOT / "examples" / "furnace" / "furnace.glb")
+    lo, hi = scene.bounds
+    layout = grid(lo, hi, resolution=(2, 2, 2))  # the hull probes sit on the walls and must move in
+    volume = bake(scene, layout, Quality.from_request("preview", rays_per_probe=1024))
+    assert np.all(volume.probe_flags & FLAG_VALID)
+    assert np.all((volume.probe_positions > lo) & (volume.probe_positions < hi))
+    radiance = volume.probe_sh[:, 0, :].astype(float) / (2.0 * np.sqrt(np.pi))
+    assert radiance.mean() == pytest.approx(1.5, rel=0.005)
+    assert np.allclose(radiance, 1.5, rtol=0.03)
+    normals = np.array([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
+    e = irradiance(volume.probe_sh.astype(float), normals)
+    assert np.allclose(e, np.pi * 1.5, rtol=0.05)
