@@ -270,3 +270,15 @@ def test_progress_in_a_terminal_draws_one_bar_per_stage():
     assert all(bar.n == 8 for bar in display._bars.values())
     display.update(progress_events(8)[-1])
     assert display._bars == {} and "8/8" in out.getvalue() and "bake succeeded" in out.getvalue()
+
+
+def test_the_sdk_and_the_cli_import_without_the_service_or_the_bake_engine():
+    import subprocess
+    import sys
+
+    heavy = ["fastapi", "uvicorn", "embreex", "trimesh", "service", "worker", "ray"]
+    code = ("import sys, client, client.cli, client._demo; "
+            f"print([m for m in {heavy!r} if m in sys.modules])")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
