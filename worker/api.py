@@ -123,7 +123,9 @@ def _bake_on_graph(scene, layout, quality, workers, executor, progress, created)
                 pool.close()
         if result.status != "succeeded":
             error = result.error
-            raise BakeFailed(error["stage"], tuple(error["batch"]) if error["batch"] else None, error["message"])
+            raise BakeFailed(
+                error["stage"], tuple(error["batch"]) if error["batch"] else None, error["message"]
+            )
         return read_volume(result.volume_path)
 
 
