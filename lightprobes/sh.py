@@ -44,22 +44,22 @@ def sh_basis(directions: np.ndarray) -> np.ndarray:
     return out
 
 
-def _as_directions(name: str, directions) -> np.ndarray:
-    d = np.asarray(directions, dtype=np.float64)
-    if d.ndim < 1 or d.shape[-1] != 3:
-        raise ValueError(f"{name}: expected shape (..., 3), got {d.shape}")
-    if not np.all(np.isfinite(d)):
+def _as_array(name: str, value, axis: int, size: int, expected: str) -> np.ndarray:
+    """float64 array whose `axis` has `size` entries and whose values are all finite."""
+    a = np.asarray(value, dtype=np.float64)
+    if a.ndim < -axis or a.shape[axis] != size:
+        raise ValueError(f"{name}: expected shape {expected}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
         raise ValueError(f"{name}: contains NaN or Inf")
-    return d
+    return a
+
+
+def _as_directions(name: str, directions) -> np.ndarray:
+    return _as_array(name, directions, -1, 3, "(..., 3)")
 
 
 def _as_coeffs(name: str, coeffs) -> np.ndarray:
-    c = np.asarray(coeffs, dtype=np.float64)
-    if c.ndim < 2 or c.shape[-2] != 9:
-        raise ValueError(f"{name}: expected shape (..., 9, C), got {c.shape}")
-    if not np.all(np.isfinite(c)):
-        raise ValueError(f"{name}: contains NaN or Inf")
-    return c
+    return _as_array(name, coeffs, -2, 9, "(..., 9, C)")
 
 
 def project(directions, values, weights) -> np.ndarray:

@@ -302,6 +302,13 @@ def docs_javascript_reader() -> str:
     return text.split("```js\n", 1)[1].split("```", 1)[0]
 
 
+def run_node(folder: Path, driver: str) -> subprocess.CompletedProcess:
+    """Run the JavaScript `driver` with Node on folder/v.lpv."""
+    (folder / "read.js").write_text(driver)
+    command = ["node", str(folder / "read.js"), str(folder / "v.lpv")]
+    return subprocess.run(command, capture_output=True, text=True, timeout=60)
+
+
 @pytest.mark.skipif(shutil.which("node") is None, reason="needs Node.js")
 def test_the_javascript_reader_in_the_docs_reads_the_file_and_evaluates_irradiance(tmp_path):
     v = random_volume(n_probes=6, n_tets=5, depth_resolution=3, lookup_shape=(2, 3, 4), seed=5)
@@ -316,13 +323,7 @@ def test_the_javascript_reader_in_the_docs_reads_the_file_and_evaluates_irradian
         "for (const [k, t] of Object.entries(vol.tensors)) out.tensors[k] = {shape: t.shape, data: Array.from(t.data)};\n"
         "console.log(JSON.stringify(out));\n"
     )
-    (tmp_path / "read.js").write_text(driver)
-    run = subprocess.run(
-        ["node", str(tmp_path / "read.js"), str(tmp_path / "v.lpv")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    run = run_node(tmp_path, driver)
     assert run.returncode == 0, run.stderr
     out = json.loads(run.stdout)
     back = read_volume(tmp_path / "v.lpv")
@@ -347,13 +348,7 @@ def test_the_javascript_reader_in_the_docs_refuses_a_newer_version(tmp_path):
         "const b = require('fs').readFileSync(process.argv[2]);\n"
         "readLpv(b.buffer.slice(b.byteOffset, b.byteOffset + b.byteLength));\n"
     )
-    (tmp_path / "read.js").write_text(driver)
-    run = subprocess.run(
-        ["node", str(tmp_path / "read.js"), str(tmp_path / "v.lpv")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    run = run_node(tmp_path, driver)
     assert run.returncode != 0 and "format_version 2" in run.stderr
 
 
