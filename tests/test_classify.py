@@ -2,7 +2,9 @@
 
 import numpy as np
 import pytest
-from probe_scenes import room_with_block
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from probe_scenes import box, room_with_block
 
 from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID
 from worker.classify import classify_probes, local_spacing
@@ -127,3 +129,38 @@ def test_splitting_the_rays_into_smaller_embree_calls_changes_nothing(monkeypatc
     split = classify_probes(tracer, p)
     assert np.array_equal(whole.flags, split.flags) and np.array_equal(whole.positions, split.positions)
     assert whole.counts == split.counts and whole.counts["invalid"] > 0 and whole.counts["relocated"] > 0
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    angles=st.tuples(*[st.floats(0.0, 2.0 * np.pi)] * 3),
+    log_scale=st.floats(-3.0, 4.0),
+    offset=st.tuples(*[st.floats(-1e3, 1e3)] * 3),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_any_rotated_scaled_box_keeps_deep_probes_inside_and_clear_ones_untouched(
+    angles, log_scale, offset, seed
+):
+    from scipy.spatial.transform import Rotation
+
+    scale = 10.0**log_scale
+    rot = Rotation.from_euler("xyz", angles).as_matrix()
+    v, f = box([-1, -1, -1], [1, 1, 1])
+    centre = np.asarray(offset) * scale
+    tracer = Tracer(v @ rot.T * scale + centre, f)
+    rng = np.random.default_rng(seed)
+    local = rng.uniform(-3, 3, (200, 3))
+    depth_inside = 1.0 - np.abs(local).max(axis=1)  # > 0 inside the box, in box units
+    outside_gap = np.linalg.norm(np.maximum(np.abs(local) - 1.0, 0.0), axis=1)
+    spacing = np.full(len(local), 0.4 * scale)  # moves reach 0.2, clearance 0.02 (box units)
+    result = classify_probes(tracer, local @ rot.T * scale + centre, spacing)
+    deep = depth_inside > 0.25
+    clear = outside_gap > 0.05
+    assert np.all(result.flags[deep] == FLAG_INSIDE)
+    assert np.all(result.flags[clear] == FLAG_VALID)
+    assert np.array_equal(result.positions[clear], (local @ rot.T * scale + centre)[clear])
+    # a probe just inside a face ends outside the box, within the allowed move
+    shallow = (depth_inside > 0.0) & (depth_inside < 0.1)
+    assert np.all(result.flags[shallow] & FLAG_RELOCATED)
+    moved_local = (result.positions[shallow] - centre) @ rot / scale
+    assert np.all(np.abs(moved_local).max(axis=1) > 1.0)
