@@ -169,12 +169,11 @@ def volume_textures(volume: Volume, half_float: bool = True) -> dict[str, Textur
     if r > MAX_WIDTH:
         raise ValueError(f"probe_depth: resolution {r} exceeds the texture width limit {MAX_WIDTH}")
     tiles_x, tiles_y = row_layout(n, MAX_WIDTH // r)
-    atlas = np.zeros((tiles_y * r, tiles_x * r, 2), np.float32)
-    p = np.arange(n)
-    x0, y0 = depth_tile(p, r)
-    rows = y0[:, None, None] + np.arange(r)[None, :, None]
-    cols = x0[:, None, None] + np.arange(r)[None, None, :]
-    atlas[rows, cols] = volume.probe_depth  # probe_depth[p, v, u] -> atlas[y0 + v, x0 + u]
+    tiles = np.zeros((tiles_y * tiles_x, r, r, 2), np.float32)
+    tiles[:n] = volume.probe_depth
+    # (tile row, tile column, v, u) -> (tile row, v, tile column, u): probe_depth[p, v, u] lands on
+    # atlas texel (x0 + u, y0 + v) of depth_tile(p).
+    atlas = tiles.reshape(tiles_y, tiles_x, r, r, 2).transpose(0, 2, 1, 3, 4)
     textures["lpv_t_probe_depth"] = _texture(
         "lpv_t_probe_depth", atlas.reshape(-1, 2), tiles_x * r, tiles_y * r, "RGFormat", "FloatType"
     )
