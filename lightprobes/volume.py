@@ -20,7 +20,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load as _st_load
 
 from .atomic import write_atomic
-from .octahedral import OCTAHEDRAL
+from .octahedral import OCTAHEDRAL, OCTAHEDRAL_FORMULA
 
 FORMAT = "probebake.lpv"
 FORMAT_VERSION = 1
@@ -262,6 +262,7 @@ def _file_metadata(volume: Volume) -> dict[str, str]:
         format_version=str(FORMAT_VERSION),
         sh_basis=SH_BASIS,
         octahedral=OCTAHEDRAL,
+        octahedral_formula=OCTAHEDRAL_FORMULA,
         lookup_min=json.dumps([float(v) for v in _bounds("lookup_min", volume.lookup_min)]),
         lookup_max=json.dumps([float(v) for v in _bounds("lookup_max", volume.lookup_max)]),
     )
@@ -347,8 +348,8 @@ def _serialise(volume: Volume) -> bytes:
 def write_volume(path: str | os.PathLike, volume: Volume) -> str:
     """Write `volume` to `path` atomically (temporary file in the same folder, fsync, rename).
 
-    Fills the metadata keys ``format``, ``format_version``, ``sh_basis``, ``octahedral``,
-    ``lookup_min``/``lookup_max`` (from the fields), and ``created``/``probebake_version`` when
+    Fills the metadata keys ``format``, ``format_version``, ``sh_basis``, ``octahedral`` (and
+    ``octahedral_formula``, its text), ``lookup_min``/``lookup_max`` (from the fields), and ``created``/``probebake_version`` when
     missing; the others of DESIGN §3 (``depth_max``, ``scene_sha256``, ``bake_params``, ``seed``) must
     be in ``volume.metadata``. Raises VolumeFormatError, writing nothing, on any invalid tensor
     (NaN/Inf included) or metadata. Returns the sha256 (hex) of the file bytes.

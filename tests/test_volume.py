@@ -59,6 +59,7 @@ def test_round_trip_is_bit_exact_for_arrays_and_metadata(tmp_path):
     assert {k: back.metadata[k] for k in v.metadata} == v.metadata
     assert back.metadata["format"] == "probebake.lpv" and back.metadata["format_version"] == "1"
     assert back.metadata["sh_basis"] == "meep-l2-cs" and back.metadata["octahedral"] == "y-up-v1"
+    assert back.metadata["octahedral_formula"].startswith("y-up-v1: s=|x|+|y|+|z|")
     assert json.loads(back.metadata["lookup_min"]) == v.lookup_min.tolist()
     # Writing what was read gives the same bytes.
     assert back.to_bytes() == path.read_bytes()
