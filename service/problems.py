@@ -158,7 +158,7 @@ def install(app: FastAPI) -> None:
         if any(e.get("type") == "json_invalid" for e in raw):
             reason = next(str(e.get("ctx", {}).get("error", e.get("msg"))) for e in raw
                           if e.get("type") == "json_invalid")
-            return problem_response(request, 400, "malformed-body", f"body is not valid JSON: {reason}",
+            return problem_response(request, 400, "malformed-body", f"body: not valid JSON ({reason})",
                                     field="body", errors=[{"field": "body", "reason": reason}])
         errors = errors_from_pydantic(raw)
         detail = "; ".join(f"{e['field']}: {e['reason']}" for e in errors)
@@ -170,6 +170,8 @@ def install(app: FastAPI) -> None:
         kind = _STATUS_KINDS.get(exc.status_code, "http-error")
         detail = exc.detail if isinstance(exc.detail, str) else KINDS[kind]
         field = "body" if kind in ("malformed-body", "payload-too-large") else None
+        if kind == "malformed-body" and field == "body" and "body" in detail and ":" not in detail:
+            detail = "body: cannot be parsed (JSON bodies must be UTF-8)"
         return problem_response(request, exc.status_code, kind, detail, field=field,
                                 headers=getattr(exc, "headers", None))
 
