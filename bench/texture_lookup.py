@@ -1,10 +1,11 @@
 """Does per-hit texture lookup change probe irradiance enough to matter, against mean-of-texture albedo?
 
-The loader gives each material one albedo: baseColorFactor × the mean of its texture. Per-hit lookup
-is emulated exactly here by splitting a textured floor into one quad per texel, each quad carrying
-its texel's (sRGB-decoded) colour; the mean-albedo scene has the same triangles, all with the mean
-colour. Both are baked with the same seed, so the paths share their directions and the difference is
-the model's, not noise; the noise floor (mean-albedo scene, two seeds) is printed beside it.
+Three models of one textured floor, baked with the same seed (the paths share their directions, so
+differences are the models', not noise; the noise floor, mean model with two seeds, is printed too):
+- per-texel: the floor split into one quad per texel, each with its texel's colour (the truth);
+- mean: the same quads, all with the texture's mean colour (one albedo per material);
+- lookup: two triangles with texture coordinates, the texture looked up per hit (`worker.surface`;
+  bilinear, so it blurs the per-texel truth by half a texel).
 
 Room: 4 × 3 × 4, grey walls (albedo 0.7), a 1 × 1 emitter under the ceiling, the textured floor.
 Probes: a 3 × 3 × 3 grid from 0.3 to 2.5 above the floor. Irradiance: 64 normals rebuilt from the SH,
@@ -25,6 +26,7 @@ import numpy as np
 
 from lightprobes.sh import fibonacci_sphere, irradiance
 from worker.integrator import BakeContext, trace_probes
+from worker.loaders import albedo_texture
 from worker.quality import Quality
 from worker.scene import Material, Scene
 
@@ -51,8 +53,9 @@ def _quad(a, b, c, d):
     return [a, b, c], [a, c, d]
 
 
-def room(texture: np.ndarray, per_texel: bool) -> Scene:
-    """The room with a floor of n × n quads; per_texel: quad (i, j) has texel (i, j)'s albedo."""
+def room(texture: np.ndarray, model: str) -> Scene:
+    """The room. model "per-texel": n × n floor quads, quad (i, j) with texel (i, j)'s albedo; "mean":
+    the same quads with the texture's mean; "lookup": two floor triangles carrying the texture."""
     n = texture.shape[0]
     size = np.array([4.0, 3.0, 4.0])
     verts: list[list[float]] = []
@@ -79,17 +82,31 @@ def room(texture: np.ndarray, per_texel: bool) -> Scene:
     ly = y - 0.01
     add([[1.5, ly, 1.5], [2.5, ly, 1.5], [2.5, ly, 2.5], [1.5, ly, 2.5]], 1)  # light, facing down
     mean = texture.reshape(-1, 3).mean(axis=0)
-    if not per_texel:
-        materials.append(Material("floor", mean, np.zeros(3)))
-    for i in range(n):
-        for j in range(n):
-            x0, x1 = x * i / n, x * (i + 1) / n
-            z0, z1 = z * j / n, z * (j + 1) / n
-            if per_texel:
-                materials.append(Material(f"texel{i},{j}", texture[i, j], np.zeros(3)))
-            add([[x0, 0, z0], [x0, 0, z1], [x1, 0, z1], [x1, 0, z0]], len(materials) - 1)  # facing up
+    textures, face_uv = [], None
+    if model == "lookup":
+        # texel (i, j) covers x ∈ [i, i+1)·x/n, z ∈ [j, j+1)·z/n; u runs along x (columns), v along z (rows)
+        textures = [albedo_texture(texture.transpose(1, 0, 2), "clamp", "clamp")]
+        materials.append(Material("floor", mean, np.zeros(3), texture=0))
+        add([[0, 0, 0], [0, 0, z], [x, 0, z], [x, 0, 0]], 2)  # facing up
+        face_uv = np.zeros((len(faces), 3, 2), np.float32)
+        face_uv[-2:] = [[[0, 0], [0, 1], [1, 1]], [[0, 0], [1, 1], [1, 0]]]
+    else:
+        if model == "mean":
+            materials.append(Material("floor", mean, np.zeros(3)))
+        for i in range(n):
+            for j in range(n):
+                x0, x1 = x * i / n, x * (i + 1) / n
+                z0, z1 = z * j / n, z * (j + 1) / n
+                if model == "per-texel":
+                    materials.append(Material(f"texel{i},{j}", texture[i, j], np.zeros(3)))
+                add([[x0, 0, z0], [x0, 0, z1], [x1, 0, z1], [x1, 0, z0]], len(materials) - 1)  # facing up
     return Scene(
-        np.array(verts, float), np.array(faces, np.int32), np.array(face_material, np.int32), materials
+        np.array(verts, float),
+        np.array(faces, np.int32),
+        np.array(face_material, np.int32),
+        materials,
+        textures=textures,
+        face_uv=face_uv,
     )
 
 
@@ -125,24 +142,31 @@ def main() -> None:
     quality = Quality(rays_per_probe=args.rays, max_bounces=8, seed=0)
     other_seed = Quality(rays_per_probe=args.rays, max_bounces=8, seed=1)
     print(f"{len(positions)} probes, {args.rays} rays, {args.texels}x{args.texels} texels, 64 normals")
-    print("relative irradiance difference, RMS over probes x normals (x channels for RGB):")
+    print("relative irradiance difference to per-texel, RMS over probes x normals (x channels for RGB):")
     print(
-        f"{'texture':>14} {'RGB':>8} {'max':>8} {'luminance':>10} | {'noise RGB':>9} {'noise lum':>9} {'seconds':>8}"
+        f"{'texture':>14} | {'mean RGB':>8} {'max':>8} {'lum':>6} | {'lookup RGB':>10} {'max':>8} {'lum':>6} |"
+        f" {'noise RGB':>9} {'lum':>6} | {'seconds':>7}"
     )
     by_height = {}
+    heights = positions[:, 1]
     for name, tex in textures(args.texels, rng).items():
         start = time.perf_counter()
-        e_mean = irradiance(bake(room(tex, per_texel=False), positions, quality), normals)
-        e_texel = irradiance(bake(room(tex, per_texel=True), positions, quality), normals)
-        e_noise = irradiance(bake(room(tex, per_texel=False), positions, other_seed), normals)
+        e_texel = irradiance(bake(room(tex, "per-texel"), positions, quality), normals)
+        e_mean = irradiance(bake(room(tex, "mean"), positions, quality), normals)
+        e_lookup = irradiance(bake(room(tex, "lookup"), positions, quality), normals)
+        e_noise = irradiance(bake(room(tex, "mean"), positions, other_seed), normals)
         seconds = time.perf_counter() - start
-        rel = np.abs(e_mean - e_texel) / e_texel
+        rel_mean = np.abs(e_mean - e_texel) / e_texel
+        rel_lookup = np.abs(e_lookup - e_texel) / e_texel
         print(
-            f"{name:>14} {rel_rms(e_mean, e_texel):>8.2%} {rel.max():>8.2%} {lum_rms(e_mean, e_texel):>10.2%} |"
-            f" {rel_rms(e_noise, e_mean):>9.2%} {lum_rms(e_noise, e_mean):>9.2%} {seconds:>8.1f}"
+            f"{name:>14} | {rel_rms(e_mean, e_texel):>8.2%} {rel_mean.max():>8.2%} {lum_rms(e_mean, e_texel):>6.2%} |"
+            f" {rel_rms(e_lookup, e_texel):>10.2%} {rel_lookup.max():>8.2%} {lum_rms(e_lookup, e_texel):>6.2%} |"
+            f" {rel_rms(e_noise, e_mean):>9.2%} {lum_rms(e_noise, e_mean):>6.2%} | {seconds:>7.1f}"
         )
-        heights = positions[:, 1]
-        by_height[name] = [float(np.sqrt(np.mean(rel[heights == h] ** 2))) for h in np.unique(heights)]
+        for label, rel in (("mean", rel_mean), ("lookup", rel_lookup)):
+            by_height[f"{name}, {label}"] = [
+                float(np.sqrt(np.mean(rel[heights == h] ** 2))) for h in np.unique(heights)
+            ]
     try:
         import matplotlib
 
@@ -151,13 +175,15 @@ def main() -> None:
     except ImportError:
         return
     OUT.mkdir(exist_ok=True)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(7, 4.5))
     for name, values in by_height.items():
-        ax.plot(np.unique(positions[:, 1]), np.array(values) * 100, marker="o", label=name)
+        style = "-" if name.endswith("mean") else "--"
+        ax.plot(np.unique(heights), np.array(values) * 100, style, marker="o", label=name)
     ax.set_xlabel("probe height above the textured floor")
     ax.set_ylabel("RMS relative irradiance difference (%)")
-    ax.set_title("per-texel albedo vs mean-of-texture albedo")
-    ax.legend()
+    ax.set_yscale("log")
+    ax.set_title("mean-of-texture (solid) and per-hit lookup (dashed) vs per-texel")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(OUT / "texture_lookup.png", dpi=120)
     print(f"plot: {OUT / 'texture_lookup.png'}")

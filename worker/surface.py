@@ -1,8 +1,9 @@
 """Albedo at a surface point: the material's albedo, modulated by its texture where it has one.
 
-Per-hit lookup matters when a texture's colour varies at the scale of the room (a two-colour floor
-moves probe irradiance by ~30% per channel against its mean colour; a fine checker by less than the
-noise: bench/texture_lookup.py). Lookups are bilinear with glTF's wrap modes; texel centres sit at
+Per-hit lookup matters when a texture's colour varies at the scale of the room. Measured by
+bench/texture_lookup.py (16384 rays, 27 probes × 64 normals, against a per-texel truth): a floor of two
+colours is off by 33% RMS per channel (3.5% in luminance) with its mean colour and by 0.1% with lookup;
+random 1 m tiles 3.3% against 0.2%; a fine checker 0.6% against 0.5%, both under the 0.8% noise floor. Lookups are bilinear with glTF's wrap modes; texel centres sit at
 ((col + 0.5) / W, (row + 0.5) / H) in uv, v growing downwards from the image's top row.
 """
 
