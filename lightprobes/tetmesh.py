@@ -354,6 +354,18 @@ class _Simplicial:
             self.bnd_tree = cKDTree(centroid)
             self.bnd_radius = float(np.linalg.norm(fv - centroid[:, None], axis=2).max())
             self.bnd_faces = faces
+            # Facet id of (simplex, local vertex), and per boundary vertex its fan of facets (padded −1).
+            self.bnd_of = np.full(simp.size, -1, dtype=np.int64)
+            self.bnd_of[owner * (self.d + 1) + local] = np.arange(len(owner))
+            fv_flat = faces.ravel()
+            order = np.argsort(fv_flat, kind="stable")
+            verts, start, count = np.unique(fv_flat[order], return_index=True, return_counts=True)
+            self.fan_row = np.full(len(mesh.positions), -1, dtype=np.int64)
+            self.fan_row[verts] = np.arange(len(verts))
+            fan = np.full((len(verts), int(count.max())), -1, dtype=np.int64)
+            slot = np.arange(len(order)) - np.repeat(start, count)
+            fan[np.repeat(np.arange(len(verts)), count), slot] = order // faces.shape[1]
+            self.fan = fan
 
     def seed(self, x: np.ndarray) -> np.ndarray:
         """Start simplex (M,) for points x (M, d): from a grid of about one cell per vertex whose
@@ -455,10 +467,15 @@ def _locate_unchecked(s: _Simplicial, p: np.ndarray) -> tuple[np.ndarray, np.nda
     slow = np.flatnonzero(status == 2)
     if len(slow):  # long walks (thin fans of tets): let them finish, a walk visits each tet at most once
         tet[slow], bary[slow], status[slow] = walk_simplices(s, tet[slow], x[slow], len(s.simp) + 1)
-    lost = status != 0
-    if lost.any():
-        idx = np.flatnonzero(lost)
-        tet[idx], bary[idx] = _nearest_on_boundary(s, x[idx])
+    out = np.flatnonzero(status == 1)
+    if len(out) and s.d >= 2:
+        exit_facet = s.bnd_of[tet[out] * (s.d + 1) + np.argmin(bary[out], axis=1)]
+        t, b, certified = _descend_hull(s, exit_facet, x[out])
+        tet[out[certified]], bary[out[certified]] = t[certified], b[certified]
+        status[out[certified]] = 0
+    lost = np.flatnonzero(status != 0)
+    if len(lost):
+        tet[lost], bary[lost] = _nearest_on_boundary(s, x[lost])
     return tet, _pad(_clean(bary))
 
 
@@ -518,6 +535,43 @@ def closest_in_simplices(s: _Simplicial, tets: np.ndarray, x: np.ndarray) -> tup
     return w, dist2
 
 
+def _closest_on_triangles(x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest point of triangles v (M, 3, d) to x (M, d), by Voronoi regions (Ericson, Real-Time
+    Collision Detection §5.1.5). Returns weights (M, 3) and squared distances (M,)."""
+    a, b, c = v[:, 0], v[:, 1], v[:, 2]
+    ab, ac, ap = b - a, c - a, x - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    abab, abac, acac = np.einsum("ij,ij->i", ab, ab), np.einsum("ij,ij->i", ab, ac), np.einsum("ij,ij->i", ac, ac)
+    d3, d4 = d1 - abab, d2 - abac
+    d5, d6 = d1 - abac, d2 - acac
+    vc, vb, va = d1 * d4 - d3 * d2, d5 * d2 - d1 * d6, d3 * d6 - d5 * d4
+
+    def ratio(num, den):
+        return num / np.where(den != 0.0, den, 1.0)
+
+    t_ab = ratio(d1, d1 - d3)
+    t_ac = ratio(d2, d2 - d6)
+    t_bc = ratio(d4 - d3, (d4 - d3) + (d5 - d6))
+    total = va + vb + vc
+    fv, fw = ratio(vb, total), ratio(vc, total)
+    one, zero = np.ones_like(d1), np.zeros_like(d1)
+    regions = [
+        (d1 <= 0) & (d2 <= 0),
+        (d3 >= 0) & (d4 <= d3),
+        (vc <= 0) & (d1 >= 0) & (d3 <= 0),
+        (d6 >= 0) & (d5 <= d6),
+        (vb <= 0) & (d2 >= 0) & (d6 <= 0),
+        (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),
+    ]
+    choices_v = [zero, one, t_ab, zero, zero, 1.0 - t_bc]
+    choices_w = [zero, zero, zero, one, t_ac, t_bc]
+    wv = np.select(regions, choices_v, fv)
+    ww = np.select(regions, choices_w, fw)
+    weights = np.stack([1.0 - wv - ww, wv, ww], axis=1)
+    q = a + wv[:, None] * ab + ww[:, None] * ac
+    return weights, np.einsum("ij,ij->i", x - q, x - q)
+
+
 def _closest_on_faces(x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nearest point of the proper faces (up to triangles) of simplices v (M, m, d) to x (M, d).
 
@@ -525,6 +579,8 @@ def _closest_on_faces(x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndar
     projection counts only where its own weights are ≥ 0; vertices always count, so it is total.
     """
     mcount, m, _ = v.shape
+    if m == 3 and v.shape[2] == 3:
+        return _closest_on_triangles(x, v)
     best = np.full(mcount, np.inf)
     weights = np.zeros((mcount, m))
     for size in range(1, min(m, 3) + 1):
@@ -559,6 +615,67 @@ def _closest_on_faces(x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndar
             w_sub[:, list(sub)] = full[better]
             weights[better] = w_sub
     return weights, best
+
+
+def _descend_hull(s: _Simplicial, facet: np.ndarray, x: np.ndarray):
+    """Nearest hull point by descent over boundary facets, from the facet each walk left through.
+
+    Each round moves to the facet, among the fans of the vertices supporting the current nearest
+    point, that is strictly nearer; it stops where none is. The result is certified where x − q lies
+    in the normal cone of the hull at q (for a convex hull that makes q the nearest point): every
+    fan vertex u has (x − q)·(u − q) ≤ 0. Returns simplex (M,), weights (M, d+1), certified (M,) bool.
+    """
+    m, d = len(x), s.d
+    cur = facet.copy()
+    valid = cur >= 0
+    cur[~valid] = 0
+    w, d2 = _closest_on_faces(x, s.coords[s.bnd_faces[cur]])
+    live = np.flatnonzero(valid)
+    for _round in range(64):  # each round strictly decreases the distance, so it cannot cycle
+        if len(live) == 0:
+            break
+        fw = w[live]
+        top = np.argsort(-fw, axis=1)[:, :2]
+        v1 = s.bnd_faces[cur[live], top[:, 0]]
+        second = fw[np.arange(len(live)), top[:, 1]] > 0.0
+        v2 = np.where(second, s.bnd_faces[cur[live], top[:, 1]], v1)
+        cand = np.concatenate([s.fan[s.fan_row[v1]], s.fan[s.fan_row[v2]]], axis=1)
+        c = cand.shape[1]
+        cw, cd2 = _closest_on_faces(np.repeat(x[live], c, axis=0), s.coords[s.bnd_faces[np.maximum(cand, 0)].reshape(-1, d)])
+        cd2 = np.where(cand.ravel() >= 0, cd2, np.inf).reshape(len(live), c)
+        j = np.argmin(cd2, axis=1)
+        best = cd2[np.arange(len(live)), j]
+        move = best < d2[live] * (1.0 - 1e-12) - 1e-300
+        moved = live[move]
+        cur[moved] = cand[move, j[move]]
+        w[moved] = cw.reshape(len(live), c, d)[move, j[move]]
+        d2[moved] = best[move]
+        live = moved
+    # Certificate: the normal cone condition over the fans of every vertex carrying weight.
+    q = np.einsum("mk,mkj->mj", w, s.coords[s.bnd_faces[cur]])
+    r = x - q
+    scale = np.sqrt(d2) + 1e-300
+    certified = valid.copy()
+    certified[live] = False
+    for col in range(d):
+        v = s.bnd_faces[cur, col]
+        fans = s.fan[s.fan_row[v]]
+        carries = w[:, col] > 0.0
+        for slot in range(fans.shape[1]):
+            f = fans[:, slot]
+            has = carries & (f >= 0)
+            for k in range(d):
+                u = s.coords[s.bnd_faces[np.maximum(f, 0), k]]
+                ok = np.einsum("ij,ij->i", r, u - q) <= 1e-9 * scale * np.linalg.norm(u - q, axis=1)
+                certified &= ~has | ok
+    # A nearest point inside a facet: x must be on its outer side (the owning simplex's other vertex inside).
+    inner = s.coords[s.simp[s.bnd_simplex[cur], s.bnd_local[cur]]]
+    certified &= np.einsum("ij,ij->i", r, inner - q) <= 1e-9 * scale * np.linalg.norm(inner - q, axis=1)
+    full = np.zeros((m, d + 1))
+    loc = s.bnd_local[cur]
+    cols = np.arange(d + 1)[None, :] != loc[:, None]
+    full[cols] = w.ravel()
+    return s.bnd_simplex[cur], full, certified
 
 
 def _nearest_on_boundary(s: _Simplicial, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
