@@ -94,7 +94,7 @@ def measure(label: str, ctx: BakeContext, positions: np.ndarray, args) -> None:
     bake_rate = rays / wall
 
     print(
-        f"scene: Cornell box, {len(tracer.faces)} triangles; preset production ({quality.rays_per_probe} rays)"
+        f"\nscene: {label}, {len(tracer.faces)} triangles; production ({quality.rays_per_probe} rays)"
     )
     print(f"raw embree closest-hit rate : {raw / 1e6:7.2f} M rays/s")
     print(f"bake rate (all rays)        : {bake_rate / 1e6:7.2f} M rays/s  ({rays / count:.0f} rays/probe)")

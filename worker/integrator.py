@@ -36,16 +36,13 @@ from worker.lighting import (
     probe_emitter_pmf,
     punctual_lights,
 )
+from worker.pathkernels import add_unoccluded, gather_hits, probe_light_rays, project_groups, shade_vertices
 from worker.quality import Quality
 from worker.sampling import (
     discrete_cdf,
     hash_uniforms,
-    lattice_uniforms,
     probe_keys,
     random_rotation,
-    sample_cosine_hemisphere,
-    sample_discrete_remapped,
-    sample_triangle,
     sample_uniform_cone,
     spherical_fibonacci,
     to_world,
@@ -99,6 +96,26 @@ class BakeContext:
     sky: Callable[[np.ndarray], np.ndarray]
     sky_is_black: bool
     surface: SurfaceAlbedo | None = None
+    kernel_tables: dict | None = None
+
+    def __post_init__(self):
+        em, pl, dl, tr = self.emitters, self.punctual, self.directional, self.tracer
+        c = np.ascontiguousarray
+        v = em.vertices
+        self.kernel_tables = {
+            # argument order of pathkernels.shade_vertices after its per-call arguments
+            "shade": (
+                c(em.faces), c(em.radiance), c(em.area), c(em.normal), c(em.double_sided),
+                c(v[:, 0]), c(v[:, 1] - v[:, 0]), c(v[:, 2] - v[:, 0]), c(em.power_cdf), c(em.power_pmf),
+                c(pl.position), c(pl.intensity), c(pl.axis), c(pl.cos_inner), c(pl.cos_outer), c(pl.range),
+                c(dl.to_light), c(dl.irradiance), c(dl.cos_half),
+            ),
+            "gather": (
+                c(tr.face_normals), c(self.face_double_sided), c(self.face_emissive), c(self.face_emission),
+                c(em.of_face), c(em.area), c(em.power_pmf),
+            ),
+            "points": (tr._v0, tr._e1, tr._e2),
+        }  # fmt: skip
 
     @classmethod
     def from_scene(cls, scene: Scene) -> BakeContext:
@@ -268,7 +285,7 @@ def _trace_rounds(
         m,
         quality,
     )  # (q·n, 3)
-    sh += np.einsum("qni,qnc->qic", sh_basis(dirs).reshape(q, n, 9), radiance.reshape(q, n, 3)) / n_pdf
+    sh += project_groups(dirs, radiance, q, n) / n_pdf
 
     if m:
         sh += _probe_light_samples(ctx, positions, group_probe, group_round, group_key, probe_pmf, n_pdf, m)
@@ -281,33 +298,23 @@ def _probe_light_samples(ctx, positions, group_probe, group_round, group_key, pr
     """The light-sampling technique at the probe: m emitter samples per (probe, round) group. → (q, 9, 3)"""
     em, tracer = ctx.emitters, ctx.tracer
     q = len(group_probe)
-    sample_group = np.repeat(np.arange(q), m)
-    probe = group_probe[sample_group]
-    u = lattice_uniforms(group_key, group_round, _S_PROBE_LIGHT, m, permute=False).reshape(-1, 2)
-    has_light = probe_pmf.sum(axis=1) > 0
-    ok = has_light[probe]
-    j = np.zeros(len(u), dtype=np.int64)
-    u_point = u.copy()
-    j[ok], u_point[ok, 0] = sample_discrete_remapped(u[ok, 0], discrete_cdf(probe_pmf), rows=probe[ok])
-    tri = em.vertices[j]
-    y = sample_triangle(u_point, tri[:, 0], tri[:, 1], tri[:, 2])
-    origin = positions[probe]
-    to = y - origin
-    d2 = _dot(to, to)
-    dist = np.sqrt(d2)
-    ok &= dist > 0
-    w = to / np.where(ok, dist, 1.0)[:, None]
-    cos_l = -_dot(w, em.normal[j])
-    ok &= (cos_l > 0) | (em.double_sided[j] & (cos_l != 0))
-    p_light = probe_pmf[probe, j] * d2 / (em.area[j] * np.where(ok, np.abs(cos_l), 1.0))
-    ok &= p_light > 0
-    idx = np.flatnonzero(ok)
-    visible = ~tracer.occluded(origin[idx], w[idx], dist[idx] - tracer.shadow_shorten)
-    idx = idx[visible]
+    shifts = hash_uniforms(group_key, group_round, _S_PROBE_LIGHT, 2)
+    s_o = np.empty((q * m, 3), np.float32)
+    s_d = np.empty((q * m, 3), np.float32)
+    s_t = np.empty(q * m, np.float32)
+    s_index = np.empty(q * m, np.int64)
+    value = np.empty((q * m, 3))
+    dirs = np.empty((q * m, 3))
+    v = ctx.kernel_tables["shade"]
+    ns = probe_light_rays(
+        positions, group_probe, shifts, m, discrete_cdf(probe_pmf), probe_pmf, em.radiance, em.area,
+        em.normal, em.double_sided, v[5], v[6], v[7], n_pdf, tracer.shift, tracer.shadow_shorten,
+        s_o, s_d, s_t, s_index, value, dirs,
+    )  # fmt: skip
+    occluded = tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns])
+    value[s_index[:ns][occluded]] = 0.0
     # Samples are grouped (q, m): a reshape and sum projects them, no scatter needed.
-    value = np.zeros((len(u), 3))
-    value[idx] = em.radiance[j[idx]] / (n_pdf + m * p_light[idx])[:, None]
-    return np.einsum("qmi,qmc->qic", sh_basis(w).reshape(q, m, 9), value.reshape(q, m, 3))
+    return project_groups(dirs, value, q, m)
 
 
 def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
@@ -344,160 +351,75 @@ def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
 
 def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf, n_pdf, m, quality):
     """Radiance (N, 3) arriving along each camera ray, direct emission MIS-weighted against the probe's
-    light samples (m per n camera rays; n_pdf = n · p_dir)."""
-    tracer, em = ctx.tracer, ctx.emitters
+    light samples (m per n camera rays; n_pdf = n · p_dir). The per-ray work of each bounce runs in
+    `worker.pathkernels`; this loop owns the wavefront and the embree calls."""
+    tracer, em, pl, dl = ctx.tracer, ctx.emitters, ctx.punctual, ctx.directional
     total = origins.shape[0]
     radiance = np.zeros((total, 3))
+    tables = ctx.kernel_tables
+    pmf = probe_pmf if probe_pmf is not None else np.zeros((1, 1))
 
-    # Camera rays: emission and sky seen directly.
-    hits = tracer.intersect(origins, dirs)
-    hit = hits.hit
-    if not ctx.sky_is_black:
-        miss = np.flatnonzero(~hit)
-        radiance[miss] += ctx.sky(dirs[miss])
-    live = np.flatnonzero(hit)
-    face = hits.prim[live]
-    t = hits.t[live]
-    wo = dirs[live]
-    normal = tracer.face_normals[face]
-    cos_in = -_dot(normal, wo)
-    keep = (cos_in > 0) | ctx.face_double_sided[face]
-    emission = ctx.face_emission[face]
-    lit = np.flatnonzero(keep & ctx.face_emissive[face])
-    if len(lit):
-        weight = np.ones(len(lit))
-        if m:
-            j = em.of_face[face[lit]]
-            p_light = probe_pmf[ray_probe[live[lit]], j] * t[lit] ** 2 / (em.area[j] * np.abs(cos_in[lit]))
-            weight = n_pdf / (n_pdf + m * p_light)
-        radiance[live[lit]] += emission[lit] * weight[:, None]
+    # Camera rays: emission and sky seen directly, then the first vertices.
+    d32 = np.ascontiguousarray(dirs, dtype=np.float32)
+    o32 = np.ascontiguousarray(origins - tracer.shift, dtype=np.float32)
+    ray = np.arange(total, dtype=np.int64)
+    beta = np.ones((total, 3))
+    pdf = np.zeros(total)
+    state = _gather(ctx, tables, ray, d32, beta, pdf, tracer.intersect_prepared(o32, d32), True,
+                    pmf, ray_probe, n_pdf, m, radiance)  # fmt: skip
 
-    live, face, cos_in = live[keep], face[keep], cos_in[keep]
-    point = tracer.hit_points(hits, hits.hit)[keep] if len(live) else np.zeros((0, 3))
-    # Shading normal on the side the ray arrived from.
-    shade_n = tracer.face_normals[face] * np.where(cos_in > 0, 1.0, -1.0)[:, None]
-    beta = np.ones((len(live), 3))
-
+    n_shadow = pl.count + dl.count + (1 if em.count else 0)
     for bounce in range(1, quality.max_bounces + 1):
-        if len(live) == 0:
+        ray, point, shade_n, geo_n, face, beta = state
+        k = len(ray)
+        if k == 0:
             break
+        s_o = np.empty((k * n_shadow, 3), np.float32)
+        s_d = np.empty((k * n_shadow, 3), np.float32)
+        s_t = np.empty(k * n_shadow, np.float32)
+        s_c = np.empty((k * n_shadow, 3))
+        s_ray = np.empty(k * n_shadow, np.int64)
+        c_o = np.empty((k, 3), np.float32)
+        c_d = np.empty((k, 3), np.float32)
+        c_beta = np.empty((k, 3))
+        c_pdf = np.empty(k)
+        c_ray = np.empty(k, np.int64)
         albedo = ctx.face_albedo[face]
         if ctx.surface is not None:  # textured faces: the texel under the hit, not the texture's mean
             albedo = ctx.surface.modulate(face, point, albedo)
-        u = hash_uniforms(ray_key[live], ray_counter[live], _S_BOUNCE + bounce, 7)
-        f_beta = beta * albedo / np.pi  # throughput × BRDF
-
-        # Next-event estimation: punctual lights, suns, one emissive triangle by power.
-        _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u[:, 3:7])
-
-        # Continue the path: cosine-weighted direction about the shading normal.
-        local = sample_cosine_hemisphere(u[:, :2])
-        wi = to_world(local, shade_n)
-        pdf_bsdf = local[:, 2] / np.pi
-        beta = beta * albedo
-
-        # Possibly terminate the path with Russian roulette (survivors reweighted: unbiased).
-        alive = _max3(beta) > 0
-        if bounce >= quality.min_bounces_rr:
-            survive = np.minimum(_max3(beta), 1.0)
-            alive &= u[:, 2] < survive
-            beta = beta / np.where(alive, survive, 1.0)[:, None]
-        alive &= pdf_bsdf > 0
-        sel = np.flatnonzero(alive)
-        live, face, point, shade_n = live[sel], face[sel], point[sel], shade_n[sel]
-        beta, wi, pdf_bsdf = beta[sel], wi[sel], pdf_bsdf[sel]
-        if len(live) == 0:
+        ns, nc = shade_vertices(
+            ray, point, shade_n, geo_n, face, albedo, beta, ray_key, ray_counter, _S_BOUNCE + bounce,
+            bounce >= quality.min_bounces_rr, *tables["shade"], tracer.shift, tracer.epsilon,
+            tracer.shadow_shorten, s_o, s_d, s_t, s_c, s_ray, c_o, c_d, c_beta, c_pdf, c_ray,
+        )  # fmt: skip
+        if ns:
+            occluded = tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns])
+            add_unoccluded(radiance, s_ray[:ns], s_c[:ns], occluded)
+        if nc == 0:
             break
-
-        origin = tracer.offset_origins(point, tracer.face_normals[face], wi)
-        hits = tracer.intersect(origin, wi)
-        hit = hits.hit
-        if not ctx.sky_is_black:
-            miss = np.flatnonzero(~hit)
-            radiance[live[miss]] += beta[miss] * ctx.sky(wi[miss])
-        h = np.flatnonzero(hit)
-        nface = hits.prim[h]
-        normal = tracer.face_normals[nface]
-        cos_in = -_dot(normal, wi[h])
-        keep = (cos_in > 0) | ctx.face_double_sided[nface]
-        emission = ctx.face_emission[nface]
-        lit = np.flatnonzero(keep & ctx.face_emissive[nface])
-        if len(lit):
-            # Emission found by the continuation, balance-weighted against the emitter NEE at the vertex.
-            j = em.of_face[nface[lit]]
-            p_light = em.power_pmf[j] * hits.t[h[lit]] ** 2 / (em.area[j] * np.abs(cos_in[lit]))
-            weight = pdf_bsdf[h[lit]] / (pdf_bsdf[h[lit]] + p_light)
-            radiance[live[h[lit]]] += beta[h[lit]] * emission[lit] * weight[:, None]
-        sel = h[keep]
-        point = tracer.hit_points(hits, hit)[keep]
-        live, beta = live[sel], beta[sel]
-        face, cos_in = nface[keep], cos_in[keep]
-        shade_n = tracer.face_normals[face] * np.where(cos_in > 0, 1.0, -1.0)[:, None]
+        c_o, c_d = c_o[:nc], c_d[:nc]
+        state = _gather(ctx, tables, c_ray[:nc], c_d, c_beta[:nc], c_pdf[:nc],
+                        tracer.intersect_prepared(c_o, c_d), False, pmf, ray_probe, n_pdf, m, radiance)  # fmt: skip
     return radiance
 
 
-def _next_event(ctx, radiance, live, face, point, shade_n, f_beta, u):
-    """Add direct light at path vertices to `radiance[live]`. u (k, 4): sun cone (2), emitter (2)."""
-    tracer, pl, dl, em = ctx.tracer, ctx.punctual, ctx.directional, ctx.emitters
-    geo_n = tracer.face_normals[face]
-    groups = []  # (vertex indices, directions, tmax, contribution (k, 3))
-
-    for light in range(pl.count):
-        to = pl.position[light][None] - point
-        dist = np.linalg.norm(to, axis=1)
-        w = to / np.maximum(dist, 1e-300)[:, None]
-        cos_s = _dot(w, shade_n)
-        ok = np.flatnonzero((cos_s > 0) & (dist > 0))
-        inten = pl.radiant_intensity(light, -w[ok], dist[ok])
-        contrib = f_beta[ok] * inten * (cos_s[ok] / dist[ok] ** 2)[:, None]
-        groups.append((ok, w[ok], dist[ok] - tracer.shadow_shorten, contrib))
-
-    for s in range(dl.count):
-        if dl.cos_half[s] >= 1.0:
-            w = np.broadcast_to(dl.to_light[s], point.shape)
-        else:
-            axis = np.broadcast_to(dl.to_light[s], point.shape)
-            w = to_world(sample_uniform_cone(u[:, :2], dl.cos_half[s]), axis)
-        cos_s = _dot(w, shade_n)
-        ok = np.flatnonzero(cos_s > 0)
-        contrib = f_beta[ok] * dl.irradiance[s][None] * cos_s[ok, None]
-        groups.append((ok, np.ascontiguousarray(w[ok]), np.full(len(ok), np.inf), contrib))
-
-    if em.count:
-        j, u_point = sample_discrete_remapped(u[:, 2], em.power_cdf)
-        tri = em.vertices[j]
-        y = sample_triangle(np.stack([u_point, u[:, 3]], axis=1), tri[:, 0], tri[:, 1], tri[:, 2])
-        to = y - point
-        d2 = _dot(to, to)
-        dist = np.sqrt(d2)
-        w = to / np.maximum(dist, 1e-300)[:, None]
-        cos_s = _dot(w, shade_n)
-        cos_l = -_dot(w, em.normal[j])
-        ok = (
-            (cos_s > 0)
-            & (dist > 0)
-            & ((cos_l > 0) | (em.double_sided[j] & (cos_l != 0)))
-            & (em.faces[j] != face)
-        )
-        ok = np.flatnonzero(ok)
-        p_light = em.power_pmf[j[ok]] * d2[ok] / (em.area[j[ok]] * np.abs(cos_l[ok]))
-        pdf_bsdf = cos_s[ok] / np.pi
-        contrib = f_beta[ok] * em.radiance[j[ok]] * (cos_s[ok] / (p_light + pdf_bsdf))[:, None]
-        groups.append((ok, w[ok], dist[ok] - tracer.shadow_shorten, contrib))
-
-    if not groups:
-        return
-    sizes = [len(g[0]) for g in groups]
-    if sum(sizes) == 0:
-        return
-    idx = np.concatenate([g[0] for g in groups])
-    w = np.concatenate([g[1] for g in groups])
-    tmax = np.maximum(np.concatenate([g[2] for g in groups]), 0.0)
-    origin = tracer.offset_origins(point[idx], geo_n[idx], w)
-    occluded = tracer.occluded(origin, w, tmax)
-    start = 0
-    for (ok, _w, _t, contrib), size in zip(groups, sizes, strict=True):
-        vis = ~occluded[start : start + size]
-        # Each group names each vertex at most once, so this fancy-indexed add does not drop repeats.
-        radiance[live[ok[vis]]] += contrib[vis]
-        start += size
+def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_probe, n_pdf, m, radiance):
+    """Emission and sky found by rays `ray` (directions d32), and the next path vertices."""
+    prim, tfar, hu, hv = hits
+    k = len(ray)
+    n_ray = np.empty(k, np.int64)
+    n_point = np.empty((k, 3))
+    n_shade = np.empty((k, 3))
+    n_geo = np.empty((k, 3))
+    n_face = np.empty(k, np.int64)
+    n_beta = np.empty((k, 3))
+    miss = np.empty(k, np.int64)
+    nl, nm = gather_hits(
+        ray, d32, beta, pdf, prim, tfar, hu, hv, first, *tables["gather"], pmf, ray_probe, n_pdf, m,
+        *tables["points"], radiance, n_ray, n_point, n_shade, n_geo, n_face, n_beta, miss,
+    )  # fmt: skip
+    if nm and not ctx.sky_is_black:
+        miss = miss[:nm]
+        # Each ray is here once, so this fancy-indexed add does not drop repeats.
+        radiance[ray[miss]] += beta[miss] * ctx.sky(d32[miss].astype(np.float64))
+    return n_ray[:nl], n_point[:nl], n_shade[:nl], n_geo[:nl], n_face[:nl], n_beta[:nl]

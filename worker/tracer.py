@@ -123,6 +123,32 @@ class Tracer:
         t = np.where(hit, r["tfar"].astype(np.float64), np.inf)
         return Hits(t, prim, r["u"].astype(np.float64), r["v"].astype(np.float64))
 
+    def intersect_prepared(self, o32: np.ndarray, d32: np.ndarray):
+        """Closest hits of rays already in this tracer's frame: float32 (n, 3) C-contiguous origins with
+        `shift` subtracted, and unit directions. Returns embree's own arrays: prim int32 (n,) (-1 =
+        miss), t float32, u float32, v float32 — for the integrator's compiled kernels."""
+        n = len(o32)
+        self.rays_traced += n
+        if self._scene is None or n == 0:
+            z = np.zeros(n, np.float32)
+            return np.full(n, -1, np.int32), np.full(n, np.inf, np.float32), z, z
+        t0 = time.process_time()
+        r = self._scene.run(o32, d32, output=1)
+        self.embree_seconds["intersect"] += time.process_time() - t0
+        return r["primID"], r["tfar"], r["u"], r["v"]
+
+    def occluded_prepared(self, o32: np.ndarray, d32: np.ndarray, tmax32: np.ndarray) -> np.ndarray:
+        """`occluded` for rays already in this tracer's frame (see `intersect_prepared`); tmax32 float32
+        (n,) finite."""
+        n = len(o32)
+        self.rays_traced += n
+        if self._scene is None or n == 0:
+            return np.zeros(n, dtype=bool)
+        t0 = time.process_time()
+        occluded = self._scene.run(o32, d32, dists=tmax32, query="OCCLUDED") >= 0
+        self.embree_seconds["occluded"] += time.process_time() - t0
+        return occluded
+
     def occluded(self, origins: np.ndarray, directions: np.ndarray, tmax) -> np.ndarray:
         """True where anything lies along the ray within (0, tmax). tmax: scalar or (n,); may be inf."""
         n = len(origins)
