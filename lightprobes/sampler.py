@@ -27,6 +27,8 @@ from lightprobes.volume import FLAG_VALID, NO_NEIGHBOUR, Volume
 #: Variance floor of the Chebyshev test, relative to the squared extent of the volume: keeps a probe
 #: whose depth texel saw a flat wall at a single distance from flipping between 0 and 1.
 VARIANCE_FLOOR = 1e-6
+#: A point is inside the hull when its nearest hull point is this close (relative to the volume's extent).
+INSIDE_DISTANCE = 1e-9
 
 
 @dataclass
@@ -38,6 +40,8 @@ class Sample:
     tet        : int64 (M,) the tet (or lower-dimensional simplex) used
     probes     : int64 (M, 4) the probe of each weight (a lower-dimensional simplex repeats one)
     weights    : float64 (M, 4) the final weights, ≥ 0, summing to 1
+    inside     : bool (M,) the point is in the probes' hull (elsewhere it took the nearest hull
+                 point's weights); for a flat volume: on the triangulated region of the plane
     """
 
     irradiance: np.ndarray
@@ -45,6 +49,7 @@ class Sample:
     tet: np.ndarray
     probes: np.ndarray
     weights: np.ndarray
+    inside: np.ndarray
 
 
 _MESHES: dict[int, tuple[weakref.ref, TetMesh]] = {}
@@ -114,9 +119,15 @@ def sample(volume: Volume, points, normals, use_depth: bool = True, intensity: f
     mesh = volume_mesh(volume)
     tet, weights = locate(mesh, p)
     probes = mesh.probe_indices(tet)
+    pos = np.asarray(volume.probe_positions, dtype=np.float64)
+    nearest = np.einsum("mk,mkj->mj", weights, pos[probes])
+    extent = float(np.ptp(pos, axis=0).max())
+    # float32 positions far from the origin: allow their own rounding too
+    slack = INSIDE_DISTANCE * extent + 4.0 * np.spacing(np.float32(np.abs(pos).max())).item()
+    inside = np.linalg.norm(nearest - p, axis=1) <= slack
     if use_depth and np.asarray(volume.probe_depth).size:
         w = weights * visibility(volume, probes, p)
         total = w.sum(axis=1, keepdims=True)
         weights = np.where(total > 0.0, w / np.where(total > 0.0, total, 1.0), weights)
     sh = np.einsum("mk,mkic->mic", weights, np.asarray(volume.probe_sh, dtype=np.float64)[probes]) * intensity
-    return Sample(irradiance_paired(sh, n / length[:, None]), sh, tet, probes, weights)
+    return Sample(irradiance_paired(sh, n / length[:, None]), sh, tet, probes, weights, inside)

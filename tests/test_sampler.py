@@ -54,6 +54,13 @@ def test_weights_are_non_negative_and_sum_to_one_everywhere():
     assert np.all(np.isfinite(s.irradiance))
 
 
+def test_inside_tells_points_in_the_hull_from_those_that_took_the_nearest_hull_point():
+    vol = make_volume(GRID.positions, linear_sh(GRID.positions), grid_shape=GRID.grid_shape)
+    q = np.array([[1.0, 0.5, 0.5], [0.0, 0.0, 0.0], [2.0, 1.0, 1.0], [1.0, 0.5, 1.5], [-1e-3, 0.5, 0.5]])
+    s = sample(vol, q, np.repeat(UP, len(q), axis=0))
+    np.testing.assert_array_equal(s.inside, [True, True, True, False, False])
+
+
 def test_a_field_linear_in_position_is_reproduced_exactly_inside_the_hull():
     vol, rng = random_volume(1)
     q = rng.uniform(0.35, 0.65, (500, 3))
