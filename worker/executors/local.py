@@ -8,9 +8,12 @@ workers' tasks go on. (concurrent.futures' pool instead breaks as a whole when o
 
 from __future__ import annotations
 
+import ctypes
 import itertools
 import multiprocessing
 import os
+import signal
+import sys
 import threading
 import traceback
 from collections import deque
@@ -22,12 +25,23 @@ from pathlib import Path
 from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
 from worker.executors._context import ContextCache, run_task
 
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 #: The dispatcher thread wakes at least this often (seconds) to notice `close`.
 _POLL_S = 0.5
 
 
+def _die_with_parent() -> None:
+    """Ask Linux to kill this process when its parent dies, so a killed bake leaves no worker tracing on."""
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass  # not fatal: the worker still exits when its pipe closes
+
+
 def _worker_main(conn: Connection) -> None:
     """A worker process: run tasks from `conn` until it closes or sends None."""
+    _die_with_parent()
     cache = ContextCache()
     while True:
         try:
@@ -49,7 +63,7 @@ def _worker_main(conn: Connection) -> None:
                 return
 
 
-@dataclass
+@dataclass(eq=False)
 class _Task:
     task_id: int
     spec: ContextSpec
@@ -58,11 +72,12 @@ class _Task:
     future: Future = field(default_factory=Future)
 
 
-@dataclass
+@dataclass(eq=False)
 class _Slot:
     process: multiprocessing.process.BaseProcess
     conn: Connection
     task: _Task | None = None
+    killed: bool = False  # by abort; replaced once the dispatcher sees it gone
 
 
 class LocalExecutor:
@@ -88,7 +103,6 @@ class LocalExecutor:
                 raise RuntimeError("executor is closed")
             self._pending.append(task)
             if self._thread is None:
-                self._slots = [self._spawn() for _ in range(self.workers)]
                 self._thread = threading.Thread(target=self._dispatch, name="probebake-local-pool", daemon=True)
                 self._thread.start()
         self._wake()
@@ -97,24 +111,28 @@ class LocalExecutor:
     def abort(self, futures) -> None:
         """Fail `futures` with `TaskAborted`: queued ones are dropped, running ones' processes killed."""
         targets = set(map(id, futures))
-        aborted = []
+        aborted, killed = [], []
         with self._lock:
             for task in [t for t in self._pending if id(t.future) in targets]:
                 self._pending.remove(task)
                 aborted.append(task)
-            for i, slot in enumerate(self._slots):
+            for slot in self._slots:
                 if slot.task is not None and id(slot.task.future) in targets:
                     aborted.append(slot.task)
                     slot.task = None
-                    self._kill(slot)
-                    self._slots[i] = self._spawn()
+                    slot.killed = True
+                    killed.append(slot.process)
+        for process in killed:
+            process.kill()  # the dispatcher sees it gone and starts a fresh process
+            process.join(timeout=5.0)
         for task in aborted:
             _fail(task.future, TaskAborted("stopped by abort"))
         self._wake()
 
     def busy_pids(self) -> list[int]:
+        """Process ids of workers running a task now."""
         with self._lock:
-            return [s.process.pid for s in self._slots if s.task is not None]
+            return [s.process.pid for s in self._slots if s.task is not None and not s.killed]
 
     def worker_pids(self) -> list[int]:
         with self._lock:
@@ -174,6 +192,10 @@ class LocalExecutor:
             pass  # closed: the thread is gone or going
 
     def _dispatch(self) -> None:
+        # Workers are started from this thread only: Linux's parent-death signal fires when the
+        # *thread* that started a process ends, and this one lives as long as the pool.
+        with self._lock:
+            self._slots = [self._spawn() for _ in range(self.workers)]
         while True:
             with self._lock:
                 if self._closed:
@@ -198,7 +220,7 @@ class LocalExecutor:
         for slot in self._slots:
             if not self._pending:
                 return
-            if slot.task is None and slot.process.is_alive():
+            if slot.task is None and not slot.killed and slot.process.is_alive():
                 task = self._pending.popleft()
                 if not task.future.set_running_or_notify_cancel():
                     continue
