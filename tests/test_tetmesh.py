@@ -255,3 +255,35 @@ def test_a_million_queries_are_located():
     assert np.all(w >= 0) and np.all(np.isfinite(w))
     np.testing.assert_allclose(w.sum(axis=1), 1.0)
     np.testing.assert_allclose(reconstruct(mesh, tet, w), np.clip(q, 0, [3, 2, 2]), atol=1e-12)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(5, 80), grid_part=st.booleans())
+def test_any_layout_is_partitioned_into_positive_tets_filling_its_convex_hull(seed, n, grid_part):
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(0, 2, (n, 3))
+    if grid_part:
+        pts = np.concatenate([GRID.positions, pts])
+    mesh = build_mesh(pts)
+    vol = volumes(mesh)
+    assert np.all(vol > 0)
+    # conforming + total volume equal to the hull's: every hull point lies in exactly one tet
+    np.testing.assert_allclose(vol.sum(), ConvexHull(pts).volume, rtol=1e-9)
+    check_conforming(mesh)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), kind=st.sampled_from(["vertex", "edge", "face", "inside"]))
+def test_points_on_tet_vertices_edges_and_faces_of_random_meshes_locate_exactly(seed, kind):
+    rng = np.random.default_rng(seed)
+    mesh = build_mesh(rng.uniform(0, 1, (40, 3)))
+    tets = mesh.vertices.astype(np.int64)[rng.integers(0, mesh.tet_count, 50)]
+    count = {"vertex": 1, "edge": 2, "face": 3, "inside": 4}[kind]
+    corners = mesh.positions[tets[:, :count]]
+    q = corners.mean(axis=1)
+    tet, w = locate(mesh, q)
+    assert np.all(w >= 0)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+    np.testing.assert_allclose(reconstruct(mesh, tet, w), q, atol=1e-13)
