@@ -109,6 +109,7 @@ def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_
         proxy.close()
 
 
+@pytest.mark.slow
 def test_async_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_service, tmp_path):
     service = live_service()
     proxy = CuttingProxy(service.port)
