@@ -144,3 +144,25 @@ def test_white_furnace_bakes_to_emission_times_one_plus_albedo_at_one_bounce():
     normals = np.array([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
     e = irradiance(volume.probe_sh.astype(float), normals)
     assert np.allclose(e, np.pi * 1.5, rtol=0.05)
+
+
+def test_empty_scene_under_a_uniform_sky_bakes_pi_l_irradiance_and_open_depth():
+    from worker.scene import Scene, Sky
+
+    radiance = np.array([0.5, 1.0, 2.0])
+    scene = Scene(np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros(0, np.int32), [],
+                  sky=Sky("uniform", radiance=radiance))  # fmt: skip
+    layout = grid([0, 0, 0], [2, 1, 1], resolution=(2, 1, 1))
+    volume = bake(scene, layout, PREVIEW)
+    assert np.all(volume.probe_flags == FLAG_VALID)
+    assert np.allclose(volume.probe_sh[:, 0, :], 2.0 * np.sqrt(np.pi) * radiance, rtol=1e-5)
+    # the higher bands are zero up to the direction set's imbalance, well under 1% of c_0
+    assert np.all(np.abs(volume.probe_sh[:, 1:, :]) < 0.01 * volume.probe_sh[:, :1, :])
+    normals = np.array([[0.0, 1, 0], [0, -1, 0], [1, 0, 0], [0.6, 0, 0.8]])
+    assert np.allclose(irradiance(volume.probe_sh.astype(float), normals), np.pi * radiance, rtol=5e-3)
+    # nothing is hit, so every texel reads depth_max: 1.5 × the probe's longest incident tet edge
+    p, tets = volume.probe_positions.astype(float), volume.tet_vertices.astype(int)
+    longest = [max(np.linalg.norm(p[i] - p[b]) for t in tets if i in t for b in t) for i in range(len(p))]
+    expected = 1.5 * np.array(longest)[:, None, None]
+    assert np.allclose(volume.probe_depth[..., 0], expected, rtol=1e-6)
+    assert np.allclose(volume.probe_depth[..., 1], expected**2, rtol=1e-6)
