@@ -27,16 +27,6 @@ def _spec(tmp_path, **knobs) -> ContextSpec:
     return ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a killed child stays a zombie until reaped; /proc tells a zombie from a live process
-    with open(f"/proc/{pid}/stat") as f:
-        return f.read().split(") ")[1][0] != "Z"
-
-
 def test_each_worker_builds_the_context_once_and_keeps_it_for_all_its_tasks(pool, tmp_path):
     spec = _spec(tmp_path)
     outcomes = [f.result() for f in [pool.submit(spec, graph_tasks.sleep_then_echo, 0.05, i) for i in range(12)]]
@@ -92,7 +82,7 @@ def test_abort_kills_the_worker_of_a_running_task_and_drops_queued_ones(pool, tm
     for future in running + [queued]:
         with pytest.raises(TaskAborted):
             future.result()
-    assert not any(_alive(pid) for pid in busy)
+    assert not any(graph_tasks.process_alive(pid) for pid in busy)
     assert pool.submit(spec, graph_tasks.echo, 4).result().value["value"] == 4
 
 
@@ -116,3 +106,43 @@ def test_make_executor_local_defaults_to_one_worker_per_core():
         assert executor.workers == os.cpu_count()
     finally:
         executor.close()
+
+
+_ORPHAN_SCRIPT = """
+import hashlib, sys, time
+from pathlib import Path
+import graph_tasks
+from worker.executors import ContextSpec
+from worker.executors.local import LocalExecutor
+
+if __name__ == "__main__":
+    path = graph_tasks.write_scene(Path(sys.argv[1]))
+    spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
+    pool = LocalExecutor(workers=2)
+    futures = [pool.submit(spec, graph_tasks.sleep_then_echo, 60.0, i) for i in range(2)]
+    while len(pool.busy_pids()) < 2:
+        time.sleep(0.02)
+    print(*pool.busy_pids(), flush=True)
+    time.sleep(60)
+"""
+
+
+def test_workers_die_with_the_process_that_owns_the_pool(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "orphans.py"
+    script.write_text(_ORPHAN_SCRIPT)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parent)}
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path / "scene.json")], env=env,
+                            stdout=subprocess.PIPE, text=True)
+    pids = [int(p) for p in proc.stdout.readline().split()]
+    assert len(pids) == 2 and all(graph_tasks.process_alive(pid) for pid in pids)
+    proc.send_signal(signal.SIGKILL)  # the owner alone, not its process group
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while any(graph_tasks.process_alive(pid) for pid in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(graph_tasks.process_alive(pid) for pid in pids)

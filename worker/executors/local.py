@@ -30,18 +30,20 @@ _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 _POLL_S = 0.5
 
 
-def _die_with_parent() -> None:
+def _die_with_parent(parent_pid: int) -> None:
     """Ask Linux to kill this process when its parent dies, so a killed bake leaves no worker tracing on."""
     if sys.platform.startswith("linux"):
         try:
-            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL))
         except (OSError, AttributeError):
             pass  # not fatal: the worker still exits when its pipe closes
+    if os.getppid() != parent_pid:
+        os._exit(1)  # the parent died while this process started, before the signal was armed
 
 
-def _worker_main(conn: Connection) -> None:
+def _worker_main(conn: Connection, parent_pid: int) -> None:
     """A worker process: run tasks from `conn` until it closes or sends None."""
-    _die_with_parent()
+    _die_with_parent(parent_pid)
     cache = ContextCache()
     while True:
         try:
@@ -174,7 +176,7 @@ class LocalExecutor:
 
     def _spawn(self) -> _Slot:
         parent, child = self._mp.Pipe(duplex=True)
-        process = self._mp.Process(target=_worker_main, args=(child,), name="probebake-worker", daemon=True)
+        process = self._mp.Process(target=_worker_main, args=(child, os.getpid()), name="probebake-worker", daemon=True)
         process.start()
         child.close()
         return _Slot(process, parent)
