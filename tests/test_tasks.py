@@ -4,12 +4,13 @@ import json
 
 import numpy as np
 import pytest
-from probe_scenes import room_scene
+from probe_scenes import box, room_scene
 
 from lightprobes.layout import LayoutError, grid, points
 from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID, NO_NEIGHBOUR
 from worker.integrator import BakeContext
 from worker.quality import Quality
+from worker.scene import Material, Scene
 from worker.tasks import (
     assemble_volume,
     bake_metadata,
@@ -180,3 +181,22 @@ def test_prepare_and_depth_scale_with_the_scene(room_setup, scale):
     scaled = depth_batch(ctx, s.positions[idx], idx, s.depth_max[idx], PREVIEW).depth
     assert np.allclose(scaled[..., 0] / scale, base[..., 0], rtol=1e-4)
     assert np.allclose(scaled[..., 1] / scale**2, base[..., 1], rtol=2e-4)
+
+
+def test_a_grid_whose_wall_probes_moved_in_keeps_its_regular_split():
+    v, f = box([0, 0, 0], [4, 2, 2], inward=True)
+    scene = Scene(
+        v, f.astype(np.int32), np.zeros(len(f), np.int32), [Material("m", np.full(3, 0.5), np.ones(3))]
+    )
+    layout = grid([0, 0, 0], [4, 2, 2], resolution=(4, 2, 2))
+    s = prepare_probes(BakeContext.from_scene(scene), layout, PREVIEW)
+    interior = np.all((layout.positions > 0) & (layout.positions < [4, 2, 2]), axis=1)
+    assert np.all(s.flags[interior] == FLAG_VALID)
+    assert np.all(s.flags[~interior] == FLAG_VALID | FLAG_RELOCATED) and interior.sum() == 3
+    assert s.mesh.vertices.shape == (6 * 16, 4)  # the grid's split: six tets per cell
+    p, t = s.positions, s.mesh.vertices.astype(np.int64)
+    vol = np.einsum(
+        "ij,ij->i", np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]]), p[t[:, 3]] - p[t[:, 0]]
+    )
+    # every wall probe moved in by the same 0.1, so the tets still fill a box exactly
+    assert np.all(vol > 0) and vol.sum() / 6 == pytest.approx(3.8 * 1.8 * 1.8)

@@ -86,10 +86,7 @@ def prepare_probes(ctx, layout: Layout, quality: Quality) -> ProbeSetup:
         raise LayoutError(
             "layout", f"all {len(valid)} probes are inside geometry and none could be moved out of it"
         )
-    # the grid split keeps its regular tets only while every probe is where the grid put it
-    untouched = np.array_equal(classified.positions, layout.positions) and valid.all()
-    grid_shape = layout.grid_shape if untouched else None
-    mesh = build_mesh(classified.positions, grid_shape=grid_shape, valid=valid)
+    mesh = _mesh(layout, classified.positions, valid)
     lookup, lookup_min, lookup_max = build_lookup(mesh)
     # simplices: the tets, or the triangles / segments of a lower-dimensional mesh
     depth_max = depth_max_per_probe(classified.positions, mesh.simplices, classified.spacing)
@@ -103,6 +100,35 @@ def prepare_probes(ctx, layout: Layout, quality: Quality) -> ProbeSetup:
         lookup_max=np.asarray(lookup_max, dtype=np.float64),
         counts=classified.counts,
         rays_traced=classified.rays_traced,
+    )
+
+
+#: A relocated grid keeps its regular split while no tet shrinks below this share of its volume in the
+#: layout (nor turns over); beyond it, Delaunay on the moved probes makes better-shaped tets.
+MIN_GRID_TET_VOLUME_RATIO = 0.25
+
+
+def _mesh(layout: Layout, positions: np.ndarray, valid: np.ndarray) -> TetMesh:
+    """The tetrahedral mesh of the valid probes: the grid's own split when the layout is one full grid
+    whose probes moved little enough to keep every tet's shape, else Delaunay."""
+    if layout.grid_shape is not None and valid.all():
+        mesh = build_mesh(positions, grid_shape=layout.grid_shape, valid=valid)
+        if np.array_equal(positions, layout.positions):
+            return mesh
+        tets = mesh.vertices.astype(np.int64)
+        # build_mesh oriented each tet positively on the moved positions; the same vertex order must be
+        # positive, and not much larger, on the layout's, or the move folded or flattened that tet
+        before, after = _signed_volumes(layout.positions, tets), _signed_volumes(positions, tets)
+        if np.all(before > 0) and np.all(after >= MIN_GRID_TET_VOLUME_RATIO * before):
+            return mesh
+    return build_mesh(positions, grid_shape=None, valid=valid)
+
+
+def _signed_volumes(positions: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Six times the signed volume of each tet, float64 (T,)."""
+    a = positions[tets[:, 0]]
+    return np.einsum(
+        "ij,ij->i", np.cross(positions[tets[:, 1]] - a, positions[tets[:, 2]] - a), positions[tets[:, 3]] - a
     )
 
 
