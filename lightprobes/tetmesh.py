@@ -573,19 +573,20 @@ def _closest_on_triangles(x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def _closest_on_faces(x: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest point of the proper faces (up to triangles) of simplices v (M, m, d) to x (M, d).
+    """Nearest point to x (M, d) of the faces, up to triangles, of simplices v (M, m, d).
 
-    Returns weights (M, m) over the m vertices and squared distances (M,). Each sub-simplex's
-    projection counts only where its own weights are ≥ 0; vertices always count, so it is total.
+    A facet (m ≤ d) counts itself; a full-dimensional simplex (m = d + 1) only its proper faces, as
+    callers test its inside by barycentric weights. Returns weights (M, m) over the m vertices and
+    squared distances (M,). Each sub-simplex's projection counts only where its own weights are
+    ≥ 0; vertices always count, so the minimum is over a non-empty set.
     """
-    mcount, m, _ = v.shape
-    if m == 3 and v.shape[2] == 3:
+    mcount, m, d = v.shape
+    if m == 3 and d == 3:
         return _closest_on_triangles(x, v)
+    largest = min(m - (m == d + 1), 3)
     best = np.full(mcount, np.inf)
     weights = np.zeros((mcount, m))
-    for size in range(1, min(m, 3) + 1):
-        if size == m and m > 1 and m == v.shape[2] + 1:
-            break  # the full simplex is handled by its barycentric weights
+    for size in range(1, largest + 1):
         for sub in itertools.combinations(range(m), size):
             base = v[:, sub[0]]
             r = x - base
