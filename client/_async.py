@@ -135,7 +135,7 @@ class AsyncBake:
     async def events(self, last_event_id: int | None = None) -> AsyncIterator[BakeEvent]:
         cursor = EventCursor(last_id=last_event_id)
         config = self._client._config
-        timeout = httpx.Timeout(config.timeout.connect or _base.DEFAULT_TIMEOUT, read=None)
+        timeout = httpx.Timeout(config.timeout.connect or _base.DEFAULT_TIMEOUT, read=_base.STREAM_READ_TIMEOUT)
         attempt = 0
         quiet_since = time.monotonic()
         while not cursor.finished:
@@ -150,10 +150,12 @@ class AsyncBake:
                     else:
                         parser = SSEParser()
                         async for chunk in response.aiter_bytes():
+                            # Pings count as signs of life: only a silent service makes the reader give up.
+                            quiet_since = time.monotonic()
                             for sse in parser.feed(chunk):
                                 event = cursor.accept(sse)
                                 if event is not None:
-                                    attempt, quiet_since = 0, time.monotonic()
+                                    attempt = 0
                                     yield event
                                 if cursor.finished:
                                     return
@@ -162,7 +164,7 @@ class AsyncBake:
             except _base.RETRYABLE_ERRORS:
                 pass
             if time.monotonic() - quiet_since > config.reconnect_timeout:
-                raise TransportError(f"events of bake {self.id}: no event for {config.reconnect_timeout:.0f} s "
+                raise TransportError(f"events of bake {self.id}: no answer for {config.reconnect_timeout:.0f} s "
                                      f"(last id {cursor.last_id})")
             attempt += 1
             await asyncio.sleep(backoff_delay(attempt, cursor.retry_ms))

@@ -26,6 +26,9 @@ DEFAULT_RETRIES = 3
 # Reconnecting an event stream gives up only after this long without a single new event (a service
 # restart takes seconds; a lost service should surface as an error, not a hang).
 DEFAULT_RECONNECT_TIMEOUT = 120.0
+# The service pings idle event streams (every 15 s by default): this much silence means a dead
+# connection, which is then reopened.
+STREAM_READ_TIMEOUT = 60.0
 _BACKOFF_BASE = 0.25
 _BACKOFF_MAX = 5.0
 _IDEMPOTENT_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "PUT", "DELETE"})

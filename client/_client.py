@@ -165,8 +165,7 @@ class Bake:
         """
         cursor = EventCursor(last_id=last_event_id)
         config = self._client._config
-        # No read timeout: the service pings idle streams, and a dead one is caught by TCP or a restart.
-        timeout = httpx.Timeout(config.timeout.connect or _base.DEFAULT_TIMEOUT, read=None)
+        timeout = httpx.Timeout(config.timeout.connect or _base.DEFAULT_TIMEOUT, read=_base.STREAM_READ_TIMEOUT)
         attempt = 0
         quiet_since = time.monotonic()
         while not cursor.finished:
@@ -180,17 +179,19 @@ class Bake:
                     else:
                         parser = SSEParser()
                         for chunk in response.iter_bytes():
+                            # Pings count as signs of life: only a silent service makes the reader give up.
+                            quiet_since = time.monotonic()
                             for sse in parser.feed(chunk):
                                 event = cursor.accept(sse)
                                 if event is not None:
-                                    attempt, quiet_since = 0, time.monotonic()
+                                    attempt = 0
                                     yield event
                                 if cursor.finished:
                                     return
             except _base.RETRYABLE_ERRORS:
                 pass
             if time.monotonic() - quiet_since > config.reconnect_timeout:
-                raise TransportError(f"events of bake {self.id}: no event for {config.reconnect_timeout:.0f} s "
+                raise TransportError(f"events of bake {self.id}: no answer for {config.reconnect_timeout:.0f} s "
                                      f"(last id {cursor.last_id})")
             attempt += 1
             time.sleep(backoff_delay(attempt, cursor.retry_ms))
