@@ -42,6 +42,12 @@ def _assert_same(a: Scene, b: Scene) -> None:
     assert a.sky.type == b.sky.type and a.sky.scale == b.sky.scale
     np.testing.assert_array_equal(a.sky.image, b.sky.image)
     assert a.warnings == b.warnings
+    assert [m.texture for m in a.materials] == [m.texture for m in b.materials]
+    assert len(a.textures) == len(b.textures) >= 1
+    for ta, tb in zip(a.textures, b.textures, strict=True):
+        np.testing.assert_array_equal(ta.image, tb.image)
+        assert (ta.wrap_s, ta.wrap_t) == (tb.wrap_s, tb.wrap_t)
+    np.testing.assert_array_equal(a.face_uv, b.face_uv)
 
 
 def test_scene_bytes_round_trip_every_field_exactly():

@@ -36,6 +36,7 @@ import numpy as np
 from worker.scene import (
     ALBEDO_MAX,
     DEFAULT_ALBEDO,
+    MAX_COORDINATE,
     MAX_TEXTURE_SIZE,
     DirectionalLight,
     Material,
@@ -50,6 +51,7 @@ from worker.settings import (
     check_colour,
     check_cones,
     check_number,
+    check_product,
     check_vector,
     parse_settings,
 )
@@ -69,6 +71,8 @@ SUPPORTED_REQUIRED_EXTENSIONS = (
 DEGENERATE_AREA_REL = 1e-14
 #: Largest accessor read (a sparse or view-less accessor would otherwise allocate whatever `count` says).
 MAX_ACCESSOR_COUNT = 1 << 27
+#: Texture coordinates are stored as float32: within ±MAX_UV a 256-texel texture keeps sub-texel precision.
+MAX_UV = 1e4
 #: Refuse zips that unpack to more than this (the upload limit is on the compressed size).
 MAX_UNZIPPED_BYTES = 1 << 30
 
@@ -176,6 +180,9 @@ def _finish(parts: _Parts) -> Scene:
     bad = ~np.isfinite(vertices).all(axis=1)
     if bad.any():
         raise SceneError("file", f"vertex {int(np.flatnonzero(bad)[0])} is not finite")
+    far = (np.abs(vertices) > MAX_COORDINATE).any(axis=1)
+    if far.any():
+        raise SceneError("file", f"vertex {int(np.flatnonzero(far)[0])} lies beyond ±{MAX_COORDINATE:g}")
     tri = vertices[faces]
     used = vertices[np.unique(faces)]
     diagonal = float(np.linalg.norm(used.max(axis=0) - used.min(axis=0)))
@@ -547,7 +554,8 @@ class _Gltf:
             "emissiveStrength", 1.0
         )
         f_strength = f"{f}.extensions.KHR_materials_emissive_strength.emissiveStrength"
-        emission = emission * check_number(strength, f_strength, lo=0.0)
+        with np.errstate(over="ignore"):
+            emission = check_product(emission * check_number(strength, f_strength, lo=0.0), f_strength)
         double_sided = mat.get("doubleSided", False)
         if not isinstance(double_sided, bool):
             raise SceneError(f"{f}.doubleSided", "must be true or false")
@@ -675,10 +683,11 @@ def _node_matrix(node: dict, f: str) -> np.ndarray:
     t = check_vector(node.get("translation", [0, 0, 0]), f"{f}.translation")
     q = check_vector(node.get("rotation", [0, 0, 0, 1]), f"{f}.rotation", 4)
     s = check_vector(node.get("scale", [1, 1, 1]), f"{f}.scale")
-    norm = np.linalg.norm(q)
-    if norm == 0.0:
+    peak = np.abs(q).max()
+    if peak == 0.0:
         raise SceneError(f"{f}.rotation", "must be a non-zero quaternion")
-    x, y, z, w = q / norm
+    q = q / peak
+    x, y, z, w = q / np.linalg.norm(q)
     r = np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -718,7 +727,10 @@ def _world_nodes(g: _Gltf) -> list[tuple[int, np.ndarray]]:
         if index in seen:
             raise SceneError(f"nodes[{index}]", "appears twice in the node graph (a cycle or two parents)")
         seen.add(index)
-        world = parent @ _node_matrix(node, f"nodes[{index}]")
+        with np.errstate(over="ignore", invalid="ignore"):
+            world = parent @ _node_matrix(node, f"nodes[{index}]")
+        if not np.isfinite(world).all():
+            raise SceneError(f"nodes[{index}]", "its world transform overflows")
         out.append((index, world))
         stack.extend(
             (c, world, f"nodes[{index}].children")
@@ -792,7 +804,8 @@ def _add_mesh(g: _Gltf, mesh_index, world: np.ndarray, f: str) -> int:
     mesh = g.item("meshes", mesh_index, f)
     linear = world[:3, :3]
     # a mirroring transform turns counter-clockwise into clockwise: swap two corners to keep the front face
-    flip = np.linalg.det(linear) < 0
+    with np.errstate(all="ignore"):
+        flip = np.linalg.det(linear) < 0
     skipped = 0
     for p, prim in enumerate(_seq(mesh, "primitives", f"meshes[{mesh_index}]")):
         fp = f"meshes[{mesh_index}].primitives[{p}]"
@@ -822,7 +835,12 @@ def _add_mesh(g: _Gltf, mesh_index, world: np.ndarray, f: str) -> int:
         faces = idx[order]
         if flip:
             faces = faces[:, [0, 2, 1]]
-        world_pos = pos @ linear.T + world[:3, 3]
+        with np.errstate(over="ignore", invalid="ignore"):
+            world_pos = pos @ linear.T + world[:3, 3]
+        if not (np.abs(world_pos) <= MAX_COORDINATE).all():
+            raise SceneError(
+                f"{fp}.attributes.POSITION", f"lies beyond ±{MAX_COORDINATE:g} in the world transform of {f}"
+            )
         material = g.material(prim.get("material"))
         g.parts.add(world_pos, faces, material, _primitive_uv(g, prim, attrs, faces, len(pos), material, fp))
     return skipped
@@ -843,7 +861,12 @@ def _primitive_uv(g: _Gltf, prim: dict, attrs: dict, faces: np.ndarray, n: int, 
         raise SceneError(f"{fp}.attributes.{key}", f"must be VEC2 with one entry per vertex ({n})")
     if not np.isfinite(uv).all():
         raise SceneError(f"{fp}.attributes.{key}", "holds a non-finite texture coordinate")
-    uv = uv @ transform[:2, :2].T + transform[:2, 2]
+    with np.errstate(over="ignore", invalid="ignore"):
+        uv = uv @ transform[:2, :2].T + transform[:2, 2]
+    if not (np.abs(uv) <= MAX_UV).all():
+        raise SceneError(
+            f"{fp}.attributes.{key}", f"texture coordinates beyond ±{MAX_UV:g} (after KHR_texture_transform)"
+        )
     return uv[faces]
 
 
@@ -851,8 +874,13 @@ def _gltf_light(light, world: np.ndarray, f: str):
     if not isinstance(light, dict):
         raise SceneError(f, "must be an object")
     colour = check_colour(light.get("color", [1, 1, 1]), f"{f}.color")
-    value = colour * check_number(light.get("intensity", 1.0), f"{f}.intensity", lo=0.0)
+    with np.errstate(over="ignore"):
+        value = check_product(
+            colour * check_number(light.get("intensity", 1.0), f"{f}.intensity", lo=0.0), f"{f}.intensity"
+        )
     position = world[:3, 3].copy()
+    if (np.abs(position) > MAX_COORDINATE).any():
+        raise SceneError(f, f"the light's node lies beyond ±{MAX_COORDINATE:g}")
     axis = world[:3, :3] @ np.array([0.0, 0.0, -1.0])  # a glTF light shines along its node's −Z
     norm = float(np.linalg.norm(axis))
     kind = light.get("type")
@@ -980,6 +1008,8 @@ def _read_obj(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
         # OBJ's v grows upwards from the image's bottom; Scene.face_uv is glTF's (down from the top)
         table = np.concatenate([np.array(texcoords).reshape(-1, 2), np.zeros((1, 2))]) * [1, -1] + [0, 1]
         tc = np.array(face_texcoords, dtype=np.int64).reshape(-1, 3)
+        if not (np.abs(table) <= MAX_UV).all():
+            raise SceneError(f"{name}", f"texture coordinates beyond ±{MAX_UV:g}")
         uv = table[tc]  # -1 picks the padding row; those faces are caught below
         textured = np.array([m.texture is not None for m in parts.materials])[fm]
         parts.uv_missing.update(int(m) for m in np.unique(fm[textured & (tc < 0).any(axis=1)]))

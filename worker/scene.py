@@ -15,6 +15,9 @@ import numpy as np
 #: Albedo is clamped to this per channel so that every bounce loses energy and paths terminate
 #: (a closed box of albedo 1 would trace until `max_bounces` without ever converging).
 ALBEDO_MAX = 0.999
+#: Coordinates (vertices, light positions) beyond ±this are refused: squared distances and areas
+#: must stay finite in float64 and the centred scene must fit float32 for embree.
+MAX_COORDINATE = 1e12
 #: What a surface gets when its file names no material (a bare OBJ, a PLY, a glTF primitive without one).
 DEFAULT_ALBEDO = 0.8
 #: `Scene.to_bytes` writes a safetensors file whose one metadata key holds this format's JSON.

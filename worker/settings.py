@@ -17,9 +17,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from worker.scene import ALBEDO_MAX, DirectionalLight, PointLight, Scene, SceneError, Sky, SpotLight
+from worker.scene import (
+    ALBEDO_MAX,
+    MAX_COORDINATE,
+    DirectionalLight,
+    PointLight,
+    Scene,
+    SceneError,
+    Sky,
+    SpotLight,
+)
 from worker.sky import read_hdr
 
+#: Largest radiance, intensity or irradiance accepted: far above any physical light, and small enough
+#: that the integrator's products (intensity / distance², throughput × radiance) stay finite.
+MAX_RADIOMETRIC = 1e30
 #: The sun's apparent diameter seen from Earth, the default for `settings.sun.angular_diameter_deg`.
 SUN_ANGULAR_DIAMETER_DEG = 0.53
 #: glTF's default outer cone (π/4) for a spot light that names none.
@@ -75,9 +87,21 @@ def check_vector(
     return np.array([check_number(v, f"{field}[{i}]", lo, hi) for i, v in enumerate(value)])
 
 
+def check_position(value, field: str) -> np.ndarray:
+    """A point within ±MAX_COORDINATE on every axis; float64 (3,)."""
+    return check_vector(value, field, 3, lo=-MAX_COORDINATE, hi=MAX_COORDINATE)
+
+
 def check_colour(value, field: str) -> np.ndarray:
-    """Non-negative linear RGB, float64 (3,)."""
-    return check_vector(value, field, 3, lo=0.0)
+    """Non-negative linear RGB up to MAX_RADIOMETRIC, float64 (3,)."""
+    return check_vector(value, field, 3, lo=0.0, hi=MAX_RADIOMETRIC)
+
+
+def check_product(value: np.ndarray, field: str) -> np.ndarray:
+    """A colour that is a product of checked factors (colour × intensity), held to the same bound."""
+    if not (value <= MAX_RADIOMETRIC).all():
+        raise SceneError(field, f"the product exceeds {MAX_RADIOMETRIC:g}")
+    return value
 
 
 def check_albedo(value, field: str) -> np.ndarray:
@@ -88,10 +112,11 @@ def check_albedo(value, field: str) -> np.ndarray:
 def check_direction(value, field: str) -> np.ndarray:
     """A non-zero vector, returned normalised; float64 (3,)."""
     v = check_vector(value, field, 3)
-    norm = float(np.linalg.norm(v))
-    if not norm > 0.0 or not math.isfinite(norm):
+    peak = float(np.abs(v).max())
+    if not peak > 0.0:
         raise SceneError(field, "must be a non-zero direction")
-    return v / norm
+    v = v / peak  # first to the unit cube, so that squaring cannot overflow
+    return v / np.linalg.norm(v)
 
 
 def check_cones(inner_deg: float, outer_deg: float, field: str) -> None:
@@ -204,7 +229,7 @@ def _parse_light(value, f: str):
     if kind == "point":
         o = _object(value, f, ("type", "position", "intensity", "range"), ("position", "intensity"))
         return PointLight(
-            position=check_vector(o["position"], f"{f}.position"),
+            position=check_position(o["position"], f"{f}.position"),
             intensity=check_colour(o["intensity"], f"{f}.intensity"),
             range=_optional_range(o, f),
         )
@@ -217,7 +242,7 @@ def _parse_light(value, f: str):
         )
         check_cones(inner, outer, f"{f}.inner_cone_deg")
         return SpotLight(
-            position=check_vector(o["position"], f"{f}.position"),
+            position=check_position(o["position"], f"{f}.position"),
             direction=check_direction(o["direction"], f"{f}.direction"),
             intensity=check_colour(o["intensity"], f"{f}.intensity"),
             inner_cone_deg=inner,

@@ -67,7 +67,9 @@ class SurfaceAlbedo:
         self.vertices = np.asarray(scene.vertices, dtype=np.float64)
         self.faces = np.asarray(scene.faces, dtype=np.int64)
         self.face_albedo = np.array([m.albedo for m in scene.materials], dtype=np.float64).reshape(-1, 3)[fm]
-        tex_of_material = np.array([-1 if m.texture is None else m.texture for m in scene.materials], np.int64)
+        tex_of_material = np.array(
+            [-1 if m.texture is None else m.texture for m in scene.materials], np.int64
+        )
         self.face_texture = tex_of_material[fm]
         self.face_uv = np.asarray(scene.face_uv, dtype=np.float64)
         self.textures = scene.textures
