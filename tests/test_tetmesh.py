@@ -245,7 +245,6 @@ def test_probes_a_millionth_of_the_extent_apart_are_all_mesh_vertices():
     np.testing.assert_allclose(reconstruct(mesh, tet, w), q, atol=1e-15)
 
 
-@pytest.mark.slow
 def test_a_million_queries_are_located():
     mesh = build_mesh(GRID)
     rng = np.random.default_rng(0)
