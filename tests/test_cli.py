@@ -63,17 +63,22 @@ def test_bake_without_url_writes_a_volume_that_inspect_and_sample_read(tmp_path,
     assert answer["tet"] >= 0 and sum(answer["weights"]) == pytest.approx(1.0)
 
 
-def test_spacing_alone_lays_a_grid_over_the_scene_bounds(live_service, tmp_path, scene_files):
+def test_bake_of_the_cornell_box_example_with_spacing_grids_its_bounds(live_service, tmp_path):
     service = live_service()
-    _, settings = scene_files
-    box = write_scene(tmp_path / "box", BOX_OBJ, "box.obj")
-    result = probebake("bake", str(box), "--settings", str(settings), "--spacing", "0.5", *quality_args(),
-                       "--url", service.url, "-o", "out.lpv", cwd=tmp_path)
+    example = ROOT / "examples" / "cornell-box" / "CornellBox-Original.obj"
+    result = probebake("bake", str(example), "--spacing", "0.5", *quality_args(), "--url", service.url,
+                       "-o", "cornell.lpv", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
-    summary = json.loads(probebake("inspect", "out.lpv", "--json", cwd=tmp_path).stdout)
-    # The box is 2 x 1 x 1: 4 x 2 x 2 cells of 0.5, so 5 x 3 x 3 probes, on the corners up to its walls.
-    assert summary["probes"] == 45
-    assert summary["bounds"]["min"][0] >= 0.0 and summary["bounds"]["max"][0] <= 2.0
+    summary = json.loads(probebake("inspect", "cornell.lpv", "--json", cwd=tmp_path).stdout)
+    vertices = np.array([[float(v) for v in line.split()[1:4]] for line in example.read_text().splitlines()
+                         if line.startswith("v ")])
+    cells = np.maximum(1, np.round(np.ptp(vertices, axis=0) / 0.5)).astype(int)
+    assert summary["probes"] == int(np.prod(cells + 1))
+    # Under the ceiling light, a surface facing up gets more light than one facing down.
+    centre = [str(v) for v in vertices.mean(axis=0)]
+    up, down = (json.loads(probebake("sample", "cornell.lpv", *centre, "--normal", "0", str(sign), "0", "--json",
+                                     cwd=tmp_path).stdout)["irradiance"] for sign in (1, -1))
+    assert sum(up) > sum(down) > 0
 
 
 BAD_INPUT = [
