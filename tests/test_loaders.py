@@ -493,3 +493,18 @@ def test_glb_with_corrupted_bytes_loads_or_raises_scene_error(data):
         load_scene(bytes(blob), "furnace.glb")
     except SceneError as err:
         assert err.field and err.reason
+
+
+def test_vertices_beyond_the_coordinate_limit_are_refused():
+    with pytest.raises(SceneError) as err:
+        load_scene(b"v 0 0 0\nv 1e13 0 0\nv 0 1 0\nf 1 2 3\n", "far.obj")
+    assert err.value.field == "file" and "beyond" in err.value.reason
+
+
+def test_gltf_light_whose_colour_times_intensity_overflows_is_refused():
+    doc = _doc()
+    doc["extensions"]["KHR_lights_punctual"]["lights"][0]["color"] = [1e25, 1, 1]
+    doc["extensions"]["KHR_lights_punctual"]["lights"][0]["intensity"] = 1e25
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == "extensions.KHR_lights_punctual.lights[0].intensity"

@@ -95,6 +95,11 @@ def test_spot_cones_default_to_gltf_values():
         ),
         ({"lights": [{"type": "area"}]}, "settings.lights[0].type"),
         (
+            {"lights": [{"type": "point", "position": [0, 2e12, 0], "intensity": [1, 1, 1]}]},
+            "settings.lights[0].position[1]",
+        ),
+        ({"sky": {"type": "uniform", "radiance": [1e31, 0, 0]}}, "settings.sky.radiance[0]"),
+        (
             {"lights": [{"type": "point", "position": [0, 0, 0], "intensity": [1, 1, 1], "colour": 1}]},
             "settings.lights[0].colour",
         ),
