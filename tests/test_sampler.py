@@ -176,3 +176,20 @@ def test_small_volume_far_from_the_origin_samples_without_nan():
     s = sample(vol, q, np.repeat(UP, 100, axis=0))
     assert np.all(np.isfinite(s.irradiance)) and np.all(s.weights >= 0)
     np.testing.assert_allclose(s.weights.sum(axis=1), 1.0)
+
+
+@pytest.mark.parametrize(("wall_towards_point", "occluded"), [(True, True), (False, False)])
+def test_occlusion_reads_the_depth_texel_in_the_direction_from_probe_to_point(wall_towards_point, occluded):
+    from lightprobes.octahedral import texel_of
+
+    pos = GRID.positions
+    q = np.array([[0.2, 0.1, 0.15]])
+    direction = q[0] - pos[0]
+    texel = texel_of(direction if wall_towards_point else -direction, R)
+    depth = np.zeros((len(pos), R, R, 2), np.float32)
+    depth[..., 0], depth[..., 1] = 100.0, 100.0**2
+    depth[0, texel[1], texel[0]] = (0.01, 0.01**2)  # a wall 0.01 from probe 0, in one texel only
+    vol = make_volume(pos, linear_sh(pos), depth=depth, grid_shape=GRID.grid_shape)
+    s = sample(vol, q, UP)
+    k = list(s.probes[0]).index(0)
+    assert (s.weights[0, k] < 1e-3) == occluded
