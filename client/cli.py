@@ -416,8 +416,14 @@ def _sample(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from ._demo import run_demo
+    from ._demo import cornell_box_dir, find_scene, run_demo
 
+    try:
+        find_scene(cornell_box_dir())
+    except FileNotFoundError as exc:
+        # The example ships with the source tree, not with an installed wheel.
+        print(f"{args.prog_name}: {exc} (run it from a clone of the repository)", file=sys.stderr)
+        return EXIT_FAILED
     return run_demo(args.out, workers=args.workers, grid=DEMO_GRID, preset=DEMO_PRESET)
 
 
