@@ -45,7 +45,7 @@ class Quality:
     depth_resolution: int = 12
     target_error: float | None = None
     seed: int = 0
-    min_bounces_rr: int = 3
+    min_bounces_rr: int = 5
     rounds: int = 16
 
     @classmethod
