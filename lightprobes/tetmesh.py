@@ -23,7 +23,6 @@ hull the simplex contains the point; outside, the weights are those of the neare
 from __future__ import annotations
 
 import itertools
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -102,7 +101,8 @@ def build_mesh(layout_or_positions, grid_shape=None, valid=None) -> TetMesh:
     """Mesh the valid probes.
 
     layout_or_positions : a `lightprobes.layout.Layout` (its grid_shape is used) or float (N, 3)
-    grid_shape : (nx, ny, nz) when the positions are exactly such a grid (x fastest)
+    grid_shape : (nx, ny, nz) when the positions are such a grid (x fastest); positions that are
+                 not one (e.g. relocated probes) are triangulated by Delaunay instead
     valid      : bool (N,), probes to include (default all); the others keep their indices but are
                  in no tet
     Raises MeshError when no probe is valid or shapes disagree.
@@ -125,11 +125,24 @@ def build_mesh(layout_or_positions, grid_shape=None, valid=None) -> TetMesh:
     used = np.flatnonzero(valid)
     if len(used) == 0:
         raise MeshError("valid: no valid probe to mesh")
-    if grid_shape is not None and len(used) == n and n == math.prod(c + 1 for c in grid_shape):
+    if grid_shape is not None and len(used) == n and _is_grid(positions, grid_shape):
         vertices = _kuhn_grid(grid_shape)
         vertices = _orient(positions, vertices)
         return TetMesh(positions, vertices.astype(np.uint32), _to_u32(_face_neighbours(vertices)))
     return _delaunay_mesh(positions, used)
+
+
+def _is_grid(positions: np.ndarray, grid_shape) -> bool:
+    """The positions are an axis-aligned grid of `grid_shape` cells in layout order (x fastest)."""
+    nx, ny, nz = (int(c) for c in grid_shape)
+    if len(positions) != (nx + 1) * (ny + 1) * (nz + 1):
+        return False
+    p = positions.reshape(nz + 1, ny + 1, nx + 1, 3)
+    lines = (p[0, 0, :, 0], p[0, :, 0, 1], p[:, 0, 0, 2])
+    return (all(np.all(np.diff(line) > 0) for line in lines)
+            and np.array_equal(p[..., 0], np.broadcast_to(lines[0][None, None, :], p.shape[:3]))
+            and np.array_equal(p[..., 1], np.broadcast_to(lines[1][None, :, None], p.shape[:3]))
+            and np.array_equal(p[..., 2], np.broadcast_to(lines[2][:, None, None], p.shape[:3])))
 
 
 def _to_u32(neighbours: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.spatial import ConvexHull
 
 from lightprobes import layout
 from lightprobes.tetmesh import MeshError, build_mesh, locate
@@ -259,8 +260,6 @@ def test_a_million_queries_are_located():
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(5, 80), grid_part=st.booleans())
 def test_any_layout_is_partitioned_into_positive_tets_filling_its_convex_hull(seed, n, grid_part):
-    from scipy.spatial import ConvexHull
-
     rng = np.random.default_rng(seed)
     pts = rng.uniform(0, 2, (n, 3))
     if grid_part:
@@ -286,3 +285,13 @@ def test_points_on_tet_vertices_edges_and_faces_of_random_meshes_locate_exactly(
     assert np.all(w >= 0)
     np.testing.assert_allclose(w.sum(axis=1), 1.0)
     np.testing.assert_allclose(reconstruct(mesh, tet, w), q, atol=1e-13)
+
+
+def test_a_grid_shape_that_does_not_match_the_positions_falls_back_to_delaunay():
+    moved = GRID.positions.copy()
+    moved[7] += [0.3, -0.2, 0.1]  # one probe relocated off its corner
+    mesh = build_mesh(moved, grid_shape=GRID.grid_shape)
+    vol = volumes(mesh)
+    assert np.all(vol > 0)
+    np.testing.assert_allclose(vol.sum(), ConvexHull(moved).volume)
+    check_conforming(mesh)
