@@ -2,9 +2,9 @@
 
 Each texel of the R×R octahedral tile (`lightprobes.octahedral`) is covered by a stratified s×s set of
 rays, each jittered inside its stratum by uniforms hashed from the bake seed, so a probe's map never
-depends on the batch it was traced in. Distances are clamped to the probe's
-`depth_max` and a ray that hits nothing counts as `depth_max`: the shader's visibility test then treats
-open space as far away, and the moments stay finite.
+depends on the batch it was traced in. Distances are clamped to the probe's `depth_max` and a ray that
+hits nothing counts as `depth_max`: the shader's visibility test then treats open space as far away,
+and the moments stay finite.
 
 `depth_max` is per probe: 1.5 × the longest edge of the tetrahedra the probe belongs to (every point
 the probe shades lies within that edge, so nothing it needs is clipped; the triangles or segments of a
@@ -20,8 +20,9 @@ from lightprobes import octahedral
 from worker.sampling import hash_uniforms, probe_keys
 from worker.tracer import Tracer
 
-#: Rays per texel side: 3 × 3 = 9 per texel, 1296 per probe at R = 12, a third of a preview bake's
-#: irradiance rays; the stratified mean over a texel then varies by well under its angular spread.
+#: Rays per texel side: 3 × 3 = 9 per texel, 1296 per probe at R = 12 (a third of production's 4096
+#: camera rays, with no bounces); stratified, so a texel's mean stays inside the range of distances the
+#: texel actually covers.
 STRATA = 3
 DEPTH_MAX_EDGE_FACTOR = 1.5
 DEPTH_MAX_SPACING_FACTOR = 3.0
@@ -29,7 +30,7 @@ DEPTH_MAX_RULE = (
     "per probe: 1.5 x the longest edge of the probe's tetrahedra (triangles, segments in a lower-dimensional "
     "mesh); 3 x the distance to the nearest other probe for a probe in none; misses count as depth_max"
 )
-#: Stream id of the depth jitter in `hash_uniforms` (the integrator uses small ids).
+#: Stream id of the depth jitter in `hash_uniforms`, apart from the integrator's (bounces below 300, suns from 2^20).
 DEPTH_STREAM = 0xDE9
 #: Bound on rays per embree call, to keep a large batch's memory flat.
 MAX_RAYS_PER_CALL = 1 << 18
