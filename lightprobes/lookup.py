@@ -15,13 +15,13 @@ import numpy as np
 
 from lightprobes.tetmesh import (
     TetMesh,
-    _clean,
-    _pad,
-    _simplicial,
     cell_counts,
     check_points,
+    clamp_weights,
     closest_in_simplices,
     locate,
+    pad_weights,
+    search_structure,
     walk_simplices,
 )
 from lightprobes.volume import NO_NEIGHBOUR
@@ -90,7 +90,7 @@ def walk(mesh: TetMesh, lookup: np.ndarray, lmin, lmax, points, max_steps: int =
     arr = check_points(points)
     shape = arr.shape[:-1]
     flat = arr.reshape(-1, 3)
-    s = _simplicial(mesh)
+    s = search_structure(mesh)
     start = lookup_cell(np.asarray(lookup), lmin, lmax, flat)
     if np.any(start >= len(s.simp)):
         raise ValueError(f"lookup: holds tet indices beyond the mesh's {len(s.simp)} tets")
@@ -99,4 +99,4 @@ def walk(mesh: TetMesh, lookup: np.ndarray, lmin, lmax, points, max_steps: int =
     stopped = status != 0
     if stopped.any():
         bary[stopped], _ = closest_in_simplices(s, tet[stopped], x[stopped])
-    return tet.reshape(shape), _pad(_clean(bary)).reshape(shape + (4,))
+    return tet.reshape(shape), pad_weights(clamp_weights(bary)).reshape(shape + (4,))

@@ -430,7 +430,8 @@ def _facet_vertices(simp: np.ndarray, owner: np.ndarray, local: np.ndarray) -> n
     return simp[owner][mask].reshape(len(owner), m - 1)
 
 
-def _simplicial(mesh: TetMesh) -> _Simplicial:
+def search_structure(mesh: TetMesh) -> _Simplicial:
+    """The mesh's location structures in working coordinates, built on first use and kept."""
     if mesh._cache is None:
         mesh._cache = _Simplicial(mesh)
     return mesh._cache
@@ -460,7 +461,7 @@ def locate(mesh: TetMesh, points) -> tuple[np.ndarray, np.ndarray]:
     arr = check_points(points)
     shape = arr.shape[:-1]
     flat = arr.reshape(-1, 3)
-    s = _simplicial(mesh)
+    s = search_structure(mesh)
     tet = np.zeros(len(flat), dtype=np.int64)
     weights = np.zeros((len(flat), 4))
     for start in range(0, len(flat), _CHUNK * 4):
@@ -489,16 +490,17 @@ def _locate_unchecked(s: _Simplicial, p: np.ndarray) -> tuple[np.ndarray, np.nda
     lost = np.flatnonzero(status != 0)
     if len(lost):
         tet[lost], bary[lost] = _nearest_on_boundary(s, x[lost])
-    return tet, _pad(_clean(bary))
+    return tet, pad_weights(clamp_weights(bary))
 
 
-def _pad(bary: np.ndarray) -> np.ndarray:
+def pad_weights(bary: np.ndarray) -> np.ndarray:
+    """(M, d+1) weights as (M, 4), zeros after the simplex's own vertices."""
     out = np.zeros((len(bary), 4))
     out[:, : bary.shape[1]] = bary
     return out
 
 
-def _clean(bary: np.ndarray) -> np.ndarray:
+def clamp_weights(bary: np.ndarray) -> np.ndarray:
     """Clamp rounding-level negatives and renormalise to sum 1."""
     w = np.maximum(bary, 0.0)
     return w / w.sum(axis=1, keepdims=True)
