@@ -41,6 +41,8 @@ SLIVER_QUALITY = 1e-10
 INSIDE_TOLERANCE = 1e-12
 #: Steps `locate` allows its walk from the nearest probe before falling back to a nearest search.
 LOCATE_STEPS = 64
+#: Steps for the walks still going after LOCATE_STEPS; a walk on a sound mesh never cycles.
+LONG_WALK_STEPS = 4096
 _CHUNK = 1 << 16
 
 
@@ -479,8 +481,12 @@ def _locate_unchecked(s: _Simplicial, p: np.ndarray) -> tuple[np.ndarray, np.nda
     x = (p - s.origin) @ s.basis.T
     tet, bary, status = walk_simplices(s, s.seed(x), x, LOCATE_STEPS)
     slow = np.flatnonzero(status == 2)
-    if len(slow):  # long walks (thin fans of tets): let them finish, a walk visits each tet at most once
-        tet[slow], bary[slow], status[slow] = walk_simplices(s, tet[slow], x[slow], len(s.simp) + 1)
+    if len(slow):  # long walks (thin fans of tets): let them go on; only a broken mesh needs more
+        tet[slow], bary[slow], status[slow] = walk_simplices(s, tet[slow], x[slow], LONG_WALK_STEPS)
+        stuck = slow[status[slow] == 2]
+        if len(stuck):  # a cycle (tets inverted by float32 storage): the nearest point of where it is
+            bary[stuck], _ = closest_in_simplices(s, tet[stuck], x[stuck])
+            status[stuck] = 0
     out = np.flatnonzero(status == 1)
     if len(out) and s.d >= 2:
         exit_facet = s.bnd_of[tet[out] * (s.d + 1) + np.argmin(bary[out], axis=1)]

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
 from lightprobes import layout
-from lightprobes.tetmesh import MeshError, build_mesh, locate
+from lightprobes.tetmesh import MeshError, TetMesh, build_mesh, locate
 from lightprobes.volume import NO_NEIGHBOUR
 
 
@@ -295,3 +295,14 @@ def test_a_grid_shape_that_does_not_match_the_positions_falls_back_to_delaunay()
     assert np.all(vol > 0)
     np.testing.assert_allclose(vol.sum(), ConvexHull(moved).volume)
     check_conforming(mesh)
+
+
+def test_corrupt_neighbour_links_still_give_valid_weights_never_nan():
+    good = build_mesh(GRID)
+    looping = np.roll(good.neighbours, 1, axis=0)  # every link points at the wrong tet
+    looping[good.neighbours == NO_NEIGHBOUR] = NO_NEIGHBOUR
+    mesh = TetMesh(good.positions, good.vertices, looping.astype(np.uint32))
+    q = np.random.default_rng(9).uniform(0, 1, (300, 3)) * [3, 2, 2]
+    tet, w = locate(mesh, q)
+    assert np.all(np.isfinite(w)) and np.all(w >= 0)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
