@@ -508,3 +508,14 @@ def test_gltf_light_whose_colour_times_intensity_overflows_is_refused():
     with pytest.raises(SceneError) as err:
         _load_doc(doc)
     assert err.value.field == "extensions.KHR_lights_punctual.lights[0].intensity"
+
+
+def test_obj_face_may_refer_forward_to_a_vertex_defined_later():
+    scene = load_scene(b"v 0 0 0\nv 1 0 0\nf 1 2 3\nv 0 1 0\n", "forward.obj")
+    np.testing.assert_array_equal(scene.vertices[scene.faces[0]], [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+
+
+def test_obj_texture_coordinate_reference_past_those_read_is_refused():
+    with pytest.raises(SceneError) as err:
+        load_scene(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/2 3/1\n", "vt.obj")
+    assert err.value.field == "vt.obj:5"

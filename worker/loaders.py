@@ -939,38 +939,34 @@ def _floats(tokens: list[str], n: int, where: str) -> np.ndarray:
 
 def _read_obj(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
     text = data.decode("utf-8", errors="replace")
-    vertices: list[np.ndarray] = []
+    vertices: list[tuple[float, float, float]] = []
+    vertex_lines: list[int] = []
     texcoords: list[np.ndarray] = []
     faces: list[tuple[int, int, int]] = []
     face_texcoords: list[tuple[int, int, int]] = []  # vt indices of each face's corners, -1 where none
     face_material: list[int] = []
-    positive_refs: list[tuple[int, int]] = []  # (largest positive index, line) to check once all v are read
+    positive_refs: list[tuple[int, int]] = []  # (forward index, line) to check once all v are read
     material_ids: dict[str | None, int] = {}
     current: str | None = None
     libraries: list[str] = []
     for number, line in _logical_lines(text):
         keyword, rest = _keyword(line)
-        where = f"{name}:{number}"
         if keyword == "v":
-            vertices.append(_floats(rest.split(), 3, where))
+            xyz = rest.split()
+            try:
+                vertices.append((float(xyz[0]), float(xyz[1]), float(xyz[2])))
+            except (ValueError, IndexError) as exc:
+                raise SceneError(f"{name}:{number}", f"expected 3 numbers ({exc})") from exc
+            vertex_lines.append(number)
         elif keyword == "vt":
             tokens = rest.split()
+            where = f"{name}:{number}"
             texcoords.append(_floats(tokens[:2] if len(tokens) > 1 else tokens + ["0"], 2, where))
         elif keyword == "f":
-            refs = rest.split()
-            if len(refs) < 3:
-                raise SceneError(where, "a face needs at least 3 vertices")
-            corners, tcs = [], []
-            for ref in refs:
-                head, _, tail = ref.partition("/")
-                i = _obj_index(head, len(vertices), where, ref)
-                corners.append(i)
-                if i >= len(vertices):
-                    positive_refs.append((i + 1, number))
-                vt = tail.partition("/")[0]
-                tcs.append(_obj_index(vt, len(texcoords), where, ref) if vt else -1)
-            if any(t >= len(texcoords) for t in tcs):
-                raise SceneError(where, f"texture coordinate index past the {len(texcoords)} read so far")
+            corners, tcs = _face_refs(rest.split(), len(vertices), len(texcoords), f"{name}:{number}")
+            if corners[-1] is None:  # a forward reference, checked once all vertices are read
+                corners.pop()
+                positive_refs.append((max(corners) + 1, number))
             mid = material_ids.setdefault(current, len(material_ids))
             for k in range(1, len(corners) - 1):
                 faces.append((corners[0], corners[k], corners[k + 1]))
@@ -980,6 +976,10 @@ def _read_obj(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
             current = rest.strip()
         elif keyword == "mtllib":
             libraries.append(rest.strip())
+    vertex_array = np.array(vertices, dtype=np.float64).reshape(-1, 3)
+    bad = ~np.isfinite(vertex_array).all(axis=1)
+    if bad.any():
+        raise SceneError(f"{name}:{vertex_lines[int(np.flatnonzero(bad)[0])]}", "holds a non-finite number")
     for i, number in positive_refs:
         if i > len(vertices):
             raise SceneError(f"{name}:{number}", f"vertex index {i} is past the {len(vertices)} vertices")
@@ -1013,23 +1013,51 @@ def _read_obj(data: bytes, name: str, resolve: Resolver | None) -> _Parts:
         uv = table[tc]  # -1 picks the padding row; those faces are caught below
         textured = np.array([m.texture is not None for m in parts.materials])[fm]
         parts.uv_missing.update(int(m) for m in np.unique(fm[textured & (tc < 0).any(axis=1)]))
-    parts.add(np.array(vertices).reshape(-1, 3), np.array(faces, dtype=np.int64).reshape(-1, 3), fm, uv)
+    parts.add(vertex_array, np.array(faces, dtype=np.int64).reshape(-1, 3), fm, uv)
     return parts
 
 
-def _obj_index(token: str, count: int, where: str, ref: str) -> int:
-    """0-based index of an OBJ reference: positive from 1, negative relative to the `count` read so far."""
+def _face_refs(refs: list[str], n_vertices: int, n_texcoords: int, where: str) -> tuple[list, list[int]]:
+    """0-based vertex and vt indices of an `f` line's corners (vt -1 where none). OBJ indices count
+    from 1; negative ones are relative to what was read so far. A forward vertex reference (legal in
+    some exporters' files) appends None to the vertex list, for the caller to check later."""
+    if len(refs) < 3:
+        raise SceneError(where, "a face needs at least 3 vertices")
+    corners: list = []
+    tcs: list[int] = []
+    forward = False
     try:
-        i = int(token)
+        for ref in refs:
+            head, _, tail = ref.partition("/")
+            i = int(head)
+            if i > 0:
+                i -= 1
+                forward |= i >= n_vertices
+            elif i < 0:
+                i += n_vertices
+                if i < 0:
+                    raise SceneError(where, f"relative index {head} reaches before the first vertex")
+            else:
+                raise SceneError(where, "vertex index 0 (OBJ indices start at 1)")
+            corners.append(i)
+            vt = tail.partition("/")[0]
+            if vt:
+                t = int(vt)
+                t = t - 1 if t > 0 else t + n_texcoords
+                if not 0 <= t < n_texcoords:
+                    raise SceneError(
+                        where, f"texture coordinate {vt} is not among the {n_texcoords} read so far"
+                    )
+                tcs.append(t)
+            else:
+                tcs.append(-1)
     except ValueError as exc:
-        raise SceneError(where, f"bad vertex reference {ref!r}") from exc
-    if i == 0:
-        raise SceneError(where, "vertex index 0 (OBJ indices start at 1)")
-    if i < 0:
-        if -i > count:
-            raise SceneError(where, f"relative index {i} reaches before the first vertex")
-        return count + i
-    return i - 1
+        if isinstance(exc, SceneError):
+            raise
+        raise SceneError(where, f"bad vertex reference in {' '.join(refs)!r}") from exc
+    if forward:
+        corners.append(None)
+    return corners, tcs
 
 
 def _read_mtl_libraries(libraries: list[str], resolve: Resolver | None, parts: _Parts) -> tuple[dict, bool]:
