@@ -7,6 +7,7 @@ orders all events of the store and is the cursor of the multiplexed stream.
 
 from __future__ import annotations
 
+import bisect
 import json
 import sqlite3
 import threading
@@ -85,13 +86,25 @@ class BakeRow:
         return sum(fractions) / len(STAGE_NAMES)
 
 
-@dataclass
+@dataclass(frozen=True)
 class EventRow:
+    """pos: cursor over all events of the store; seq: the bake's own sequence; text: the data as JSON."""
+
     pos: int
     bake: str
+    tenant: str
     seq: int
     kind: str
-    data: dict[str, Any]
+    text: str
+
+    @property
+    def data(self) -> dict[str, Any]:
+        return json.loads(self.text)
+
+
+# Events appended by this process stay in memory too, so that many streams following the tail do not
+# each query SQLite on every wake-up. Only this process writes the store, so the tail is complete.
+RECENT_EVENTS = 8192
 
 
 class IdempotencyConflict(Exception):
@@ -108,6 +121,8 @@ class Store:
         self.path = Path(path)
         self._local = threading.local()
         self._write = threading.RLock()
+        self._recent: list[EventRow] = []
+        self._pending: list[EventRow] = []
         with self._write:
             self._db().executescript(SCHEMA)
 
@@ -131,8 +146,16 @@ class Store:
                 yield db
             except BaseException:
                 db.execute("ROLLBACK")
+                self._pending.clear()
                 raise
             db.execute("COMMIT")
+            # published in pos order, under the write lock, and only once durable
+            if self._pending:
+                if len(self._recent) + len(self._pending) > 2 * RECENT_EVENTS:
+                    # a new list: readers holding the old one keep a consistent view
+                    self._recent = self._recent[-RECENT_EVENTS:]
+                self._recent.extend(self._pending)
+                self._pending.clear()
 
     # ---- scenes ------------------------------------------------------------------------------------
 
@@ -275,20 +298,39 @@ class Store:
     def _append(self, db: sqlite3.Connection, bake_id: str, tenant: str, kind: str,
                 data: dict[str, Any]) -> int:
         seq = db.execute("SELECT COALESCE(MAX(seq), 0) + 1 FROM events WHERE bake = ?", (bake_id,)).fetchone()[0]
-        payload = {"bake_id": bake_id, "seq": seq, **data, "time": time.time()}
-        db.execute("INSERT INTO events (bake, tenant, seq, kind, data) VALUES (?, ?, ?, ?, ?)",
-                   (bake_id, tenant, seq, kind, json.dumps(payload)))
+        text = json.dumps({"bake_id": bake_id, "seq": seq, **data, "time": time.time()})
+        cursor = db.execute("INSERT INTO events (bake, tenant, seq, kind, data) VALUES (?, ?, ?, ?, ?)",
+                            (bake_id, tenant, seq, kind, text))
+        self._pending.append(EventRow(cursor.lastrowid, bake_id, tenant, seq, kind, text))
         return seq
 
-    def events_after(self, bake_id: str, seq: int, limit: int = 1000) -> list[EventRow]:
+    def _tail_after(self, pos: int) -> list[EventRow] | None:
+        """Events after `pos` from memory, or None when memory does not reach back to `pos`."""
+        recent = self._recent  # only ever appended to, or replaced whole
+        if not recent or pos < recent[0].pos - 1:
+            return None
+        if pos >= recent[-1].pos:
+            return []
+        return recent[bisect.bisect_right(recent, pos, key=lambda e: e.pos):]
+
+    def events_after(self, bake_id: str, seq: int, limit: int = 1000, pos: int | None = None) -> list[EventRow]:
+        """The bake's events with a sequence above `seq`; `pos`, when given, is the cursor of that event
+        (it lets the read come from memory)."""
+        if pos is not None:
+            tail = self._tail_after(pos)
+            if tail is not None:
+                return [e for e in tail if e.bake == bake_id][:limit]
         rows = self._db().execute(
-            "SELECT pos, bake, seq, kind, data FROM events WHERE bake = ? AND seq > ? ORDER BY seq LIMIT ?",
+            "SELECT pos, bake, tenant, seq, kind, data FROM events WHERE bake = ? AND seq > ? ORDER BY seq LIMIT ?",
             (bake_id, seq, limit))
         return [_event(r) for r in rows]
 
     def tenant_events_after(self, tenant: str, pos: int, limit: int = 1000) -> list[EventRow]:
+        tail = self._tail_after(pos)
+        if tail is not None:
+            return [e for e in tail if e.tenant == tenant][:limit]
         rows = self._db().execute(
-            "SELECT pos, bake, seq, kind, data FROM events WHERE tenant = ? AND pos > ? "
+            "SELECT pos, bake, tenant, seq, kind, data FROM events WHERE tenant = ? AND pos > ? "
             "ORDER BY pos LIMIT ?", (tenant, pos, limit))
         return [_event(r) for r in rows]
 
@@ -311,5 +353,5 @@ def _bake(row: sqlite3.Row) -> BakeRow:
 
 
 def _event(row: sqlite3.Row) -> EventRow:
-    return EventRow(pos=row["pos"], bake=row["bake"], seq=row["seq"], kind=row["kind"],
-                    data=json.loads(row["data"]))
+    return EventRow(pos=row["pos"], bake=row["bake"], tenant=row["tenant"], seq=row["seq"], kind=row["kind"],
+                    text=row["data"])

@@ -26,21 +26,28 @@ _SSE_DOC = {"description": "`text/event-stream` of `state`, `progress` and `done
                            "with `bake_id`, `seq`, `time` and the event's members"}
 
 
+def _event(kind: str, event_id: str, text: str, first: bool) -> ServerSentEvent:
+    # built unvalidated: kind is one of three words, the id a number and text JSON from the store, so the
+    # single-line checks cannot fail, and they cost more than the rest of a delivery under load
+    return ServerSentEvent.model_construct(event=kind, id=event_id, raw_data=text, data=None, comment=None,
+                                           retry=RETRY_MS if first else None)
+
+
 @router.get("/v1/bakes/{bake_id}/events", response_class=EventSourceResponse, operation_id="stream_bake_events",
             summary="A bake's events (SSE)", responses={200: _SSE_DOC, **responses(401, 404, 422)})
 async def stream_bake_events(bake: OwnedBake, service: ServiceDep,
                              last_event_id: LastEventId = None) -> AsyncIterable[ServerSentEvent]:
     """`id` is the bake's event sequence (1, 2, ...); the stream ends after the `done` event."""
     seq = last_event_id or 0
+    pos = None  # the store cursor of event `seq`, once known
     first = True
     with service.hub.subscribe() as sub:
         while True:
-            rows = service.store.events_after(bake.id, seq)
+            rows = service.store.events_after(bake.id, seq, pos=pos)
             for row in rows:
-                yield ServerSentEvent(event=row.kind, id=str(row.seq), data=row.data,
-                                      retry=RETRY_MS if first else None)
+                yield _event(row.kind, str(row.seq), row.text, first)
                 first = False
-                seq = row.seq
+                seq, pos = row.seq, row.pos
                 if row.kind == "done":
                     return
             if rows:
@@ -68,8 +75,7 @@ async def stream_events(service: ServiceDep, tenant: Tenant,
         while True:
             rows = service.store.tenant_events_after(tenant, pos)
             for row in rows:
-                yield ServerSentEvent(event=row.kind, id=str(row.pos), data=row.data,
-                                      retry=RETRY_MS if first else None)
+                yield _event(row.kind, str(row.pos), row.text, first)
                 first = False
                 pos = row.pos
             if not rows and not await sub.wait(service.settings.sse_ping_seconds):
