@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lightprobes.layout import (
     DUPLICATE_EPSILON,
@@ -131,3 +133,23 @@ def test_array_points_with_nan_name_the_component():
     with pytest.raises(LayoutError) as err:
         points(arr)
     assert err.value.field == "points[3][1]"
+
+
+@settings(max_examples=40, deadline=None)
+@given(lo=st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3),
+       size=st.lists(st.floats(1e-4, 1e5), min_size=3, max_size=3),
+       cells=st.lists(st.integers(1, 6), min_size=3, max_size=3))
+def test_any_grid_has_its_corners_on_the_box_and_uniform_spacing(lo, size, cells):
+    lo = np.array(lo)
+    hi = lo + np.array(size)
+    if not np.all(hi > lo):  # size lost to rounding at the offset
+        return
+    lay = grid(lo, hi, resolution=cells)
+    nx, ny, nz = cells
+    assert lay.probe_count == (nx + 1) * (ny + 1) * (nz + 1)
+    np.testing.assert_array_equal(lay.positions[0], lo)
+    np.testing.assert_array_equal(lay.positions[-1], hi)
+    p = lay.positions.reshape(nz + 1, ny + 1, nx + 1, 3)
+    spacing = (hi - lo) / cells
+    np.testing.assert_allclose(np.diff(p[0, 0, :, 0]), spacing[0], rtol=1e-6, atol=1e-9 * np.abs(lo).max())
+    np.testing.assert_allclose(np.diff(p[:, 0, 0, 2]), spacing[2], rtol=1e-6, atol=1e-9 * np.abs(lo).max())
