@@ -9,8 +9,12 @@ Materials are diffuse: albedo = baseColorFactor × mean of the baseColorTexture 
 roughness are ignored), emission = emissiveFactor × mean of the emissiveTexture × emissive strength;
 texture means are taken after sRGB decoding. OBJ: albedo = Kd (× mean of map_Kd), emission = Ke;
 OBJ and PLY surfaces are two-sided except OBJ emitters, which emit from their front face only.
+A surface with no material (bare OBJ, PLY, glTF primitive without one) gets `DEFAULT_ALBEDO`.
 Albedo is clamped to `ALBEDO_MAX`. glTF light intensities (lux, candela) are taken one to one as
-W/m² and W/sr (DESIGN §2).
+W/m² and W/sr (DESIGN §2). Albedo textures (baseColorTexture with TEXCOORD_n, KHR_texture_transform
+and the sampler's wrap modes; map_Kd with vt) also travel in the scene, box-filtered to
+`MAX_TEXTURE_SIZE`, for per-hit lookup (`worker.surface`); the material's albedo stays their mean.
+Limits that keep the tracer's arithmetic finite: `MAX_COORDINATE`, `MAX_UV`, `MAX_RADIOMETRIC`.
 
 Nothing outside the upload is read: glTF buffers and images must be `data:` URIs, or, inside a .zip,
 relative paths to files of the zip. Triangles of zero area are dropped with a warning that counts them.
