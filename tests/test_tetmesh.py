@@ -306,3 +306,19 @@ def test_corrupt_neighbour_links_still_give_valid_weights_never_nan():
     tet, w = locate(mesh, q)
     assert np.all(np.isfinite(w)) and np.all(w >= 0)
     np.testing.assert_allclose(w.sum(axis=1), 1.0)
+
+
+def test_a_square_floor_of_probes_clamps_points_beyond_its_edges_to_the_nearest_edge_point():
+    u, v = np.meshgrid(np.linspace(0, 1, 5), np.linspace(0, 1, 5))
+    floor = np.column_stack([u.ravel(), np.zeros(25), v.ravel()])  # cocircular: ties everywhere
+    mesh = build_mesh(floor)
+    assert mesh.dimension == 2
+    tri = floor[mesh.lower_simplices][:, :, [0, 2]]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    assert len(tri) == 32 and np.all(area > 1e-3)  # two per square, no zero-area fillers
+    np.testing.assert_allclose(area.sum(), 1.0)
+    q = np.array([[2.0, 5.0, 0.3], [-1.0, -2.0, -1.0], [0.5, 3.0, 1.5], [0.25, -1.0, 0.75]])
+    tet, w = locate(mesh, q)
+    expected = np.array([[1.0, 0.0, 0.3], [0.0, 0.0, 0.0], [0.5, 0.0, 1.0], [0.25, 0.0, 0.75]])
+    np.testing.assert_allclose(reconstruct(mesh, tet, w), expected, atol=1e-12)
