@@ -110,3 +110,25 @@ def test_discrete_sampling_follows_its_weights_per_row_and_remaps():
     assert ((u2 >= 0) & (u2 < 1)).all() and u2.mean() == pytest.approx(0.5, abs=0.01)
     single = s.sample_discrete(u, cdf[0])
     assert set(np.unique(single)) == {0, 2}
+
+
+@pytest.mark.parametrize("dims", [1, 2, 3, 4, 7, 9])
+def test_compiled_scalar_hash_gives_the_same_uniforms_as_the_array_form(dims):
+    keys = s.probe_keys(3, np.arange(50))
+    counters = np.arange(50, dtype=np.uint64) * 977
+    expected = s.hash_uniforms(keys, counters, stream=21, dims=dims)
+    out = np.empty(dims)
+    for i in range(50):
+        s.uniforms_into(keys[i], counters[i], 21, out)
+        assert out.tobytes() == expected[i].tobytes()
+
+
+def test_compiled_lattice_point_is_the_array_lattice():
+    keys = s.probe_keys(0, np.arange(3))
+    lat = s.lattice_uniforms(keys, np.zeros(3), stream=4, n=32, permute=False)
+    shift = s.hash_uniforms(keys, np.zeros(3), 4, 2)
+    for g in range(3):
+        for k in range(32):
+            np.testing.assert_allclose(
+                s.lattice_point(k, 32, shift[g, 0], shift[g, 1]), lat[g, k], atol=1e-15
+            )

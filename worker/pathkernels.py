@@ -14,44 +14,17 @@ import numpy as np
 from numba import njit
 
 from lightprobes.sh import Y00, Y1, Y2_ABS, Y20, Y22
+from worker.sampling import (
+    cosine_hemisphere,
+    discrete_remapped,
+    frame_to_world,
+    lattice_point,
+    triangle_barycentrics,
+    uniform_cone,
+    uniforms_into,
+)
 
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
-_MIX2 = np.uint64(0x94D049BB133111EB)
-_STREAM = np.uint64(0x632BE59BD9B4E019)
-_MASK21 = np.uint64((1 << 21) - 1)
-_INV_2_21 = 1.0 / (1 << 21)
 _INV_PI = 1.0 / np.pi
-_TWO_PI = 2.0 * np.pi
-
-
-@njit(cache=True, inline="always")
-def _mix64(z):
-    z = (z ^ (z >> np.uint64(30))) * _MIX1
-    z = (z ^ (z >> np.uint64(27))) * _MIX2
-    return z ^ (z >> np.uint64(31))
-
-
-@njit(cache=True, inline="always")
-def _uniforms(key, counter, stream, out):
-    """Fill out[:9] exactly as `hash_uniforms(key, counter, stream, 9)` does."""
-    h = _mix64(key + counter * _GOLDEN) ^ (np.uint64(stream) * _STREAM)
-    for w in range(3):
-        word = _mix64(h + np.uint64(w + 1) * _GOLDEN)
-        out[3 * w] = np.float64(word & _MASK21) * _INV_2_21
-        out[3 * w + 1] = np.float64((word >> np.uint64(21)) & _MASK21) * _INV_2_21
-        out[3 * w + 2] = np.float64(word >> np.uint64(43)) * _INV_2_21
-
-
-@njit(cache=True, inline="always")
-def _frame_to_world(lx, ly, lz, nx, ny, nz):
-    """Local (lx, ly, lz) about normal n to world (Duff et al. 2017), as `sampling.to_world`."""
-    sign = 1.0 if nz >= 0.0 else -1.0
-    a = -1.0 / (sign + nz)
-    b = nx * ny * a
-    tx, ty, tz = 1.0 + sign * nx * nx * a, sign * b, -sign * nx
-    bx, by, bz = b, sign + ny * ny * a, -ny
-    return lx * tx + ly * bx + lz * nx, lx * ty + ly * by + lz * ny, lx * tz + ly * bz + lz * nz
 
 
 @njit(cache=True)
@@ -76,7 +49,7 @@ def shade_vertices(
     nc = 0
     for i in range(k):
         r = ray[i]
-        _uniforms(ray_key[r], ray_counter[r], stream, u)
+        uniforms_into(ray_key[r], ray_counter[r], stream, u)
         f = face[i]
         px, py, pz = point[i, 0], point[i, 1], point[i, 2]
         nx, ny, nz = shade_n[i, 0], shade_n[i, 1], shade_n[i, 2]
@@ -126,10 +99,8 @@ def shade_vertices(
             wx, wy, wz = dl_dir[si, 0], dl_dir[si, 1], dl_dir[si, 2]
             ch = dl_cos_half[si]
             if ch < 1.0:
-                z = 1.0 - u[3] * (1.0 - ch)
-                rr = np.sqrt(max(0.0, 1.0 - z * z))
-                phi = _TWO_PI * u[4]
-                wx, wy, wz = _frame_to_world(rr * np.cos(phi), rr * np.sin(phi), z, wx, wy, wz)
+                lx, ly, lz = uniform_cone(u[3], u[4], ch)
+                wx, wy, wz = frame_to_world(lx, ly, lz, wx, wy, wz)
             cos_s = wx * nx + wy * ny + wz * nz
             if cos_s <= 0:
                 continue
@@ -144,14 +115,8 @@ def shade_vertices(
 
         # Next-event estimation: one emissive triangle by power, balance-weighted against the bsdf.
         if n_em > 0:
-            j = np.searchsorted(em_cdf, u[5], side="right")
-            j = min(j, n_em - 1)
-            lo = em_cdf[j - 1] if j > 0 else 0.0
-            width = em_cdf[j] - lo
-            ua = (u[5] - lo) / width if width > 0 else 0.0
-            ua = min(max(ua, 0.0), 0.9999999999999999)
-            sq = np.sqrt(ua)
-            b1, b2 = sq * (1.0 - u[6]), sq * u[6]
+            j, ua = discrete_remapped(em_cdf, u[5])
+            b1, b2 = triangle_barycentrics(ua, u[6])
             yx = em_v0[j, 0] + b1 * em_e1[j, 0] + b2 * em_e2[j, 0]
             yy = em_v0[j, 1] + b1 * em_e1[j, 1] + b2 * em_e2[j, 1]
             yz = em_v0[j, 2] + b1 * em_e1[j, 2] + b2 * em_e2[j, 2]
@@ -175,12 +140,10 @@ def shade_vertices(
                     ns += 1
 
         # Continue the path: cosine-weighted direction about the shading normal.
-        rr = np.sqrt(u[0])
-        phi = _TWO_PI * u[1]
-        lz = np.sqrt(max(0.0, 1.0 - u[0]))
+        lx, ly, lz = cosine_hemisphere(u[0], u[1])
         if lz <= 0:
             continue
-        wx, wy, wz = _frame_to_world(rr * np.cos(phi), rr * np.sin(phi), lz, nx, ny, nz)
+        wx, wy, wz = frame_to_world(lx, ly, lz, nx, ny, nz)
         b0 = beta[i, 0] * albedo[i, 0]
         b1 = beta[i, 1] * albedo[i, 1]
         b2 = beta[i, 2] * albedo[i, 2]
@@ -264,9 +227,6 @@ def gather_hits(
     return nl, nm
 
 
-_GOLDEN_FRACTION = (np.sqrt(5.0) - 1.0) / 2.0
-
-
 @njit(cache=True)
 def probe_light_rays(
     positions, group_probe, shifts, m, probe_cdf, probe_pmf, em_radiance, em_area, em_normal, em_double,
@@ -292,14 +252,9 @@ def probe_light_rays(
             value[i, 0], value[i, 1], value[i, 2] = 0.0, 0.0, 0.0
             if total <= 0:
                 continue
-            u0 = (k / m + shifts[g, 0]) % 1.0
-            u1 = ((k * _GOLDEN_FRACTION) % 1.0 + shifts[g, 1]) % 1.0
-            j = min(np.searchsorted(probe_cdf[b], u0, side="right"), n_em - 1)
-            lo = probe_cdf[b, j - 1] if j > 0 else 0.0
-            width = probe_cdf[b, j] - lo
-            ua = min(max((u0 - lo) / width if width > 0 else 0.0, 0.0), 0.9999999999999999)
-            sq = np.sqrt(ua)
-            b1, b2 = sq * (1.0 - u1), sq * u1
+            u0, u1 = lattice_point(k, m, shifts[g, 0], shifts[g, 1])
+            j, ua = discrete_remapped(probe_cdf[b], u0)
+            b1, b2 = triangle_barycentrics(ua, u1)
             tx = em_v0[j, 0] + b1 * em_e1[j, 0] + b2 * em_e2[j, 0] - px
             ty = em_v0[j, 1] + b1 * em_e1[j, 1] + b2 * em_e2[j, 1] - py
             tz = em_v0[j, 2] + b1 * em_e1[j, 2] + b2 * em_e2[j, 2] - pz

@@ -6,17 +6,23 @@ unit float64 vectors ``(..., 3)``; pdfs are per steradian unless stated (triangl
 
 The uniforms themselves come from `hash_uniforms`: a counter-based hash of (probe key, ray counter,
 dimension), so a ray's numbers depend on which probe and ray it is, never on which batch it ran in.
+
+Each generator exists once, as a scalar compiled function (`cosine_hemisphere`, `uniform_cone`,
+`triangle_barycentrics`, `frame_to_world`, `discrete_remapped`, `uniforms_into`) that the path
+kernels (`worker.pathkernels`) call per ray; the array forms (`sample_*`, `to_world`) loop over it.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _MASK21 = np.uint64((1 << 21) - 1)
 _INV_2_21 = 1.0 / (1 << 21)
+_GOLDEN_FRACTION = (np.sqrt(5.0) - 1.0) / 2.0
 #: The golden angle, the azimuth step of the spherical Fibonacci set.
 _GOLDEN_ANGLE = np.pi * (3.0 - np.sqrt(5.0))
 
@@ -37,6 +43,29 @@ def _mix64(z: np.ndarray) -> np.ndarray:
     z = (z ^ (z >> np.uint64(30))) * _MIX1
     z = (z ^ (z >> np.uint64(27))) * _MIX2
     return z ^ (z >> np.uint64(31))
+
+
+_STREAM = np.uint64(0x632BE59BD9B4E019)
+
+
+@njit(cache=True, inline="always")
+def _mix64_scalar(z):
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True)
+def uniforms_into(key, counter, stream, out):
+    """Fill out (d,) with `hash_uniforms([key], [counter], stream, d)[0]`, for compiled callers."""
+    h = _mix64_scalar(key + np.uint64(counter) * _GOLDEN) ^ (np.uint64(stream) * _STREAM)
+    for w in range((out.shape[0] + 2) // 3):
+        word = _mix64_scalar(h + np.uint64(w + 1) * _GOLDEN)
+        for part in range(3):
+            i = 3 * w + part
+            if i < out.shape[0]:
+                shift = 43 if part == 2 else 21 * part  # the bits `hash_uniforms` takes
+                out[i] = np.float64((word >> np.uint64(shift)) & _MASK21) * _INV_2_21
 
 
 def hash_uniforms(keys: np.ndarray, counters: np.ndarray, stream: int, dims: int) -> np.ndarray:
@@ -61,20 +90,50 @@ def hash_uniforms(keys: np.ndarray, counters: np.ndarray, stream: int, dims: int
 # Frames and rotations -------------------------------------------------------------------------------
 
 
+@njit(cache=True, inline="always")
+def frame(nx, ny, nz):
+    """Tangents (tx, ty, tz, bx, by, bz) with (t, b, n) right-handed for a unit normal (Duff et al. 2017)."""
+    sign = 1.0 if nz >= 0.0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return 1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny
+
+
+@njit(cache=True, inline="always")
+def frame_to_world(lx, ly, lz, nx, ny, nz):
+    """A direction given in the frame whose z is the unit normal n, in world coordinates."""
+    tx, ty, tz, bx, by, bz = frame(nx, ny, nz)
+    return lx * tx + ly * bx + lz * nx, lx * ty + ly * by + lz * ny, lx * tz + ly * bz + lz * nz
+
+
+@njit(cache=True)
+def _frames(n):
+    t = np.empty_like(n)
+    b = np.empty_like(n)
+    for i in range(n.shape[0]):
+        t[i, 0], t[i, 1], t[i, 2], b[i, 0], b[i, 1], b[i, 2] = frame(n[i, 0], n[i, 1], n[i, 2])
+    return t, b
+
+
+@njit(cache=True)
+def _to_world(local, n):
+    out = np.empty_like(local)
+    for i in range(local.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = frame_to_world(
+            local[i, 0], local[i, 1], local[i, 2], n[i, 0], n[i, 1], n[i, 2]
+        )
+    return out
+
+
 def orthonormal_frame(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangents (t, b) with (t, b, n) right-handed, for unit normals (k, 3) (Duff et al. 2017)."""
-    sign = np.where(n[:, 2] >= 0.0, 1.0, -1.0)
-    a = -1.0 / (sign + n[:, 2])
-    b = n[:, 0] * n[:, 1] * a
-    t = np.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], axis=1)
-    bt = np.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
-    return t, bt
+    """Two unit tangents (t, b) with (t, b, n) right-handed, for unit normals (k, 3)."""
+    return _frames(np.ascontiguousarray(n, dtype=np.float64))
 
 
 def to_world(local: np.ndarray, n: np.ndarray) -> np.ndarray:
     """Directions given in the frame whose z is `n` (k, 3), rotated to world (k, 3)."""
-    t, b = orthonormal_frame(n)
-    return local[:, :1] * t + local[:, 1:2] * b + local[:, 2:3] * n
+    n = np.ascontiguousarray(np.broadcast_to(n, np.shape(local)), dtype=np.float64)
+    return _to_world(np.ascontiguousarray(local, dtype=np.float64), n)
 
 
 def random_rotation(u: np.ndarray) -> np.ndarray:
@@ -126,11 +185,25 @@ def invert_uniform_sphere_sample(w: np.ndarray) -> np.ndarray:
 # Hemisphere -----------------------------------------------------------------------------------------
 
 
+@njit(cache=True, inline="always")
+def cosine_hemisphere(u0, u1):
+    """(u0, u1) → local direction (x, y, z) about +z with pdf cosθ/π (Malley's method, polar disc)."""
+    r = np.sqrt(u0)
+    phi = 2.0 * np.pi * u1
+    return r * np.cos(phi), r * np.sin(phi), np.sqrt(max(0.0, 1.0 - u0))
+
+
+@njit(cache=True)
+def _cosine_many(u):
+    out = np.empty((u.shape[0], 3))
+    for i in range(u.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = cosine_hemisphere(u[i, 0], u[i, 1])
+    return out
+
+
 def sample_cosine_hemisphere(u: np.ndarray) -> np.ndarray:
-    """u (k, 2) → local directions (k, 3) about +z with pdf cosθ/π (Malley's method, polar disc)."""
-    r = np.sqrt(u[:, 0])
-    phi = 2.0 * np.pi * u[:, 1]
-    return np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1.0 - u[:, 0]))], axis=1)
+    """u (k, 2) → local directions (k, 3) about +z with pdf cosθ/π."""
+    return _cosine_many(np.ascontiguousarray(u, dtype=np.float64))
 
 
 def cosine_hemisphere_pdf(cos_theta: np.ndarray) -> np.ndarray:
@@ -146,12 +219,26 @@ def invert_cosine_hemisphere_sample(w: np.ndarray) -> np.ndarray:
 # Cone (the sun's disc) ------------------------------------------------------------------------------
 
 
+@njit(cache=True, inline="always")
+def uniform_cone(u0, u1, cos_max):
+    """(u0, u1) → local direction (x, y, z) uniform in the cone about +z of half-angle acos(cos_max)."""
+    z = 1.0 - u0 * (1.0 - cos_max)
+    r = np.sqrt(max(0.0, 1.0 - z * z))
+    phi = 2.0 * np.pi * u1
+    return r * np.cos(phi), r * np.sin(phi), z
+
+
+@njit(cache=True)
+def _cone_many(u, cos_max):
+    out = np.empty((u.shape[0], 3))
+    for i in range(u.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = uniform_cone(u[i, 0], u[i, 1], cos_max)
+    return out
+
+
 def sample_uniform_cone(u: np.ndarray, cos_max: float) -> np.ndarray:
     """u (k, 2) → local directions (k, 3) uniform in the cone about +z with half-angle acos(cos_max)."""
-    z = 1.0 - u[:, 0] * (1.0 - cos_max)
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = 2.0 * np.pi * u[:, 1]
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    return _cone_many(np.ascontiguousarray(u, dtype=np.float64), float(cos_max))
 
 
 def uniform_cone_pdf(cos_max: float) -> float:
@@ -167,16 +254,30 @@ def invert_uniform_cone_sample(w: np.ndarray, cos_max: float) -> np.ndarray:
 # Triangles ------------------------------------------------------------------------------------------
 
 
-def sample_triangle(u: np.ndarray, v0: np.ndarray, v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
-    """u (k, 2) → points (k, 3) uniform by area on triangles (v0, v1, v2), each (k, 3); pdf 1/area.
+@njit(cache=True, inline="always")
+def triangle_barycentrics(u0, u1):
+    """(u0, u1) → barycentrics (b1, b2) uniform by area: point = v0 + b1 (v1 − v0) + b2 (v2 − v0).
 
-    Uses the square-root parametrisation (pbrt's `SampleUniformTriangle` predecessor): b0 = 1 − √u0,
-    b1 = √u0 · u1.
+    The square-root parametrisation: b1 = √u0 (1 − u1), b2 = √u0 · u1.
     """
-    s = np.sqrt(u[:, 0])
-    b1 = s * (1.0 - u[:, 1])
-    b2 = s * u[:, 1]
-    return (1.0 - b1 - b2)[:, None] * v0 + b1[:, None] * v1 + b2[:, None] * v2
+    s = np.sqrt(u0)
+    return s * (1.0 - u1), s * u1
+
+
+@njit(cache=True)
+def _triangle_many(u, v0, v1, v2):
+    out = np.empty((u.shape[0], 3))
+    for i in range(u.shape[0]):
+        b1, b2 = triangle_barycentrics(u[i, 0], u[i, 1])
+        for c in range(3):
+            out[i, c] = v0[i, c] + b1 * (v1[i, c] - v0[i, c]) + b2 * (v2[i, c] - v0[i, c])
+    return out
+
+
+def sample_triangle(u: np.ndarray, v0: np.ndarray, v1: np.ndarray, v2: np.ndarray) -> np.ndarray:
+    """u (k, 2) → points (k, 3) uniform by area on triangles (v0, v1, v2), each (k, 3); pdf 1/area."""
+    c = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    return _triangle_many(c(u), c(v0), c(v1), c(v2))
 
 
 def triangle_area_pdf(area: np.ndarray) -> np.ndarray:
@@ -206,18 +307,47 @@ def discrete_cdf(weights: np.ndarray) -> np.ndarray:
     return np.where(total > 0, c / np.where(total > 0, total, 1.0), 0.0)
 
 
-def sample_discrete(u: np.ndarray, cdf: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-    """Index drawn from a CDF for each u (k,): int64 (k,).
+@njit(cache=True, inline="always")
+def discrete_remapped(cdf, u):
+    """Index drawn from the inclusive CDF (n,) by u, and u rescaled into [0, 1) within the chosen bin,
+    so one uniform both picks the bin and stays usable (pbrt's `SampleDiscrete` with `uRemapped`)."""
+    n = cdf.shape[0]
+    j = min(np.searchsorted(cdf, u, side="right"), n - 1)
+    lo = cdf[j - 1] if j > 0 else 0.0
+    width = cdf[j] - lo
+    ur = (u - lo) / width if width > 0 else 0.0
+    return j, min(max(ur, 0.0), 0.9999999999999999)
+
+
+@njit(cache=True)
+def _discrete_many(u, cdf, rows):
+    idx = np.empty(u.shape[0], np.int64)
+    ur = np.empty(u.shape[0])
+    for i in range(u.shape[0]):
+        idx[i], ur[i] = discrete_remapped(cdf[rows[i]], u[i])
+    return idx, ur
+
+
+def sample_discrete_remapped(u: np.ndarray, cdf: np.ndarray, rows: np.ndarray | None = None):
+    """Index (k,) int64 drawn for each u (k,) and u remapped into its bin (k,).
 
     cdf  : (n,) one table, or (R, n) one table per row with `rows` (k,) choosing the row of each u.
-    Rows are searched in one pass by offsetting row r into [r, r + 1).
     """
-    if rows is None:
-        return np.minimum(np.searchsorted(cdf, u, side="right"), cdf.shape[-1] - 1)
-    n = cdf.shape[-1]
-    flat = (cdf + np.arange(cdf.shape[0])[:, None]).ravel()
-    idx = np.searchsorted(flat, u + rows, side="right") - rows * n
-    return np.clip(idx, 0, n - 1)
+    u = np.ascontiguousarray(u, dtype=np.float64)
+    table = np.ascontiguousarray(np.atleast_2d(cdf), dtype=np.float64)
+    rows = np.zeros(len(u), np.int64) if rows is None else np.ascontiguousarray(rows, dtype=np.int64)
+    return _discrete_many(u, table, rows)
+
+
+def sample_discrete(u: np.ndarray, cdf: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """Index drawn from a CDF for each u (k,): int64 (k,) (see `sample_discrete_remapped`)."""
+    return sample_discrete_remapped(u, cdf, rows)[0]
+
+
+@njit(cache=True, inline="always")
+def lattice_point(k, n, shift0, shift1):
+    """Point k of the n-point Fibonacci lattice (k/n, frac(kφ)) under a Cranley–Patterson shift."""
+    return (k / n + shift0) % 1.0, ((k * _GOLDEN_FRACTION) % 1.0 + shift1) % 1.0
 
 
 def lattice_uniforms(
@@ -225,11 +355,10 @@ def lattice_uniforms(
 ) -> np.ndarray:
     """A randomised rank-1 (Fibonacci) lattice of n points per group: float64 (q, n, 2).
 
-    Point i is (i/n, frac(i·φ)) under a Cranley–Patterson shift per group, so each point alone is
-    uniform in [0, 1)² (estimators stay unbiased) while together they cover the square evenly, which
-    lowers the variance. `permute` shuffles which sample gets which point (a per-group random
-    permutation), for padding: a second lattice used with the same sample index is then not
-    correlated with the first.
+    Point i is `lattice_point(i, n, shift)` with a shift per group, so each point alone is uniform in
+    [0, 1)² (estimators stay unbiased) while together they cover the square evenly, which lowers the
+    variance. `permute` shuffles which sample gets which point (a per-group random permutation), for
+    padding: a second lattice used with the same sample index is then not correlated with the first.
     """
     q = len(group_keys)
     shift = hash_uniforms(group_keys, group_counters, stream, 2)  # (q, 2)
@@ -237,20 +366,7 @@ def lattice_uniforms(
     if permute:
         order = hash_uniforms(np.repeat(group_keys, n), np.tile(np.arange(n, dtype=np.uint64), q), stream, 1)
         k = np.argsort(order.reshape(q, n), axis=1).astype(np.float64)
-    golden = (np.sqrt(5.0) - 1.0) / 2.0
     out = np.empty((q, n, 2))
     out[..., 0] = np.mod(k / n + shift[:, None, 0], 1.0)
-    out[..., 1] = np.mod(np.mod(k * golden, 1.0) + shift[:, None, 1], 1.0)
+    out[..., 1] = np.mod(np.mod(k * _GOLDEN_FRACTION, 1.0) + shift[:, None, 1], 1.0)
     return out
-
-
-def sample_discrete_remapped(u: np.ndarray, cdf: np.ndarray, rows: np.ndarray | None = None):
-    """`sample_discrete` that also returns u rescaled into [0, 1) within the chosen bin, so one uniform
-    both picks the bin and stays usable (pbrt's `SampleDiscrete` with `uRemapped`). → (index, u')"""
-    idx = sample_discrete(u, cdf, rows)
-    prev = np.maximum(idx - 1, 0)
-    hi = cdf[idx] if rows is None else cdf[rows, idx]
-    lo = np.where(idx > 0, cdf[prev] if rows is None else cdf[rows, prev], 0.0)
-    width = hi - lo
-    u2 = np.where(width > 0, (u - lo) / np.where(width > 0, width, 1.0), 0.0)
-    return idx, np.clip(u2, 0.0, np.nextafter(1.0, 0.0))
