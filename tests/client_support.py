@@ -130,3 +130,13 @@ class CuttingProxy:
             except OSError:
                 pass
             sock.close()
+
+
+def shared_service(tmp_path_factory):
+    """One live service for a whole test module (its tests use their own scenes and bakes)."""
+    from conftest import LiveService
+
+    env = {"PROBEBAKE_WORKERS": "1", "PROBEBAKE_SSE_PING_SECONDS": "0.5", "PROBEBAKE_TOKENS": ""}
+    service = LiveService(tmp_path_factory.mktemp("shared-service") / "data", env)
+    service.start()
+    return service

@@ -13,9 +13,16 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from client_support import BOX_GRID, BOX_LIGHT, BOX_OBJ, FAST, UNIFORM_SKY, write_scene
+from client_support import BOX_GRID, BOX_LIGHT, BOX_OBJ, FAST, UNIFORM_SKY, shared_service, write_scene
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    live = shared_service(tmp_path_factory)
+    yield live
+    live.stop()
 
 
 def probebake(*args: str, cwd: Path, timeout: float = 240, **kwargs) -> subprocess.CompletedProcess:
@@ -63,8 +70,7 @@ def test_bake_without_url_writes_a_volume_that_inspect_and_sample_read(tmp_path,
     assert answer["tet"] >= 0 and sum(answer["weights"]) == pytest.approx(1.0)
 
 
-def test_bake_of_the_cornell_box_example_with_spacing_grids_its_bounds(live_service, tmp_path):
-    service = live_service()
+def test_bake_of_the_cornell_box_example_with_spacing_grids_its_bounds(service, tmp_path):
     example = ROOT / "examples" / "cornell-box" / "CornellBox-Original.obj"
     result = probebake("bake", str(example), "--spacing", "0.5", *quality_args(), "--url", service.url,
                        "-o", "cornell.lpv", cwd=tmp_path)
@@ -139,8 +145,7 @@ def test_inspect_and_sample_refuse_a_file_that_is_not_a_volume(tmp_path):
         assert "FILE.lpv" in result.stderr
 
 
-def test_a_service_error_prints_the_problem_title_and_detail_with_exit_code_1(live_service, tmp_path):
-    service = live_service()
+def test_a_service_error_prints_the_problem_title_and_detail_with_exit_code_1(service, tmp_path):
     (tmp_path / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00truncated")
     result = probebake("bake", "broken.glb", "--spacing", "1", "--url", service.url, "-o", "out.lpv",
                        cwd=tmp_path, timeout=60)
@@ -149,8 +154,7 @@ def test_a_service_error_prints_the_problem_title_and_detail_with_exit_code_1(li
     assert result.stderr.strip().splitlines()[-1].count(":") >= 2, "title and detail"
 
 
-def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(live_service, tmp_path):
-    service = live_service()
+def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(service, tmp_path):
     box = write_scene(tmp_path / "box", BOX_OBJ, "box.obj")
     (tmp_path / "light.json").write_text(json.dumps(BOX_LIGHT))
     grid = ":".join(",".join(str(v) for v in BOX_GRID[k]) for k in ("min", "max", "resolution"))

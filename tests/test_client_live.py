@@ -11,10 +11,27 @@ import time
 import httpx
 import numpy as np
 import pytest
-from client_support import BOX_GRID, BOX_LIGHT, BOX_OBJ, FAST, GRID, UNIFORM_SKY, CuttingProxy, write_scene
+from client_support import (
+    BOX_GRID,
+    BOX_LIGHT,
+    BOX_OBJ,
+    FAST,
+    GRID,
+    UNIFORM_SKY,
+    CuttingProxy,
+    shared_service,
+    write_scene,
+)
 
 import client
 from client import AsyncClient, Client, Volume
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    live = shared_service(tmp_path_factory)
+    yield live
+    live.stop()
 
 
 def assert_contiguous(ids: list[int]) -> None:
@@ -22,8 +39,7 @@ def assert_contiguous(ids: list[int]) -> None:
     assert ids == list(range(1, len(ids) + 1)), f"gaps or repeats in event ids: {ids}"
 
 
-def test_upload_bake_follow_download_and_sample_give_pi_under_a_uniform_sky(live_service, tmp_path):
-    service = live_service()
+def test_upload_bake_follow_download_and_sample_give_pi_under_a_uniform_sky(service, tmp_path):
     with Client(service.url) as pb:
         scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
         assert scene.id.startswith("sha256:") and scene.triangles == 2
@@ -61,8 +77,7 @@ def test_upload_bake_follow_download_and_sample_give_pi_under_a_uniform_sky(live
         assert list(remote.tet) == [int(t) for t in local.tet]
 
 
-def test_async_client_runs_the_same_flow(live_service, tmp_path):
-    service = live_service()
+def test_async_client_runs_the_same_flow(service, tmp_path):
 
     async def flow():
         async with AsyncClient(service.url) as pb:
@@ -80,8 +95,7 @@ def test_async_client_runs_the_same_flow(live_service, tmp_path):
     assert Volume.load(files.volume).positions.shape == (8, 3)
 
 
-def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_service, tmp_path):
-    service = live_service()
+def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(service, tmp_path):
     proxy = CuttingProxy(service.port)
     stop = threading.Event()
 
@@ -95,8 +109,13 @@ def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_
             bake = pb.bake(scene, {"grid": BOX_GRID}, {"preset": "draft", "rays_per_probe": 1024})
             cutter = threading.Thread(target=keep_cutting)
             cutter.start()
+            ids = []
             try:
-                ids = [event.id for event in bake.events()]
+                for event in bake.events():
+                    ids.append(event.id)
+                    if len(ids) in (1, 3):
+                        # The bake has only just started: what follows must come over a new connection.
+                        proxy.cut()
             finally:
                 stop.set()
                 cutter.join()
@@ -110,8 +129,7 @@ def test_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_
 
 
 @pytest.mark.slow
-def test_async_events_continue_without_gaps_or_repeats_after_connections_are_cut(live_service, tmp_path):
-    service = live_service()
+def test_async_events_continue_without_gaps_or_repeats_after_connections_are_cut(service, tmp_path):
     proxy = CuttingProxy(service.port)
 
     async def follow() -> tuple[list[int], list[int]]:
@@ -172,8 +190,7 @@ def test_events_survive_a_service_killed_and_restarted_mid_bake(live_service, tm
         assert bake.wait(progress=False).status is client.BakeStatus.SUCCEEDED
 
 
-def test_an_interrupted_download_resumes_with_range_and_is_verified(live_service, tmp_path):
-    service = live_service()
+def test_an_interrupted_download_resumes_with_range_and_is_verified(service, tmp_path):
     with Client(service.url) as pb:
         scene = pb.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
         bake = pb.bake(scene, {"grid": GRID}, FAST)
@@ -206,8 +223,7 @@ def test_an_interrupted_download_resumes_with_range_and_is_verified(live_service
     assert not (tmp_path / "b.lpv").exists() and not (tmp_path / "b.lpv.part").exists()
 
 
-def test_service_problems_raise_the_matching_exception_with_the_field(live_service, tmp_path):
-    service = live_service()
+def test_service_problems_raise_the_matching_exception_with_the_field(service, tmp_path):
     with Client(service.url) as pb:
         with pytest.raises(client.InvalidSceneError):
             pb.upload_scene(b"glTF\x02\x00\x00\x00garbage")
@@ -222,10 +238,10 @@ def test_service_problems_raise_the_matching_exception_with_the_field(live_servi
         assert info.value.field is not None and info.value.field.startswith("grid")
 
 
-def test_lost_responses_are_retried_only_for_idempotent_requests_and_bake_stays_single(live_service, tmp_path):
-    service = live_service()
+def test_lost_responses_are_retried_only_for_idempotent_requests_and_bake_stays_single(service, tmp_path):
     with Client(service.url) as direct:
         scene = direct.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+        before = {b.id for b in direct.list_bakes()}
     proxy = CuttingProxy(service.port)
     try:
         # The service handles each request, but every response is lost on the way back.
@@ -246,4 +262,5 @@ def test_lost_responses_are_retried_only_for_idempotent_requests_and_bake_stays_
     finally:
         proxy.close()
     with Client(service.url) as direct:
-        assert len(direct.list_bakes()) == 1, "three deliveries of one keyed bake made one bake"
+        made = {b.id for b in direct.list_bakes()} - before
+        assert len(made) == 1, "three deliveries of one keyed bake made one bake"
