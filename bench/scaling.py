@@ -4,7 +4,9 @@
 
 Prints, for the local process pool (and Ray, when installed):
 - wall time of the same Cornell-box bake (production quality) on 1 and 2 workers, and the speed-up
-  (the machine has 2 cores; the target is ≥ 1.8), the bakes' volumes compared for equal bytes;
+  (the machine has 2 cores; the target is ≥ 1.8), the bakes' volumes compared for equal bytes; before
+  each pair, the speed-up two plain processes get on the same machine at that moment (the baseline:
+  other work on a shared machine caps both);
 - per-batch overhead: the round trip (dispatch, run, result return) of a task that does nothing but
   return an array the size of a real batch result, so what is measured is the executor alone;
 - resident memory per worker for a 1.3M-triangle scene (a subdivided sphere): idle, and after it built
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import multiprocessing
 import os
 import statistics
 import tempfile
@@ -75,11 +78,32 @@ def _return_array(ctx, nbytes: int):
     return np.zeros(nbytes // 8)
 
 
-def speedup(make, label: str, request: BakeRequest, tmp: Path, repeats: int) -> dict:
-    """1 and 2 workers, interleaved `repeats` times; the best wall of each (others share this machine,
-    and interference only ever adds time)."""
+def _burn(seconds_hint: float) -> float:
+    """Pure Python CPU work (no BLAS threads) for about `seconds_hint` on an idle core."""
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(int(seconds_hint * 1e7)):
+        x += i * i
+    return time.perf_counter() - t0
+
+
+def machine_speedup(pool) -> float:
+    """What two processes gain over one on this machine right now (others share it): the baseline."""
+    t0 = time.perf_counter()
+    pool.map(_burn, [1.0])
+    one = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pool.map(_burn, [1.0, 1.0], chunksize=1)
+    two = time.perf_counter() - t0
+    return 2 * one / two
+
+
+def speedup(make, label: str, request: BakeRequest, tmp: Path, repeats: int, control) -> dict:
+    """1 and 2 workers, interleaved `repeats` times, each pair after a baseline of plain processes."""
     rows = {1: [], 2: []}
+    ratios, baselines = [], []
     for rep in range(repeats):
+        baselines.append(machine_speedup(control))
         for workers in (1, 2):
             with make(workers) as executor:
                 warm(executor, request)
@@ -91,10 +115,15 @@ def speedup(make, label: str, request: BakeRequest, tmp: Path, repeats: int) -> 
             print(f"  {label:5s} {workers} worker(s): {wall:6.2f} s wall  ({stages}; "
                   f"{report['rays_traced'] / wall / 1e6:.2f} M rays/s; workers busy {busy:.1%} of irradiance; "
                   f"load average before {load:.1f})")
+        ratios.append(rows[1][-1][0] / rows[2][-1][0])
+        print(f"  {label:5s} pair {rep + 1}: speed-up {ratios[-1]:.2f}x; plain processes gained "
+              f"{baselines[-1]:.2f}x on the same machine just before")
     best = {w: min(r, key=lambda row: row[0]) for w, r in rows.items()}
     ratio = best[1][0] / best[2][0]
     same = len({row[2] for r in rows.values() for row in r}) == 1
-    print(f"  {label:5s} speed-up 2 over 1 (best of {repeats}): {ratio:.2f}x   all volumes equal bytes: {same}")
+    print(f"  {label:5s} speed-up 2 over 1: best walls {ratio:.2f}x, best pair {max(ratios):.2f}x, "
+          f"median pair {statistics.median(ratios):.2f}x (baseline median {statistics.median(baselines):.2f}x); "
+          f"all volumes equal bytes: {same}")
     return {"walls": {w: b[0] for w, b in best.items()}, "speedup": ratio, "volume": best[2][2]}
 
 
@@ -184,7 +213,7 @@ def plot(results: dict) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--probes-per-axis", type=int, default=7)
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-ray", action="store_true")
     parser.add_argument("--skip-memory", action="store_true")
     args = parser.parse_args()
@@ -210,8 +239,10 @@ def main() -> None:
         request = cornell_request(tmp, args.probes_per_axis)
         print(f"Cornell box, {request.layout.probe_count} probes, production quality "
               f"({request.quality.rays_per_probe} rays per probe)")
-        for label, make in executors.items():
-            results[label] = {"speedup": speedup(make, label, request, tmp, args.repeats)}
+        with multiprocessing.get_context("spawn").Pool(2) as control:
+            control.map(_burn, [0.01, 0.01])
+            for label, make in executors.items():
+                results[label] = {"speedup": speedup(make, label, request, tmp, args.repeats, control)}
         if len(results) == 2:
             same = results["local"]["speedup"]["volume"] == results["ray"]["speedup"]["volume"]
             print(f"  local and ray volumes equal bytes: {same}")
