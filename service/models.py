@@ -222,15 +222,15 @@ class SampleRequest(Input):
 
 class SampleResult(Output):
     irradiance: list[tuple[float, float, float]]
-    tet: list[int] = Field(description="containing tetrahedron per point; -1 when outside the mesh")
+    tet: list[int] = Field(description="the tetrahedron each point was blended in (the nearest one outside the hull)")
     weights: list[tuple[float, float, float, float]]
 
 
 class BakeReport(Output):
     """The quality report of DESIGN §4; extra members are kept as the bake wrote them."""
 
-    probe_counts: dict[str, int] | None = None
-    error: dict[str, Any] | None = None
+    probes: dict[str, int] | None = Field(default=None, description="probe counts by flag")
+    error: dict[str, float] | None = Field(default=None, description="statistics of `probe_error`")
     stage_seconds: dict[str, float] | None = None
     rays_traced: int | None = None
     workers: int | None = None

@@ -13,7 +13,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from conftest import FAST_QUALITY, FLOOR_OBJ, SMALL_GRID, UNIFORM_SKY, sse_events
+from conftest import FAST_QUALITY, FLOOR_OBJ, ROOT, SMALL_GRID, UNIFORM_SKY, LiveService, sse_events
 
 
 def api(service) -> httpx.Client:
@@ -46,16 +46,23 @@ def read_events(client, path, headers=None, stop_after=None):
     return events
 
 
+EXAMPLES = ROOT / "examples"
+# the bundled white furnace: albedo 0.5 and emission 1 everywhere inside a closed box, so with one
+# bounce (the preview preset) the radiance is 1 + 0.5 in every direction and irradiance is 1.5 π
+FURNACE_IRRADIANCE = 1.5 * np.pi
+FURNACE_LAYOUT = {"grid": {"min": [-0.5, -0.5, -0.5], "max": [0.5, 0.5, 0.5], "resolution": [1, 1, 1]}}
+
+
 @pytest.fixture(scope="module")
 def baked(tmp_path_factory):
-    """One live service and one finished bake of the floor, shared by the read-only tests below."""
-    from conftest import LiveService
-
+    """One live service and one finished bake of the bundled furnace, shared by the read-only tests."""
     service = LiveService(tmp_path_factory.mktemp("baked") / "data",
                           {"PROBEBAKE_WORKERS": "1", "PROBEBAKE_SSE_PING_SECONDS": "0.5", "PROBEBAKE_TOKENS": ""})
     service.start()
     client = api(service)
-    bake = start_bake(client, upload_floor(client))
+    furnace = (EXAMPLES / "furnace" / "furnace.glb").read_bytes()
+    scene = client.post("/v1/scenes", files={"file": ("furnace.glb", furnace)}).json()["id"]
+    bake = start_bake(client, scene, quality={"preset": "preview", "rays_per_probe": 4096}, layout=FURNACE_LAYOUT)
     events = read_events(client, f"/v1/bakes/{bake}/events")
     yield service, client, bake, events
     client.close()
@@ -120,15 +127,16 @@ def test_textures_manifest_sha256_matches_each_downloaded_texture(baked):
     assert client.get(f"/v1/bakes/{bake}/textures/no_such_texture").status_code == 404
 
 
-def test_sample_matches_the_cpu_sampler_on_the_downloaded_volume(baked, tmp_path):
+def test_sample_gives_the_furnace_irradiance_and_matches_the_cpu_sampler_on_the_download(baked, tmp_path):
     from lightprobes.sampler import sample
     from lightprobes.volume import read_volume
 
     _, client, bake, _ = baked
     path = tmp_path / "v.lpv"
     path.write_bytes(client.get(f"/v1/bakes/{bake}/volume").content)
-    points = [[0.0, 0.3, 0.0], [0.2, 0.4, -0.1]]
-    normals = [[0.0, 1.0, 0.0], [0.0, -2.0, 0.0]]
+    axes = [[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -2, 0], [0, 0, 1], [0, 0, -1]]
+    points = [[0.0, 0.0, 0.0], [0.2, 0.1, -0.3], [-0.4, 0.4, 0.4], [0.1, -0.2, 0.0], [0.3, 0.3, 0.3], [0, 0, 0]]
+    normals = axes
     response = client.post(f"/v1/bakes/{bake}/sample", json={"points": points, "normals": normals})
     assert response.status_code == 200, response.text
     body = response.json()
@@ -136,8 +144,7 @@ def test_sample_matches_the_cpu_sampler_on_the_downloaded_volume(baked, tmp_path
     expected = sample(read_volume(path), np.asarray(points), unit)
     np.testing.assert_allclose(body["irradiance"], expected.irradiance, rtol=1e-6)
     assert body["tet"] == np.asarray(expected.tet).tolist()
-    # under a uniform sky of radiance 1 with a floor below, upward irradiance is at most π
-    assert 0 < body["irradiance"][0][0] <= np.pi * 1.05
+    np.testing.assert_allclose(body["irradiance"], FURNACE_IRRADIANCE, rtol=0.01)
     mismatched = client.post(f"/v1/bakes/{bake}/sample", json={"points": points, "normals": normals[:1]})
     assert mismatched.status_code == 422 and mismatched.json()["field"] == "normals"
 
@@ -148,6 +155,31 @@ def test_report_counts_probes_rays_and_stage_seconds(baked):
     assert report["rays_traced"] > 0
     assert set(report["stage_seconds"]) >= {"prepare", "irradiance", "depth", "assemble"}
     assert report["workers"] >= 1
+    assert report["probes"]["total"] == 8
+
+
+def test_the_bundled_cornell_box_and_atrium_upload_and_bake(baked):
+    import io
+    import zipfile
+
+    _, client, _, _ = baked
+    archive = io.BytesIO()
+    with zipfile.ZipFile(archive, "w") as z:
+        for name in ("CornellBox-Original.obj", "CornellBox-Original.mtl"):
+            z.write(EXAMPLES / "cornell-box" / name, name)
+    cornell = client.post("/v1/scenes", files={"file": ("cornell.zip", archive.getvalue())})
+    assert cornell.status_code == 201, cornell.text
+    assert "light" in cornell.json()["materials"]
+    atrium = client.post("/v1/scenes", files={"file": ("atrium.glb", (EXAMPLES / "atrium" / "atrium.glb").read_bytes())},
+                         data={"settings": (EXAMPLES / "atrium" / "settings.json").read_text()})
+    assert atrium.status_code == 201, atrium.text
+    assert [light["type"] for light in atrium.json()["lights"]] == ["point", "point", "sun"]
+    for scene in (cornell.json(), atrium.json()):
+        layout = {"grid": {**scene["bounds"], "resolution": [1, 1, 1]}}
+        bake = start_bake(client, scene["id"], quality={"preset": "preview", "rays_per_probe": 64}, layout=layout)
+        done = json.loads(read_events(client, f"/v1/bakes/{bake}/events")[-1]["data"])
+        assert done["status"] == "succeeded", done
+        assert client.get(f"/v1/bakes/{bake}/volume").status_code == 200
 
 
 def test_multiplexed_stream_carries_every_bake_of_the_tenant_once(live_service):
