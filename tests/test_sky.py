@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 from worker.scene import SceneError, Sky
-from worker.sky import float_to_rgbe, read_hdr, rgbe_to_float, sky_radiance, write_hdr
+from worker.sky import (
+    float_to_rgbe,
+    read_hdr,
+    rgbe_to_float,
+    sample_sky,
+    sky_distribution,
+    sky_pdf,
+    sky_radiance,
+    write_hdr,
+)
 
 RNG = np.random.default_rng(7)
 
@@ -167,3 +176,57 @@ def test_bad_hdr_is_refused_with_the_reason(data, reason):
         read_hdr(data, "settings.sky.image")
     assert err.value.field == "settings.sky.image"
     assert reason in err.value.reason
+
+
+# --- importance sampling of an equirect sky ------------------------------------------------------------
+
+
+def _hdr_sky(h=16, w=32) -> Sky:
+    image = RNG.random((h, w, 3)).astype(np.float32) * 0.1
+    image[3, 20] = [500.0, 400.0, 300.0]  # a sun
+    return Sky("equirect", image=image)
+
+
+def test_sky_pdf_integrates_to_one_over_the_sphere():
+    dist = sky_distribution(_hdr_sky())
+    n = 200_000
+    y = (np.arange(n) + 0.5) / n * 2 - 1  # Fibonacci lattice: equal-area points
+    phi = np.arange(n) * np.pi * (3 - np.sqrt(5))
+    r = np.sqrt(1 - y * y)
+    dirs = np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
+    assert sky_pdf(dist, dirs).mean() * 4 * np.pi == pytest.approx(1.0, rel=2e-3)
+
+
+def test_sampled_directions_carry_the_pdf_that_sky_pdf_gives_them():
+    dist = sky_distribution(_hdr_sky())
+    dirs, pdf = sample_sky(dist, RNG.random((5000, 2)))
+    np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(sky_pdf(dist, dirs), pdf, rtol=1e-9)
+
+
+def test_importance_sampled_sky_integral_matches_quadrature_with_low_variance():
+    sky = _hdr_sky()
+    dist = sky_distribution(sky)
+    dirs, pdf = sample_sky(dist, RNG.random((20_000, 2)))
+    lum = sky_radiance(sky, dirs) @ [0.2126, 0.7152, 0.0722] / pdf
+    # closed form of ∫ L dω for the piecewise-bilinear lookup is awkward; a fine quadrature stands in
+    n = 400_000
+    y = (np.arange(n) + 0.5) / n * 2 - 1
+    phi = np.arange(n) * np.pi * (3 - np.sqrt(5))
+    r = np.sqrt(1 - y * y)
+    grid = np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
+    truth = (sky_radiance(sky, grid) @ [0.2126, 0.7152, 0.0722]).mean() * 4 * np.pi
+    assert lum.mean() == pytest.approx(truth, rel=0.02)
+    uniform = (sky_radiance(sky, _random_dirs(20_000)) @ [0.2126, 0.7152, 0.0722]) * 4 * np.pi
+    assert lum.std() < uniform.std() / 4
+
+
+def test_a_constant_equirect_sky_is_sampled_uniformly_over_the_sphere():
+    dist = sky_distribution(Sky("equirect", image=np.ones((8, 16, 3), np.float32)))
+    _, pdf = sample_sky(dist, RNG.random((1000, 2)))
+    np.testing.assert_allclose(pdf, 1 / (4 * np.pi), rtol=1e-9)
+
+
+def test_only_equirect_skies_have_a_sampling_distribution():
+    assert sky_distribution(Sky()) is None
+    assert sky_distribution(Sky("uniform", radiance=np.ones(3))) is None

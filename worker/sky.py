@@ -20,6 +20,7 @@ Lookups are bilinear, wrapping in longitude and clamping in latitude.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -203,3 +204,79 @@ def write_hdr(image: np.ndarray) -> bytes:
                 chunk = line[start : start + 128]
                 parts.append(bytes([len(chunk)]) + chunk)
     return b"".join(parts)
+
+
+# --- importance sampling of an equirect sky ----------------------------------------------------------
+
+#: Every texel keeps at least this share of the mean weight, so the pdf is positive in every direction
+#: (a multiple-importance estimator may then weight any direction against it).
+SKY_PDF_FLOOR = 1e-3
+_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+
+
+@dataclass
+class SkyDistribution:
+    """Piecewise-constant distribution over an equirect image's texels, proportional to luminance (the
+    3 × 3 neighbourhood's maximum, to cover the bilinear lookup) × the texel's solid angle: a row is drawn, then a column, then a point uniform in solid angle inside
+    the texel (uniform in cos θ and φ), so the pdf is constant over each texel.
+
+    density : float64 (H, W) pdf over solid angle of a direction in each texel
+    weight  : float64 (H, W) probability of each texel; row_cdf : (H + 1,); col_cdf : (H, W + 1)
+    """
+
+    density: np.ndarray
+    weight: np.ndarray
+    row_cdf: np.ndarray
+    col_cdf: np.ndarray
+
+
+def sky_distribution(sky: Sky) -> SkyDistribution | None:
+    """The sampling distribution of an equirect sky; None for the other types (sample them by cosine)."""
+    if sky.type != "equirect":
+        return None
+    image = np.asarray(sky.image, dtype=np.float64)
+    h, w = image.shape[:2]
+    edges = np.cos(np.pi * np.arange(h + 1) / h)
+    texel_solid_angle = (2.0 * np.pi / w) * (edges[:-1] - edges[1:])
+    lum = np.maximum(image @ _LUMINANCE, 0.0)
+    # bilinear lookup spreads a texel over its neighbours' area: take the 3 × 3 maximum so that the
+    # pdf is never small where the radiance is large (wrapping in longitude, clamped at the poles)
+    padded = np.pad(lum, ((1, 1), (0, 0)), mode="edge")
+    rows = np.maximum(np.maximum(padded[:-2], padded[1:-1]), padded[2:])
+    lum = np.maximum(np.maximum(np.roll(rows, 1, axis=1), rows), np.roll(rows, -1, axis=1))
+    lum = lum + SKY_PDF_FLOOR * max(float(lum.mean()), 1e-300)
+    weight = lum * texel_solid_angle[:, None]
+    weight /= weight.sum()
+    row_sum = weight.sum(axis=1)
+    row_cdf = np.concatenate([[0.0], np.cumsum(row_sum)])
+    row_cdf /= row_cdf[-1]
+    col_cdf = np.concatenate([np.zeros((h, 1)), np.cumsum(weight, axis=1)], axis=1) / row_sum[:, None]
+    return SkyDistribution(weight / texel_solid_angle[:, None], weight, row_cdf, col_cdf)
+
+
+def sample_sky(dist: SkyDistribution, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Directions float64 (n, 3) for uniforms u (n, 2) in [0, 1), and their pdf (n,) over solid angle."""
+    h, w = dist.weight.shape
+    row = np.clip(np.searchsorted(dist.row_cdf, u[:, 0], side="right") - 1, 0, h - 1)
+    r0, r1 = dist.row_cdf[row], dist.row_cdf[row + 1]
+    fy = np.clip((u[:, 0] - r0) / np.where(r1 > r0, r1 - r0, 1.0), 0.0, 1.0)
+    # all rows' column cdfs in one increasing array: row r's lies in [r, r + 1]
+    flat = (dist.col_cdf + np.arange(h)[:, None]).ravel()
+    col = np.clip(np.searchsorted(flat, row + u[:, 1], side="right") - 1 - row * (w + 1), 0, w - 1)
+    c0, c1 = dist.col_cdf[row, col], dist.col_cdf[row, col + 1]
+    fx = np.clip((u[:, 1] - c0) / np.where(c1 > c0, c1 - c0, 1.0), 0.0, 1.0)
+    z0, z1 = np.cos(np.pi * row / h), np.cos(np.pi * (row + 1) / h)
+    y = z0 + (z1 - z0) * fy  # uniform in cos θ: uniform in solid angle within the texel's band
+    phi = 2.0 * np.pi * ((col + fx) / w - 0.5)
+    r = np.sqrt(np.maximum(0.0, 1.0 - y * y))
+    dirs = np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
+    return dirs, dist.density[row, col]
+
+
+def sky_pdf(dist: SkyDistribution, dirs: np.ndarray) -> np.ndarray:
+    """pdf (n,) over solid angle with which `sample_sky` picks unit `dirs` (n, 3)."""
+    h, w = dist.weight.shape
+    col, row = equirect_texel_coords(dirs, h, w)
+    r = np.clip(np.floor(row).astype(np.int64), 0, h - 1)
+    c = np.clip(np.floor(col).astype(np.int64), 0, w - 1)
+    return dist.density[r, c]
