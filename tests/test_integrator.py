@@ -288,3 +288,85 @@ def test_rejects_malformed_positions():
         trace_probes(ctx, np.array([[np.nan, 0, 0]]), np.arange(1), Quality())
     with pytest.raises(ValueError, match="probe_indices"):
         trace_probes(ctx, np.zeros((2, 3)), np.arange(3), Quality())
+
+
+def lower_hemisphere_sh(radiance: float) -> np.ndarray:
+    """SH (9,) of a uniform radiance from every direction with y < 0: only Y_0 and Y_1 survive."""
+    out = np.zeros(9)
+    out[0] = radiance * 2 * np.pi * sh_basis(np.array([0.0, 0.0, 1.0]))[0]
+    out[1] = radiance * np.pi * 0.4886025119029199  # ∫_{y<0} −Y1·y dω = Y1·π
+    return out
+
+
+@pytest.mark.parametrize("scale", SCALES)
+def test_directional_light_over_a_diffuse_plane_adds_the_lit_ground(scale):
+    a, e = 0.5, 2.0
+    direction = np.array([0.6, -0.8, 0.0])  # sun 53° above the horizon
+    scene = plane(1e4 * scale, a)
+    scene.lights = [DirectionalLight(direction=direction, irradiance=np.full(3, e))]
+    sh, error = bake(scene, [[0.0, scale, 0.0]], Quality(rays_per_probe=1024, rounds=8))
+    s = -direction / np.linalg.norm(direction)
+    expected = e * sh_basis(s) + lower_hemisphere_sh(a * e * s[1] / np.pi)
+    np.testing.assert_allclose(sh[0, :, 0], expected, atol=4 * error[0] * abs(expected[0]) + 1e-4)
+
+
+def test_sun_disc_is_sampled_as_a_cone_at_the_probe_and_on_surfaces():
+    a, e, diameter = 0.5, 2.0, 10.0
+    direction = np.array([0.0, -1.0, 0.0])
+    scene = plane(1e4, a)
+    scene.lights = [
+        DirectionalLight(direction=direction, irradiance=np.full(3, e), angular_diameter_deg=diameter)
+    ]
+    sh, error = bake(scene, [[0.0, 1.0, 0.0]], Quality(rays_per_probe=4096, rounds=16))
+    c = np.cos(np.radians(diameter / 2))
+    # The mean of Y_l over a uniform cone about s is Y_l(s) times (1, (1+c)/2, c(1+c)/2) per band.
+    band = np.array([1.0, (1 + c) / 2, c * (1 + c) / 2])[[0, 1, 1, 1, 2, 2, 2, 2, 2]]
+    expected = e * sh_basis(-direction) * band + lower_hemisphere_sh(a * e * (1 + c) / 2 / np.pi)
+    np.testing.assert_allclose(sh[0, :, 0], expected, atol=4 * error[0] * e + 1e-4)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-3, 1e4])
+def test_point_light_over_a_diffuse_plane_matches_quadrature(scale):
+    from scipy.integrate import quad
+
+    a, intensity, height, h = 0.5, 3.0, 2.0, 1.0
+    scene = plane(1e4, a)
+    scene.vertices = scene.vertices * scale
+    scene.lights = [
+        PointLight(position=np.array([0.0, height, 0.0]) * scale, intensity=np.full(3, intensity))
+    ]
+    sh, error = bake(scene, [[0.0, h * scale, 0.0]], Quality(rays_per_probe=2048, rounds=16))
+
+    def ground(rho):  # radiance of the plane at distance rho from the light's foot (in units of scale)
+        return a / np.pi * intensity * height / (rho * rho + height * height) ** 1.5 / scale**2
+
+    def seen(f):
+        return quad(
+            lambda rho: f(rho) * ground(rho) * h / (rho * rho + h * h) ** 1.5 * 2 * np.pi * rho, 0, np.inf
+        )[0]
+
+    c0 = sh_basis(np.array([0.0, 1.0, 0.0]))[0] * seen(lambda rho: 1.0)
+    c1 = 0.4886025119029199 * seen(lambda rho: h / np.sqrt(rho * rho + h * h))
+    direct = intensity / ((height - h) * scale) ** 2 * sh_basis(np.array([0.0, 1.0, 0.0]))
+    np.testing.assert_allclose(sh[0, 0, 0], direct[0] + c0, rtol=4 * error[0] + 1e-3)
+    np.testing.assert_allclose(sh[0, 1, 0], direct[1] + c1, rtol=4 * error[0] + 1e-3)
+
+
+def test_wide_spot_light_lights_the_ground_like_a_point_light_and_a_reversed_one_not_at_all():
+    from worker.scene import SpotLight
+
+    scene = plane(1e4, 0.5)
+    position, intensity = np.array([0.0, 2.0, 0.0]), np.full(3, 3.0)
+    quality = Quality(rays_per_probe=1024, rounds=8)
+    scene.lights = [PointLight(position=position, intensity=intensity)]
+    point, error = bake(scene, [[0.3, 1.0, 0.0]], quality)
+    scene.lights = [
+        SpotLight(position, np.array([0, -1.0, 0]), intensity, inner_cone_deg=89.9, outer_cone_deg=90.0)
+    ]
+    spot, _ = bake(scene, [[0.3, 1.0, 0.0]], quality)
+    np.testing.assert_allclose(spot, point, rtol=1e-3, atol=1e-3 * abs(point).max())
+    scene.lights = [
+        SpotLight(position, np.array([0, 1.0, 0]), intensity, inner_cone_deg=30.0, outer_cone_deg=45.0)
+    ]
+    away, _ = bake(scene, [[0.3, 1.0, 0.0]], quality)
+    assert np.abs(away).max() == 0.0

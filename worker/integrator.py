@@ -41,6 +41,7 @@ from worker.quality import Quality
 from worker.sampling import (
     discrete_cdf,
     hash_uniforms,
+    lattice_uniforms,
     probe_keys,
     random_rotation,
     sample_uniform_cone,
@@ -60,7 +61,7 @@ ERROR_NORMALS = 64
 #: Probe light samples per camera ray, when the scene has emissive triangles.
 LIGHT_SAMPLE_RATIO = 1.0
 #: Cone samples per round for a sun with a disc (a delta sun needs one).
-SUN_DISC_SAMPLES = 4
+SUN_DISC_SAMPLES = 16
 
 # Hash streams: each use of random numbers gets its own, so no two uses share uniforms.
 _S_ROTATION = 1
@@ -340,8 +341,11 @@ def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
         if k == 1:
             w = np.broadcast_to(dl.to_light[s], (q, 3)).copy()
         else:
-            counter = (group_round[grp] * k + np.tile(np.arange(k), q)).astype(np.uint64)
-            u = hash_uniforms(group_key[grp], counter, _S_PROBE_SUN_BASE + s, 2)
+            # A stratified lattice over the disc per (probe, round): the disc is smooth, so this converges
+            # far faster than independent samples.
+            u = lattice_uniforms(group_key, group_round, _S_PROBE_SUN_BASE + s, k, permute=False).reshape(
+                -1, 2
+            )
             w = to_world(sample_uniform_cone(u, cos_half), np.broadcast_to(dl.to_light[s], (len(grp), 3)))
         vis = ~tracer.occluded(origin[grp], w, np.inf)
         contrib = sh_basis(w) * (vis / k)[:, None]  # (q·k, 9)
