@@ -1,4 +1,5 @@
-"""Sky radiance for directions that escape the scene, and the Radiance `.hdr` (RGBE) image format.
+"""Sky radiance for directions that escape the scene, importance sampling of equirect skies, and the
+Radiance `.hdr` (RGBE) image format.
 
 Gradient sky: with y = sin(elevation) of the unit direction,
 
