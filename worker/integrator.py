@@ -15,9 +15,14 @@ the continuation that may hit it), Russian roulette after `min_bounces_rr` and a
 
 Surfaces are Lambertian. A single-sided material's back face is black: a ray that reaches it ends there.
 
-All paths of a batch advance one bounce per embree call; a shrinking `live` index keeps the work
-vectorised. Randomness is a counter-based hash of (bake seed, probe index, ray, use), so a batch split
-never changes a bit. Accumulation is float64.
+Light samples at the probe and a sun's disc lie on randomised lattices per (probe, round): each sample
+alone is uniform (unbiased), together they are stratified. The rounds are independent, and their spread
+is the error estimate (`_round_error`).
+
+All paths of a batch advance one bounce per embree call; the per-ray work between the calls runs in
+compiled loops (`worker.pathkernels`) over the compacted live paths, the loop over bounces is bounded
+by `max_bounces`. Randomness is a counter-based hash of (bake seed, probe index, ray, use), so a batch
+split never changes a bit. Accumulation is float64.
 """
 
 from __future__ import annotations
