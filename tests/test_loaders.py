@@ -367,14 +367,20 @@ def test_gltf_non_finite_number_in_json_is_refused():
     assert "non-finite" in err.value.reason
 
 
-def test_gltf_non_finite_vertex_is_refused_naming_the_accessor():
-    doc = _doc()
+def _overwrite_first_element(doc: dict, accessor: int, packed: bytes) -> None:
+    """Write `packed` over the first element of `accessor` in the document's embedded buffer."""
     blob = bytearray(base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1]))
-    pos = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]
-    start = doc["bufferViews"][pos["bufferView"]]["byteOffset"]
-    blob[start : start + 4] = struct.pack("<f", float("inf"))
+    start = doc["bufferViews"][doc["accessors"][accessor]["bufferView"]]["byteOffset"]
+    blob[start : start + len(packed)] = packed
     doc["buffers"][0]["uri"] = (
         "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()
+    )
+
+
+def test_gltf_non_finite_vertex_is_refused_naming_the_accessor():
+    doc = _doc()
+    _overwrite_first_element(
+        doc, doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"], struct.pack("<f", np.inf)
     )
     with pytest.raises(SceneError) as err:
         _load_doc(doc)
@@ -383,13 +389,7 @@ def test_gltf_non_finite_vertex_is_refused_naming_the_accessor():
 
 def test_gltf_index_past_the_vertices_is_refused():
     doc = _doc()
-    blob = bytearray(base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1]))
-    idx = doc["accessors"][doc["meshes"][0]["primitives"][0]["indices"]]
-    start = doc["bufferViews"][idx["bufferView"]]["byteOffset"]
-    blob[start : start + 4] = struct.pack("<I", 7)
-    doc["buffers"][0]["uri"] = (
-        "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()
-    )
+    _overwrite_first_element(doc, doc["meshes"][0]["primitives"][0]["indices"], struct.pack("<I", 7))
     with pytest.raises(SceneError) as err:
         _load_doc(doc)
     assert err.value.field == "meshes[0].primitives[0].indices"
