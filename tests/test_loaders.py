@@ -519,3 +519,16 @@ def test_obj_texture_coordinate_reference_past_those_read_is_refused():
     with pytest.raises(SceneError) as err:
         load_scene(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/2 3/1\n", "vt.obj")
     assert err.value.field == "vt.obj:5"
+
+
+def test_gltf_see_through_materials_and_vertex_colours_are_warned_about():
+    doc = _doc()
+    doc["materials"][0]["alphaMode"] = "BLEND"
+    doc["materials"][1].setdefault("extensions", {})["KHR_materials_transmission"] = {"transmissionFactor": 1}
+    doc["meshes"][0]["primitives"][0]["attributes"]["COLOR_0"] = doc["meshes"][0]["primitives"][0][
+        "attributes"
+    ]["POSITION"]
+    warnings = _load_doc(doc).warnings
+    assert any("materials[0] (alphaMode BLEND) is baked as an opaque" in w for w in warnings)
+    assert any("materials[1] (KHR_materials_transmission)" in w for w in warnings)
+    assert sum("COLOR_0" in w for w in warnings) == 1

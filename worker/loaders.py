@@ -415,6 +415,7 @@ class _Gltf:
         self.resolve = resolve
         self._buffers: dict[int, bytes] = {}
         self._images: dict[int, np.ndarray] = {}
+        self.noted: set[str] = set()  # warnings given once per file
         self._textures: dict[tuple, int] = {}
         self.uv_spec: dict[int, tuple[int, np.ndarray]] = {}  # glTF material → (TEXCOORD set, 3×3 transform)
         self.material_index: dict[int | None, int] = {}
@@ -560,6 +561,14 @@ class _Gltf:
         f_strength = f"{f}.extensions.KHR_materials_emissive_strength.emissiveStrength"
         with np.errstate(over="ignore"):
             emission = check_product(emission * check_number(strength, f_strength, lo=0.0), f_strength)
+        see_through = [
+            x
+            for x in ("KHR_materials_transmission", "KHR_materials_volume")
+            if x in mat.get("extensions", {})
+        ]
+        if mat.get("alphaMode", "OPAQUE") != "OPAQUE" or see_through:
+            what = ", ".join(see_through) or f"alphaMode {mat.get('alphaMode')}"
+            self.parts.warnings.append(f"{f} ({what}) is baked as an opaque diffuse surface")
         double_sided = mat.get("doubleSided", False)
         if not isinstance(double_sided, bool):
             raise SceneError(f"{f}.doubleSided", "must be true or false")
@@ -833,6 +842,11 @@ def _add_mesh(g: _Gltf, mesh_index, world: np.ndarray, f: str) -> int:
         else:
             idx = np.arange(len(pos))
         order = _primitive_triangles(prim.get("mode", 4), len(idx), fp)
+        if "COLOR_0" in attrs and "vertex colours" not in g.noted:
+            g.noted.add("vertex colours")
+            g.parts.warnings.append(
+                f"{fp}: COLOR_0 vertex colours are ignored (albedo comes from the material)"
+            )
         if order is None:
             skipped += 1
             continue
