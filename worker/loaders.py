@@ -564,7 +564,7 @@ class _Gltf:
         see_through = [
             x
             for x in ("KHR_materials_transmission", "KHR_materials_volume")
-            if x in mat.get("extensions", {})
+            if x in _obj(mat, "extensions", f)
         ]
         if mat.get("alphaMode", "OPAQUE") != "OPAQUE" or see_through:
             what = ", ".join(see_through) or f"alphaMode {mat.get('alphaMode')}"
