@@ -25,9 +25,10 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 # Seconds the CLI waits, after Ctrl-C, for the service to confirm the bake stopped.
 CANCEL_WAIT = 30.0
-# Measured: about 25 s on 2 busy cores, most of it tracing; fine enough for a readable preview.
-DEMO_GRID = (8, 8, 8)
-DEMO_PRESET = "draft"
+# Measured: about 8 s warm on 2 cores (1331 probes at meep's 4096 rays), plus the tracer's one-time
+# compilation in a fresh environment.
+DEMO_GRID = (10, 10, 10)
+DEMO_PRESET = "production"
 
 
 class UsageError(Exception):

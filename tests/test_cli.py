@@ -214,7 +214,7 @@ def test_demo_bakes_the_cornell_box_into_a_volume_textures_report_and_preview(tm
     assert result.returncode == 0, result.stderr
     demo = tmp_path / "demo"
     summary = json.loads(probebake("inspect", str(demo / "cornell-box.lpv"), "--json", cwd=tmp_path).stdout)
-    assert summary["probes"] == 9 ** 3 and summary["valid"] > 0
+    assert summary["probes"] == 11 ** 3 and summary["valid"] > 0
     manifest = json.loads((demo / "textures" / "manifest.json").read_text())
     assert {"lpv_t_mesh_vertices", "lpv_t_probe_data", "lpv_t_probe_depth"} <= {t["name"] for t in manifest}
     assert json.loads((demo / "report.json").read_text())["rays_traced"] > 0
