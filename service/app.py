@@ -16,7 +16,7 @@ from service.artifacts import Artifacts
 from service.config import Settings
 from service.deps import Service
 from service.events import EventHub
-from service.models import SceneSettings, SceneUpload
+from service.models import MAX_JSON_BYTES, SceneSettings, SceneUpload
 from service.problems import Problem
 from service.routes import bakes, layouts, scenes, streams, system
 from service.runner import BakeRunner
@@ -49,6 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   description="Bakes diffuse global illumination into light probe volumes. "
                               "Errors are RFC 9457 `application/problem+json`.")
     problems.install(app)
+    app.add_middleware(problems.DeclaredBodyLimit, limit=MAX_JSON_BYTES)
     for router in (scenes.router, layouts.router, bakes.router, streams.router, system.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=system.STATIC_DIR, check_dir=False), name="static")

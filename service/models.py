@@ -23,6 +23,10 @@ Colour = tuple[Annotated[float, Field(ge=0, allow_inf_nan=False)], ...]
 RGB = Annotated[Colour, Field(min_length=3, max_length=3)]
 
 
+# JSON bodies (layouts, bakes, sample points) are refused above this size before they are parsed
+MAX_JSON_BYTES = 64 * 1024 * 1024
+
+
 class Input(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 

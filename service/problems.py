@@ -14,6 +14,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 log = logging.getLogger("probebake.service")
@@ -194,3 +195,27 @@ _DESCRIPTIONS = {400: "Malformed request", 401: "Missing or unknown bearer token
                  409: "Conflict", 413: "Payload too large", 415: "Unsupported media type",
                  416: "Range not satisfiable", 422: "Invalid field", 429: "Too many bakes",
                  500: "Internal error"}
+
+
+class DeclaredBodyLimit:
+    """Refuse a non-multipart request whose Content-Length is over `limit`, as a problem, unread.
+
+    (A chunked body is cut by the routes' own `max_body_size`; uploads have their own streaming limit.)
+    """
+
+    def __init__(self, app: Any, limit: int):
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] == "http":
+            headers = Headers(scope=scope)
+            length = headers.get("content-length", "")
+            if (length.isdigit() and int(length) > self.limit
+                    and not headers.get("content-type", "").startswith("multipart/")):
+                response = problem_response(None, 413, "payload-too-large",
+                                            f"body: {length} bytes, over the limit of {self.limit}",
+                                            field="body", limit="max_json_bytes", maximum=self.limit)
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)

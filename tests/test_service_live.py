@@ -361,3 +361,24 @@ def test_a_bake_killed_mid_way_resumes_after_restart_with_continuing_event_ids(l
         volumes.append(read_volume(file))
     np.testing.assert_array_equal(volumes[0].probe_sh, volumes[1].probe_sh)
     np.testing.assert_array_equal(volumes[0].probe_depth, volumes[1].probe_depth)
+
+
+def test_a_json_body_declared_over_64_mib_is_refused_unread(live_service):
+    service = live_service()
+    with socket.create_connection(("127.0.0.1", service.port)) as sock:
+        sock.sendall(b"POST /v1/layouts HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                     b"Content-Length: 100000000\r\n\r\n{")
+        answer, raw = _read_response(sock)
+    assert answer.startswith(b"HTTP/1.1 413")
+    assert b"application/problem+json" in answer
+    body = json.loads(raw)
+    assert body["field"] == "body" and body["limit"] == "max_json_bytes"
+
+
+def test_the_in_process_server_serves_on_a_free_port_and_stops(tmp_path):
+    from service.main import InProcessServer
+
+    with InProcessServer(data_dir=tmp_path / "data", workers=1) as url:
+        assert httpx.get(url + "/healthz").json()["status"] == "ok"
+    with pytest.raises(httpx.TransportError):
+        httpx.get(url + "/healthz", timeout=2)

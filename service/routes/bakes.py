@@ -17,6 +17,7 @@ from fastapi.concurrency import run_in_threadpool
 from service.deps import Service, ServiceDep, Tenant
 from service.downloads import download_responses, file_response
 from service.models import (
+    MAX_JSON_BYTES,
     BakeCreate,
     BakeInfo,
     BakeList,
@@ -84,7 +85,7 @@ def _request_hash(spec: BakeCreate) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
-@router.post("", status_code=202, response_model=BakeInfo, operation_id="create_bake", summary="Start a bake",
+@router.post("", status_code=202, response_model=BakeInfo, operation_id="create_bake", max_body_size=MAX_JSON_BYTES, summary="Start a bake",
              responses={**responses(400, 401, 422, 429)})
 async def create_bake(spec: BakeCreate, response: Response, service: ServiceDep, tenant: Tenant,
                       idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> BakeInfo:
@@ -208,7 +209,7 @@ def _volume(path: str, sha256: str) -> Any:
     return read_volume(Path(path))
 
 
-@router.post("/{bake_id}/sample", response_model=SampleResult, operation_id="sample_volume",
+@router.post("/{bake_id}/sample", response_model=SampleResult, operation_id="sample_volume", max_body_size=MAX_JSON_BYTES,
              summary="Irradiance at points, from the baked volume", responses=responses(400, 401, 404, 409, 422))
 async def sample_volume(body: SampleRequest, bake: OwnedBake, service: ServiceDep) -> SampleResult:
     from lightprobes.sampler import sample

@@ -7,7 +7,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from service.deps import Service, ServiceDep, Tenant
 from service.layouts import build_layout, layout_id
-from service.models import LayoutInfo, LayoutSpec
+from service.models import MAX_JSON_BYTES, LayoutInfo, LayoutSpec
 from service.problems import ProblemError, responses
 
 router = APIRouter(prefix="/v1/layouts", tags=["layouts"])
@@ -29,7 +29,7 @@ def store_layout(service: Service, tenant: str, spec: LayoutSpec, prefix: str = 
     return info
 
 
-@router.post("", status_code=201, response_model=LayoutInfo, operation_id="create_layout",
+@router.post("", status_code=201, response_model=LayoutInfo, operation_id="create_layout", max_body_size=MAX_JSON_BYTES,
              summary="Create a probe layout", responses=responses(400, 401, 422))
 async def create_layout(spec: LayoutSpec, response: Response, service: ServiceDep, tenant: Tenant) -> LayoutInfo:
     info = await run_in_threadpool(store_layout, service, tenant, spec)
