@@ -264,3 +264,14 @@ def test_lost_responses_are_retried_only_for_idempotent_requests_and_bake_stays_
     with Client(service.url) as direct:
         made = {b.id for b in direct.list_bakes()} - before
         assert len(made) == 1, "three deliveries of one keyed bake made one bake"
+
+
+def test_a_bearer_token_is_sent_and_a_missing_one_is_an_authentication_error(live_service, tmp_path):
+    guarded = live_service(PROBEBAKE_TOKENS="alice:secret-a,bob:secret-b")
+    with Client(guarded.url) as anonymous, pytest.raises(client.AuthenticationError):
+        anonymous.list_bakes()
+    with Client(guarded.url, token="secret-a") as alice, Client(guarded.url, token="secret-b") as bob:
+        scene = alice.upload_scene(write_scene(tmp_path / "scene"), settings=UNIFORM_SKY)
+        assert alice.get_scene(scene.id).id == scene.id
+        with pytest.raises(client.NotFoundError):
+            bob.get_scene(scene.id)

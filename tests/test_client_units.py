@@ -282,3 +282,18 @@ def test_the_sdk_and_the_cli_import_without_the_service_or_the_bake_engine():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "[]"
+
+
+def test_a_folder_upload_zips_every_file_in_it_but_hidden_ones(tmp_path):
+    (tmp_path / "room" / "maps").mkdir(parents=True)
+    (tmp_path / "room" / "room.obj").write_text("mtllib room.mtl\n")
+    (tmp_path / "room" / "room.mtl").write_text("newmtl a\n")
+    (tmp_path / "room" / "maps" / "a.png").write_bytes(b"png")
+    (tmp_path / "room" / ".DS_Store").write_bytes(b"junk")
+    name, data = scene_payload(tmp_path / "room")
+    assert name == "room.zip"
+    with zipfile.ZipFile(io.BytesIO(data)) as archive:
+        assert archive.namelist() == ["maps/a.png", "room.mtl", "room.obj"]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no files"):
+        scene_payload(tmp_path / "empty")
