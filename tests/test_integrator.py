@@ -370,3 +370,48 @@ def test_wide_spot_light_lights_the_ground_like_a_point_light_and_a_reversed_one
     ]
     away, _ = bake(scene, [[0.3, 1.0, 0.0]], quality)
     assert np.abs(away).max() == 0.0
+
+
+def sunny_equirect_sky() -> Sky:
+    """A dim equirect sky with a small, very bright patch: the case importance sampling is for."""
+    image = np.full((32, 64, 3), 0.2, np.float32)
+    image[8:10, 20:22] = [3000.0, 2500.0, 2000.0]
+    return Sky(type="equirect", image=image, scale=1.0)
+
+
+def brute_force_sky_sh(sky: Sky, upper_only: bool = False, count: int = 1 << 20) -> np.ndarray:
+    """∫ L Y_i dω (9, 3) by a dense Fibonacci quadrature of `sky_radiance`."""
+    from worker.sky import sky_radiance
+
+    dirs = spherical_fibonacci(count)
+    radiance = sky_radiance(sky, dirs)
+    if upper_only:
+        radiance = radiance * (dirs[:, 1:2] > 0)
+    return sh_basis(dirs).T @ radiance * (4 * np.pi / count)
+
+
+def test_equirect_sky_with_a_bright_patch_is_importance_sampled_to_low_error():
+    sky = sunny_equirect_sky()
+    sh, error = bake(empty_scene(sky), [[0.0, 0.0, 0.0]], Quality(rays_per_probe=1024, rounds=8))
+    truth = brute_force_sky_sh(sky)
+    e, e_true = irradiance(sh)[0], irradiance(truth[None])[0]
+    rel = np.sqrt(((e - e_true) ** 2).mean() / (e_true**2).mean())
+    assert error[0] < 0.01  # 1024 uniform directions would miss the patch most of the time
+    assert rel < 4 * error[0] + 1e-3
+
+
+def test_diffuse_plane_under_an_equirect_sky_sees_the_sky_above_and_the_lit_ground_below():
+    a = 0.5
+    sky = sunny_equirect_sky()
+    scene = plane(1e4, a)
+    scene.sky = sky
+    sh, error = bake(scene, [[0.0, 1.0, 0.0]], Quality(rays_per_probe=2048, rounds=16))
+    upper = brute_force_sky_sh(sky, upper_only=True)
+    dirs = spherical_fibonacci(1 << 20)
+    from worker.sky import sky_radiance
+
+    e_up = (sky_radiance(sky, dirs) * np.maximum(dirs[:, 1:2], 0)).sum(0) * (4 * np.pi / len(dirs))
+    expected = upper + lower_hemisphere_sh(1.0)[:, None] * (a * e_up / np.pi)[None, :]
+    e, e_true = irradiance(sh)[0], irradiance(expected[None])[0]
+    rel = np.sqrt(((e - e_true) ** 2).mean() / (e_true**2).mean())
+    assert rel < 4 * error[0] + 2e-3, (rel, error[0])

@@ -54,7 +54,7 @@ from worker.sampling import (
     to_world,
 )
 from worker.scene import Scene
-from worker.sky import sky_radiance
+from worker.sky import SkyDistribution, sample_sky, sky_distribution, sky_pdf, sky_radiance
 from worker.surface import SurfaceAlbedo
 from worker.tracer import Tracer
 
@@ -72,6 +72,8 @@ SUN_DISC_SAMPLES = 16
 _S_ROTATION = 1
 _S_PROBE_LIGHT = 2
 _S_PROBE_SUN_BASE = 1 << 20  # + directional light index
+_S_PROBE_SKY = 3
+_S_SKY_NEE = 1 << 19  # + bounce
 _S_BOUNCE = 16  # + bounce: continuation, roulette, emitter choice, sun cone
 
 
@@ -88,6 +90,8 @@ class BakeContext:
     punctual          : point and spot lights; directional : directional lights and suns
     sky               : radiance of escaping directions, (n, 3) unit → (n, 3) float64
     sky_is_black      : skip sky lookups entirely
+    sky_dist          : importance-sampling table of an equirect sky (None for the others, whose smooth
+                        radiance the cosine and Fibonacci directions already sample well)
     surface           : per-hit albedo of textured faces, or None (then `face_albedo` is exact)
     """
 
@@ -102,6 +106,7 @@ class BakeContext:
     sky: Callable[[np.ndarray], np.ndarray]
     sky_is_black: bool
     surface: SurfaceAlbedo | None = None
+    sky_dist: SkyDistribution | None = None
     kernel_tables: dict | None = None
 
     def __post_init__(self):
@@ -160,6 +165,7 @@ class BakeContext:
             sky=lambda dirs: sky_radiance(sky, dirs),
             sky_is_black=sky.type == "black",
             surface=SurfaceAlbedo.from_scene(scene),
+            sky_dist=sky_distribution(sky),
         )
 
 
@@ -275,6 +281,7 @@ def _trace_rounds(
 
     probe_pmf = None
     m = 0
+    m_sky = max(1, int(round(n * LIGHT_SAMPLE_RATIO))) if ctx.sky_dist is not None else 0
     if ctx.emitters.count:
         probe_pmf = probe_emitter_pmf(ctx.emitters, positions)  # (B, E)
         m = max(1, int(round(n * LIGHT_SAMPLE_RATIO)))
@@ -289,12 +296,15 @@ def _trace_rounds(
         probe_pmf,
         n_pdf,
         m,
+        m_sky,
         quality,
     )  # (q·n, 3)
     sh += project_groups(dirs, radiance, q, n) / n_pdf
 
     if m:
         sh += _probe_light_samples(ctx, positions, group_probe, group_round, group_key, probe_pmf, n_pdf, m)
+    if m_sky:
+        sh += _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, n_pdf, m_sky)
     if ctx.punctual.count or ctx.directional.count:
         sh += _probe_punctual(ctx, positions, group_probe, group_round, group_key)
     return sh.reshape(b, r, 9, 3)
@@ -358,7 +368,41 @@ def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
     return out
 
 
-def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf, n_pdf, m, quality):
+def _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, n_pdf, m_sky):
+    """The sky-sampling technique at the probe (equirect skies): m_sky directions per (probe, round)
+    group from the sky's luminance table on a randomised lattice, balance-weighted against the camera
+    rays that escape. → (q, 9, 3)"""
+    q = len(group_probe)
+    u = lattice_uniforms(group_key, group_round, _S_PROBE_SKY, m_sky, permute=False).reshape(-1, 2)
+    w, p_sky = sample_sky(ctx.sky_dist, u)
+    origin = positions[np.repeat(group_probe, m_sky)]
+    escaped = ~ctx.tracer.occluded(origin, w, np.inf)
+    value = ctx.sky(w) * (escaped / (n_pdf + m_sky * p_sky))[:, None]
+    return project_groups(np.ascontiguousarray(w), np.ascontiguousarray(value), q, m_sky)
+
+
+def _vertex_sky_samples(
+    ctx, radiance, ray, point, shade_n, geo_n, albedo, beta, ray_key, ray_counter, bounce
+):
+    """Next-event estimation to an equirect sky at path vertices, balance-weighted against the cosine
+    continuation (whose escapes `_gather` weights to match)."""
+    tracer = ctx.tracer
+    u = hash_uniforms(ray_key[ray], ray_counter[ray], _S_SKY_NEE + bounce, 2)
+    w, p_sky = sample_sky(ctx.sky_dist, u)
+    cos_s = _dot(w, shade_n)
+    ok = np.flatnonzero(cos_s > 0)
+    if len(ok) == 0:
+        return
+    origin = tracer.offset_origins(point[ok], geo_n[ok], w[ok])
+    escaped = ~tracer.occluded(origin, w[ok], np.inf)
+    ok = ok[escaped]
+    pdf_bsdf = cos_s[ok] / np.pi
+    value = beta[ok] * albedo[ok] / np.pi * ctx.sky(w[ok]) * (cos_s[ok] / (p_sky[ok] + pdf_bsdf))[:, None]
+    # Each path vertex is here once, so this fancy-indexed add does not drop repeats.
+    radiance[ray[ok]] += value
+
+
+def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf, n_pdf, m, m_sky, quality):
     """Radiance (N, 3) arriving along each camera ray, direct emission MIS-weighted against the probe's
     light samples (m per n camera rays; n_pdf = n · p_dir). The per-ray work of each bounce runs in
     `worker.pathkernels`; this loop owns the wavefront and the embree calls."""
@@ -375,7 +419,7 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf,
     beta = np.ones((total, 3))
     pdf = np.zeros(total)
     state = _gather(ctx, tables, ray, d32, beta, pdf, tracer.intersect_prepared(o32, d32), True,
-                    pmf, ray_probe, n_pdf, m, radiance)  # fmt: skip
+                    pmf, ray_probe, n_pdf, m, m_sky, radiance)  # fmt: skip
 
     n_shadow = pl.count + dl.count + (1 if em.count else 0)
     for bounce in range(1, quality.max_bounces + 1):
@@ -404,15 +448,19 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf,
         if ns:
             occluded = tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns])
             add_unoccluded(radiance, s_ray[:ns], s_c[:ns], occluded)
+        if ctx.sky_dist is not None:
+            _vertex_sky_samples(
+                ctx, radiance, ray, point, shade_n, geo_n, albedo, beta, ray_key, ray_counter, bounce
+            )
         if nc == 0:
             break
         c_o, c_d = c_o[:nc], c_d[:nc]
         state = _gather(ctx, tables, c_ray[:nc], c_d, c_beta[:nc], c_pdf[:nc],
-                        tracer.intersect_prepared(c_o, c_d), False, pmf, ray_probe, n_pdf, m, radiance)  # fmt: skip
+                        tracer.intersect_prepared(c_o, c_d), False, pmf, ray_probe, n_pdf, m, m_sky, radiance)  # fmt: skip
     return radiance
 
 
-def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_probe, n_pdf, m, radiance):
+def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_probe, n_pdf, m, m_sky, radiance):
     """Emission and sky found by rays `ray` (directions d32), and the next path vertices."""
     prim, tfar, hu, hv = hits
     k = len(ray)
@@ -429,6 +477,16 @@ def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_probe, n_pdf
     )  # fmt: skip
     if nm and not ctx.sky_is_black:
         miss = miss[:nm]
+        wo = d32[miss].astype(np.float64)
+        wo /= np.linalg.norm(wo, axis=1)[:, None]
+        value = beta[miss] * ctx.sky(wo)
+        if ctx.sky_dist is not None:
+            # The sky is also light-sampled (at the probe, and at every vertex): balance heuristic.
+            p_sky = sky_pdf(ctx.sky_dist, wo)
+            if first:
+                value *= (n_pdf / (n_pdf + m_sky * p_sky))[:, None]
+            else:
+                value *= (pdf[miss] / (pdf[miss] + p_sky))[:, None]
         # Each ray is here once, so this fancy-indexed add does not drop repeats.
-        radiance[ray[miss]] += beta[miss] * ctx.sky(d32[miss].astype(np.float64))
+        radiance[ray[miss]] += value
     return n_ray[:nl], n_point[:nl], n_shade[:nl], n_geo[:nl], n_face[:nl], n_beta[:nl]
