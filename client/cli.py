@@ -11,13 +11,15 @@ import argparse
 import json
 import math
 import re
-import signal
 import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, NoReturn
+
+from ._client import Client
+from ._errors import ProbebakeError, ProblemError
 
 PRESETS = ("preview", "draft", "production", "reference")
 EXIT_FAILED = 1
@@ -69,15 +71,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{args.prog_name}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except Exception as exc:  # noqa: BLE001 - the one place every failure becomes a message and a code
-        from ._errors import ProbebakeError, ProblemError
-
-        if isinstance(exc, ProblemError):
-            print(f"{args.prog_name}: {exc.title}: {exc.detail}", file=sys.stderr)
-        elif isinstance(exc, ProbebakeError):
-            print(f"{args.prog_name}: {exc}", file=sys.stderr)
-        else:
-            raise
+    except ProblemError as exc:
+        print(f"{args.prog_name}: {exc.title}: {exc.detail}", file=sys.stderr)
+        return EXIT_FAILED
+    except ProbebakeError as exc:
+        print(f"{args.prog_name}: {exc}", file=sys.stderr)
         return EXIT_FAILED
 
 
@@ -265,24 +263,21 @@ def _bake(args: argparse.Namespace) -> int:
         raise UsageError("-o", f"{args.output} is a folder")
     quality = _quality(args)
 
-    with _service(args.url, args.workers, quiet=args.quiet) as url:
-        from ._client import Client
-
-        with Client(url, token=args.token) as client:
-            scene = client.upload_scene(args.scene, settings=settings)
-            for warning in scene.warnings:
-                print(f"warning: {warning}", file=sys.stderr)
-            if args.spacing is not None:
-                grid = {"min": list(scene.bounds.min), "max": list(scene.bounds.max), "spacing": args.spacing}
-                layout = client.create_layout(grid=grid)
-            else:
-                layout = client.create_layout(grid=args.grid, points=points)
-            for warning in layout.warnings:
-                print(f"warning: {warning}", file=sys.stderr)
-            bake = client.bake(scene, layout, quality)
-            _say(args, f"bake {bake.id}: {layout.probe_count} probes, scene {scene.id[:19]}…")
-            _follow(bake, args.quiet)
-            path = bake.download_volume(args.output)
+    with _service(args.url, args.workers, quiet=args.quiet) as url, Client(url, token=args.token) as client:
+        scene = client.upload_scene(args.scene, settings=settings)
+        for warning in scene.warnings:
+            print(f"warning: {warning}", file=sys.stderr)
+        if args.spacing is not None:
+            grid = {"min": list(scene.bounds.min), "max": list(scene.bounds.max), "spacing": args.spacing}
+            layout = client.create_layout(grid=grid)
+        else:
+            layout = client.create_layout(grid=args.grid, points=points)
+        for warning in layout.warnings:
+            print(f"warning: {warning}", file=sys.stderr)
+        bake = client.bake(scene, layout, quality)
+        _say(args, f"bake {bake.id}: {layout.probe_count} probes, scene {scene.id[:19]}…")
+        _follow(bake, args.quiet)
+        path = bake.download_volume(args.output)
     print(f"wrote {path}")
     return 0
 
@@ -292,8 +287,7 @@ def _follow(bake: Any, quiet: bool) -> None:
     try:
         bake.wait(progress=not quiet)
     except KeyboardInterrupt:
-        # A second Ctrl-C while cancelling leaves at once.
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        # A second Ctrl-C interrupts this wait too, and leaves at once.
         print(f"\ncancelling bake {bake.id} …", file=sys.stderr, flush=True)
         bake.cancel()
         deadline = time.monotonic() + CANCEL_WAIT
