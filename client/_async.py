@@ -14,7 +14,16 @@ from . import _base
 from ._base import ClientConfig, EventCursor, PartialFile, backoff_delay, is_idempotent, parse
 from ._client import Download
 from ._errors import TransportError, problem_error
-from ._models import BakeEvent, BakeState, Layout, SampleResult, Scene, TextureInfo, parse_manifest
+from ._models import (
+    BakeEvent,
+    BakeState,
+    BakeStatus,
+    Layout,
+    SampleResult,
+    Scene,
+    TextureInfo,
+    parse_manifest,
+)
 from ._progress import ProgressDisplay
 from ._sse import SSEParser
 
@@ -72,8 +81,8 @@ class AsyncClient:
     async def get_bake(self, bake: AsyncBake | str) -> AsyncBake:
         return AsyncBake(self, await self._bake_state(bake))
 
-    async def list_bakes(self) -> list[AsyncBake]:
-        response = await self._request("GET", "/v1/bakes")
+    async def list_bakes(self, status: BakeStatus | str | None = None, limit: int = 100) -> list[AsyncBake]:
+        response = await self._request("GET", "/v1/bakes", params=_base.list_params(status, limit))
         _base.raise_for_problem(response)
         body = response.json()
         items = body.get("bakes", body.get("items", [])) if isinstance(body, dict) else body

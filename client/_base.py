@@ -77,6 +77,13 @@ def quality_body(quality: str | Mapping[str, Any] | None, overrides: Mapping[str
     return body
 
 
+def list_params(status: Any, limit: int) -> dict[str, Any]:
+    params: dict[str, Any] = {"limit": int(limit)}
+    if status is not None:
+        params["status"] = str(getattr(status, "value", status))
+    return params
+
+
 def settings_part(settings: Mapping[str, Any] | str | Path | None) -> str | None:
     """The `settings` multipart field: a mapping, or the path of a JSON file."""
     if settings is None:

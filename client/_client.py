@@ -14,7 +14,16 @@ import httpx
 from . import _base
 from ._base import ClientConfig, EventCursor, PartialFile, backoff_delay, is_idempotent, parse
 from ._errors import TransportError, problem_error
-from ._models import BakeEvent, BakeState, Layout, SampleResult, Scene, TextureInfo, parse_manifest
+from ._models import (
+    BakeEvent,
+    BakeState,
+    BakeStatus,
+    Layout,
+    SampleResult,
+    Scene,
+    TextureInfo,
+    parse_manifest,
+)
 from ._progress import ProgressDisplay
 from ._sse import SSEParser
 
@@ -90,8 +99,9 @@ class Client:
     def get_bake(self, bake: Bake | str) -> Bake:
         return Bake(self, self._bake_state(bake))
 
-    def list_bakes(self) -> list[Bake]:
-        response = self._request("GET", "/v1/bakes")
+    def list_bakes(self, status: BakeStatus | str | None = None, limit: int = 100) -> list[Bake]:
+        """The caller's bakes, newest first; `status` keeps those in that state."""
+        response = self._request("GET", "/v1/bakes", params=_base.list_params(status, limit))
         _base.raise_for_problem(response)
         body = response.json()
         items = body.get("bakes", body.get("items", [])) if isinstance(body, dict) else body

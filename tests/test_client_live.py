@@ -53,6 +53,8 @@ def test_upload_bake_follow_download_and_sample_give_pi_under_a_uniform_sky(serv
         assert {e.stage for e in events if e.event == "progress"} >= {"irradiance", "depth"}
         assert bake.wait(progress=False).status is client.BakeStatus.SUCCEEDED
         assert bake.id in [b.id for b in pb.list_bakes()]
+        assert bake.id in [b.id for b in pb.list_bakes(status=client.BakeStatus.SUCCEEDED)]
+        assert bake.id not in [b.id for b in pb.list_bakes(status="cancelled")]
 
         files = bake.download(tmp_path / "out")
         manifest = json.loads(files.manifest.read_text())
