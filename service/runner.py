@@ -46,6 +46,8 @@ class BakeRunner:
 
     def executor(self) -> Any:
         with self._lock:
+            if self._shutting_down:
+                raise RuntimeError("the service is shutting down")
             if self._executor is None:
                 from worker.executors import make_executor
 

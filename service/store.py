@@ -170,13 +170,17 @@ class Store:
         return json.loads(row["info"]) if row else None
 
     def delete_scene(self, scene_id: str, tenant: str) -> tuple[bool, list[str], bool]:
-        """(existed, active bakes using it, whether any tenant still holds it). Deletes only when unused."""
+        """(existed, the tenant's unfinished bakes using it, whether any tenant still holds it).
+
+        Deletes only when none of the tenant's unfinished bakes use it. A tenant cannot delete a scene its
+        own unfinished bake uses, so when no tenant holds it no unfinished bake needs its file."""
         with self._tx() as db:
             if db.execute("SELECT 1 FROM scenes WHERE id = ? AND tenant = ?", (scene_id, tenant)).fetchone() is None:
                 return False, [], True
+            # only the caller's bakes: another tenant's bake of the same scene holds its own copy
             users = [r["id"] for r in db.execute(
-                f"SELECT id FROM bakes WHERE scene = ? AND status IN ({','.join('?' * len(ACTIVE))})",
-                (scene_id, *ACTIVE))]
+                f"SELECT id FROM bakes WHERE scene = ? AND tenant = ? AND status IN ({','.join('?' * len(ACTIVE))})",
+                (scene_id, tenant, *ACTIVE))]
             if users:
                 return True, users, True
             db.execute("DELETE FROM scenes WHERE id = ? AND tenant = ?", (scene_id, tenant))

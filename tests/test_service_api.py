@@ -321,3 +321,16 @@ def test_tokens_setting_accepts_named_and_bare_tokens(raw):
     tokens = Settings(tokens=raw).tokens
     assert tokens["a1"] == "alice"
     assert tokens["b2"].startswith("t-") and len(tokens) == 2
+
+
+def test_deleting_a_scene_does_not_reveal_another_tenants_bakes(make_client):
+    client = make_client(tokens="alice:a-secret,bob:b-secret")
+    alice = {"Authorization": "Bearer a-secret"}
+    bob = {"Authorization": "Bearer b-secret"}
+    scene = upload(client, headers=alice).json()["id"]
+    assert upload(client, headers=bob).json()["id"] == scene
+    bake = client.post("/v1/bakes", json=slow_bake_body(scene), headers=alice).json()
+    assert client.delete(f"/v1/scenes/{scene}", headers=bob).status_code == 204
+    assert client.get(f"/v1/scenes/{scene}", headers=alice).status_code == 200
+    assert_problem(client.delete(f"/v1/scenes/{scene}", headers=alice), 409, "conflict")
+    client.post(f"/v1/bakes/{bake['id']}/cancel", headers=alice)

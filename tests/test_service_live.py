@@ -315,7 +315,8 @@ def _children(pid: int) -> list[int]:
 
 
 @pytest.mark.slow
-def test_a_bake_killed_mid_way_resumes_after_restart_with_continuing_event_ids(live_service):
+@pytest.mark.parametrize("stop", ["SIGKILL", "SIGTERM"])
+def test_a_bake_stopped_mid_way_resumes_after_restart_with_continuing_event_ids(live_service, stop):
     from lightprobes.volume import read_volume
 
     service = live_service()
@@ -336,7 +337,10 @@ def test_a_bake_killed_mid_way_resumes_after_restart_with_continuing_event_ids(l
                     break
     stored_before_kill = json.loads(before[-1]["data"])["done"]
     workers = _children(service.process.pid)
-    service.kill()
+    if stop == "SIGKILL":
+        service.kill()
+    else:
+        service.stop()
     for pid in workers:  # the pool's processes die with their parent's pipes; make sure of it
         try:
             os.kill(pid, signal.SIGKILL)
