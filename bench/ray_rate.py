@@ -9,9 +9,9 @@ Figures printed, all from this process's CPU time (one core: embree's ray stream
   breakdown              wall time inside embree (closest hit, occlusion) vs the rest (sampling, shading,
                          SH projection in numpy), from the tracer's own counters
   probes/s               production preset (4096 rays) on a Cornell-box probe set; the 1000-probe figure
-                         is extrapolated from `--probes` probes in batches of `--batch`, as said in the output
+                         is measured on 1000 probes by default (extrapolated when `--probes` is smaller, as the output says)
 
-Usage: OMP_NUM_THREADS=1 .venv/bin/python bench/ray_rate.py [--probes 128] [--batch 32]
+Usage: OMP_NUM_THREADS=1 .venv/bin/python bench/ray_rate.py [--probes 1000] [--batch 64]
 """
 
 from __future__ import annotations
@@ -65,8 +65,8 @@ def dense_cornell(subdivisions: int = 6) -> tuple[Scene, np.ndarray, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--probes", type=int, default=128)
-    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--probes", type=int, default=1000)
+    parser.add_argument("--batch", type=int, default=64)
     args = parser.parse_args()
     positions = cornell_probes(args.probes)
     measure("Cornell box", BakeContext.from_scene(cornell_scene()), positions, args)
@@ -93,9 +93,7 @@ def measure(label: str, ctx: BakeContext, positions: np.ndarray, args) -> None:
     inside = {k: tracer.embree_seconds[k] - emb0[k] for k in emb0}
     bake_rate = rays / wall
 
-    print(
-        f"\nscene: {label}, {len(tracer.faces)} triangles; production ({quality.rays_per_probe} rays)"
-    )
+    print(f"\nscene: {label}, {len(tracer.faces)} triangles; production ({quality.rays_per_probe} rays)")
     print(f"raw embree closest-hit rate : {raw / 1e6:7.2f} M rays/s")
     print(f"bake rate (all rays)        : {bake_rate / 1e6:7.2f} M rays/s  ({rays / count:.0f} rays/probe)")
     print(f"ratio bake / raw            : {bake_rate / raw:7.2f}   (target ≥ 0.5)")
@@ -110,7 +108,8 @@ def measure(label: str, ctx: BakeContext, positions: np.ndarray, args) -> None:
     print(f"  embree-only rate during the bake: {rays / sum(inside.values()) / 1e6:.2f} M rays/s")
     probes_per_s = count / wall
     print(f"probes/s (production, one core, CPU time; wall was {cpu:.1f} s): {probes_per_s:.1f}")
-    print(f"1000-probe bake at this rate : {1000 / probes_per_s:.1f} s (extrapolated from {count} probes)")
+    how = "measured" if count >= 1000 else f"extrapolated from {count} probes"
+    print(f"1000-probe bake (irradiance) : {1000 / probes_per_s:.1f} s CPU on one core ({how})")
 
 
 if __name__ == "__main__":

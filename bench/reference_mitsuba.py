@@ -228,9 +228,10 @@ def main() -> None:
     rows = []
     for name in args.presets.split(","):
         quality = PRESETS[name]
-        t0 = time.perf_counter()
+        trace_probes(ctx, positions[:1], np.arange(1), quality)  # compiled kernels warm
+        t0 = time.process_time()
         sh, est = trace_probes(ctx, positions, np.arange(len(positions)), quality)
-        seconds = time.perf_counter() - t0
+        seconds = time.process_time() - t0
         figures = errors(sh, ref)
         estimated = float(np.sqrt((est**2).mean()))
         rows.append((name, quality.rays_per_probe, *figures, estimated, seconds / len(positions)))
@@ -238,7 +239,7 @@ def main() -> None:
             name,
             quality.rays_per_probe,
             figures,
-            f"  estimated {estimated:.4f}  {seconds / len(positions) * 1e3:.1f} ms/probe",
+            f"  estimated {estimated:.4f}  {seconds / len(positions) * 1e3:.1f} CPU ms/probe",
         )
     np.save(OUT / "reference_mitsuba_rows.npy", np.array(rows, dtype=object), allow_pickle=True)
 
