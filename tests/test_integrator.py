@@ -415,3 +415,17 @@ def test_diffuse_plane_under_an_equirect_sky_sees_the_sky_above_and_the_lit_grou
     e, e_true = irradiance(sh)[0], irradiance(expected[None])[0]
     rel = np.sqrt(((e - e_true) ** 2).mean() / (e_true**2).mean())
     assert rel < 4 * error[0] + 2e-3, (rel, error[0])
+
+
+def test_scenes_with_many_emitters_sample_them_by_power_without_bias(monkeypatch):
+    import worker.integrator as integrator
+
+    scene = closed_box(1.0, 0.6, 0.0, light=(0.3, 20.0))
+    positions = np.array([[0.2, 0.3, -0.1], [-0.5, -0.6, 0.4]])
+    quality = Quality(rays_per_probe=2048, rounds=16)
+    table, error = bake(scene, positions, quality)
+    monkeypatch.setattr(integrator, "MAX_PROBE_EMITTERS", 1)  # the 2 light triangles now count as many
+    power, error_power = bake(scene, positions, quality)
+    e_table, e_power = irradiance(table)[..., 1], irradiance(power)[..., 1]
+    rel = np.sqrt(((e_table - e_power) ** 2).mean(1) / (e_table**2).mean(1))
+    assert (rel < 4 * np.hypot(error, error_power)).all()

@@ -65,6 +65,8 @@ MIN_ROUNDS = 8
 ERROR_NORMALS = 64
 #: Probe light samples per camera ray, when the scene has emissive triangles.
 LIGHT_SAMPLE_RATIO = 1.0
+#: Above this many emissive triangles probes choose them by power alone, not by a per-probe table.
+MAX_PROBE_EMITTERS = 4096
 #: Cone samples per round for a sun with a disc (a delta sun needs one).
 SUN_DISC_SAMPLES = 16
 
@@ -280,11 +282,16 @@ def _trace_rounds(
     n_pdf = n / (4.0 * np.pi)  # n · p_dir
 
     probe_pmf = None
+    pmf_row = np.zeros(b, np.int64)  # which row of probe_pmf each probe samples its emitters from
     m = 0
     m_sky = max(1, int(round(n * LIGHT_SAMPLE_RATIO))) if ctx.sky_dist is not None else 0
     if ctx.emitters.count:
-        probe_pmf = probe_emitter_pmf(ctx.emitters, positions)  # (B, E)
         m = max(1, int(round(n * LIGHT_SAMPLE_RATIO)))
+        if ctx.emitters.count <= MAX_PROBE_EMITTERS:
+            probe_pmf = probe_emitter_pmf(ctx.emitters, positions)  # (B, E)
+            pmf_row = np.arange(b)
+        else:  # a (B, E) table would not fit: every probe samples by power
+            probe_pmf = ctx.emitters.power_pmf[None, :]
 
     radiance = _trace_paths(
         ctx,
@@ -292,7 +299,7 @@ def _trace_rounds(
         dirs,
         ray_key,
         ray_counter,
-        group_probe[ray_group],
+        pmf_row[group_probe][ray_group],
         probe_pmf,
         n_pdf,
         m,
@@ -302,7 +309,9 @@ def _trace_rounds(
     sh += project_groups(dirs, radiance, q, n) / n_pdf
 
     if m:
-        sh += _probe_light_samples(ctx, positions, group_probe, group_round, group_key, probe_pmf, n_pdf, m)
+        sh += _probe_light_samples(
+            ctx, positions, group_probe, pmf_row[group_probe], group_round, group_key, probe_pmf, n_pdf, m
+        )
     if m_sky:
         sh += _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, n_pdf, m_sky)
     if ctx.punctual.count or ctx.directional.count:
@@ -310,7 +319,7 @@ def _trace_rounds(
     return sh.reshape(b, r, 9, 3)
 
 
-def _probe_light_samples(ctx, positions, group_probe, group_round, group_key, probe_pmf, n_pdf, m):
+def _probe_light_samples(ctx, positions, group_probe, group_row, group_round, group_key, probe_pmf, n_pdf, m):
     """The light-sampling technique at the probe: m emitter samples per (probe, round) group. → (q, 9, 3)"""
     em, tracer = ctx.emitters, ctx.tracer
     q = len(group_probe)
@@ -323,7 +332,7 @@ def _probe_light_samples(ctx, positions, group_probe, group_round, group_key, pr
     dirs = np.empty((q * m, 3))
     v = ctx.kernel_tables["shade"]
     ns = probe_light_rays(
-        positions, group_probe, shifts, m, discrete_cdf(probe_pmf), probe_pmf, em.radiance, em.area,
+        positions, group_probe, group_row, shifts, m, discrete_cdf(probe_pmf), probe_pmf, em.radiance, em.area,
         em.normal, em.double_sided, v[5], v[6], v[7], n_pdf, tracer.shift, tracer.shadow_shorten,
         s_o, s_d, s_t, s_index, value, dirs,
     )  # fmt: skip
@@ -402,7 +411,7 @@ def _vertex_sky_samples(
     radiance[ray[ok]] += value
 
 
-def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf, n_pdf, m, m_sky, quality):
+def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n_pdf, m, m_sky, quality):
     """Radiance (N, 3) arriving along each camera ray, direct emission MIS-weighted against the probe's
     light samples (m per n camera rays; n_pdf = n · p_dir). The per-ray work of each bounce runs in
     `worker.pathkernels`; this loop owns the wavefront and the embree calls."""
@@ -419,7 +428,7 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf,
     beta = np.ones((total, 3))
     pdf = np.zeros(total)
     state = _gather(ctx, tables, ray, d32, beta, pdf, tracer.intersect_prepared(o32, d32), True,
-                    pmf, ray_probe, n_pdf, m, m_sky, radiance)  # fmt: skip
+                    pmf, ray_row, n_pdf, m, m_sky, radiance)  # fmt: skip
 
     n_shadow = pl.count + dl.count + (1 if em.count else 0)
     for bounce in range(1, quality.max_bounces + 1):
@@ -456,11 +465,11 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_probe, probe_pmf,
             break
         c_o, c_d = c_o[:nc], c_d[:nc]
         state = _gather(ctx, tables, c_ray[:nc], c_d, c_beta[:nc], c_pdf[:nc],
-                        tracer.intersect_prepared(c_o, c_d), False, pmf, ray_probe, n_pdf, m, m_sky, radiance)  # fmt: skip
+                        tracer.intersect_prepared(c_o, c_d), False, pmf, ray_row, n_pdf, m, m_sky, radiance)  # fmt: skip
     return radiance
 
 
-def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_probe, n_pdf, m, m_sky, radiance):
+def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_row, n_pdf, m, m_sky, radiance):
     """Emission and sky found by rays `ray` (directions d32), and the next path vertices."""
     prim, tfar, hu, hv = hits
     k = len(ray)
@@ -472,7 +481,7 @@ def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_probe, n_pdf
     n_beta = np.empty((k, 3))
     miss = np.empty(k, np.int64)
     nl, nm = gather_hits(
-        ray, d32, beta, pdf, prim, tfar, hu, hv, first, *tables["gather"], pmf, ray_probe, n_pdf, m,
+        ray, d32, beta, pdf, prim, tfar, hu, hv, first, *tables["gather"], pmf, ray_row, n_pdf, m,
         *tables["points"], radiance, n_ray, n_point, n_shade, n_geo, n_face, n_beta, miss,
     )  # fmt: skip
     if nm and not ctx.sky_is_black:

@@ -76,13 +76,11 @@ def probe_emitter_pmf(emitters: EmitterTable, positions: np.ndarray) -> np.ndarr
     """
     centre = emitters.vertices.mean(axis=1)  # (E, 3)
     d = centre[None, :, :] - positions[:, None, :]  # (B, E, 3)
-    d2 = np.maximum((d * d).sum(-1), 1e-300)
-    cos_l = -(d * emitters.normal[None]).sum(-1) / np.sqrt(d2)
-    cos_l = np.where(emitters.double_sided[None], np.abs(cos_l), cos_l)
-    # A vertex on the light's front side keeps a triangle seen edge-on from its centre still sampled.
-    vd = emitters.vertices[None, :, :, :] - positions[:, None, None, :]  # (B, E, 3, 3)
-    front = (-(vd * emitters.normal[None, :, None, :]).sum(-1) > 0).any(-1)
-    visible = front | emitters.double_sided[None]
+    d2 = np.maximum(np.einsum("bek,bek->be", d, d), 1e-300)
+    # A flat triangle shows its front to every point on one side of its plane, so the centre decides.
+    cos_l = -np.einsum("bek,ek->be", d, emitters.normal) / np.sqrt(d2)
+    visible = (cos_l > 0) | emitters.double_sided[None]
+    cos_l = np.abs(cos_l)
     omega = np.minimum(emitters.area[None] * np.maximum(cos_l, 0.05) / d2, 2.0 * np.pi)
     w = np.where(visible, (emitters.radiance @ LUMINANCE)[None] * omega, 0.0)
     total = w.sum(axis=1, keepdims=True)

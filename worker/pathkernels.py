@@ -179,7 +179,7 @@ def add_unoccluded(radiance, s_ray, s_c, occluded):
 def gather_hits(
     c_ray, c_d, c_beta, c_pdf, prim, tfar, hu, hv, first,
     face_normals, face_double, face_emissive, face_emission, em_of_face, em_area, em_pmf,
-    probe_pmf, ray_probe, n_pdf, m, v0, e1, e2, radiance,
+    probe_pmf, ray_row, n_pdf, m, v0, e1, e2, radiance,
     n_ray, n_point, n_shade, n_geo, n_face, n_beta, miss,
 ):  # fmt: skip
     """Closest hits of the continuation (or camera) rays: emission found, MIS-weighted — against the
@@ -206,7 +206,7 @@ def gather_hits(
             if first:
                 weight = 1.0
                 if m > 0:
-                    p_light = probe_pmf[ray_probe[r], j] * t * t / (em_area[j] * abs(cos_in))
+                    p_light = probe_pmf[ray_row[r], j] * t * t / (em_area[j] * abs(cos_in))
                     weight = n_pdf / (n_pdf + m * p_light)
             else:
                 p_light = em_pmf[j] * t * t / (em_area[j] * abs(cos_in))
@@ -229,7 +229,7 @@ def gather_hits(
 
 @njit(cache=True)
 def probe_light_rays(
-    positions, group_probe, shifts, m, probe_cdf, probe_pmf, em_radiance, em_area, em_normal, em_double,
+    positions, group_probe, group_row, shifts, m, probe_cdf, probe_pmf, em_radiance, em_area, em_normal, em_double,
     em_v0, em_e1, em_e2, n_pdf, shift, shorten, s_o, s_d, s_t, s_index, value, dirs,
 ):  # fmt: skip
     """The probe's light samples: m per (probe, round) group q, on a randomised Fibonacci lattice
@@ -244,7 +244,8 @@ def probe_light_rays(
     ns = 0
     for g in range(q):
         b = group_probe[g]
-        total = probe_cdf[b, n_em - 1] if n_em > 0 else 0.0
+        row = group_row[g]
+        total = probe_cdf[row, n_em - 1] if n_em > 0 else 0.0
         px, py, pz = positions[b, 0], positions[b, 1], positions[b, 2]
         for k in range(m):
             i = g * m + k
@@ -253,7 +254,7 @@ def probe_light_rays(
             if total <= 0:
                 continue
             u0, u1 = lattice_point(k, m, shifts[g, 0], shifts[g, 1])
-            j, ua = discrete_remapped(probe_cdf[b], u0)
+            j, ua = discrete_remapped(probe_cdf[row], u0)
             b1, b2 = triangle_barycentrics(ua, u1)
             tx = em_v0[j, 0] + b1 * em_e1[j, 0] + b2 * em_e2[j, 0] - px
             ty = em_v0[j, 1] + b1 * em_e1[j, 1] + b2 * em_e2[j, 1] - py
@@ -266,7 +267,7 @@ def probe_light_rays(
             cos_l = -(wx * em_normal[j, 0] + wy * em_normal[j, 1] + wz * em_normal[j, 2])
             if not (cos_l > 0 or (em_double[j] and cos_l != 0)):
                 continue
-            p_light = probe_pmf[b, j] * d2 / (em_area[j] * abs(cos_l))
+            p_light = probe_pmf[row, j] * d2 / (em_area[j] * abs(cos_l))
             if not p_light > 0:
                 continue
             dirs[i, 0], dirs[i, 1], dirs[i, 2] = wx, wy, wz
