@@ -116,8 +116,10 @@ def speedup(make, label: str, request: BakeRequest, tmp: Path, repeats: int, con
                   f"{report['rays_traced'] / wall / 1e6:.2f} M rays/s; workers busy {busy:.1%} of irradiance; "
                   f"load average before {load:.1f})")
         ratios.append(rows[1][-1][0] / rows[2][-1][0])
+        slowdown = rows[2][-1][1]["task_seconds"]["irradiance"] / rows[1][-1][1]["task_seconds"]["irradiance"]
         print(f"  {label:5s} pair {rep + 1}: speed-up {ratios[-1]:.2f}x; plain processes gained "
-              f"{baselines[-1]:.2f}x on the same machine just before")
+              f"{baselines[-1]:.2f}x on the same machine just before; the same probes took {slowdown:.2f}x "
+              f"the task time with both cores busy")
     best = {w: min(r, key=lambda row: row[0]) for w, r in rows.items()}
     ratio = best[1][0] / best[2][0]
     same = len({row[2] for r in rows.values() for row in r}) == 1
@@ -212,7 +214,7 @@ def plot(results: dict) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--probes-per-axis", type=int, default=7)
+    parser.add_argument("--probes-per-axis", type=int, default=9)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-ray", action="store_true")
     parser.add_argument("--skip-memory", action="store_true")
@@ -225,7 +227,7 @@ def main() -> None:
 
             from worker.executors.ray_executor import RayExecutor
 
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+            ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
             executors["ray"] = lambda n: RayExecutor(workers=n)
         except ImportError:
             print("ray is not installed: local pool only")

@@ -24,7 +24,7 @@ def ray_executor():
     from worker.executors.ray_executor import RayExecutor
 
     tests_dir = str(Path(__file__).parent)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"PYTHONPATH": tests_dir}})
     try:
         with RayExecutor(workers=2) as executor:
