@@ -429,3 +429,16 @@ def test_scenes_with_many_emitters_sample_them_by_power_without_bias(monkeypatch
     e_table, e_power = irradiance(table)[..., 1], irradiance(power)[..., 1]
     rel = np.sqrt(((e_table - e_power) ** 2).mean(1) / (e_table**2).mean(1))
     assert (rel < 4 * np.hypot(error, error_power)).all()
+
+
+def test_wavefront_size_cap_splits_the_batch_without_changing_bits(monkeypatch):
+    import worker.integrator as integrator
+
+    scene = closed_box(1.0, 0.6, 0.0, light=(0.2, 20.0))
+    ctx = BakeContext.from_scene(scene)
+    positions = np.random.default_rng(4).uniform(-0.7, 0.7, (5, 3))
+    quality = Quality(rays_per_probe=512, rounds=8, seed=3)
+    whole = trace_probes(ctx, positions, np.arange(5), quality)
+    monkeypatch.setattr(integrator, "MAX_WAVEFRONT_RAYS", 600)  # one probe per wavefront
+    split = trace_probes(ctx, positions, np.arange(5), quality)
+    assert whole[0].tobytes() == split[0].tobytes() and whole[1].tobytes() == split[1].tobytes()

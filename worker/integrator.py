@@ -65,6 +65,8 @@ MIN_ROUNDS = 8
 ERROR_NORMALS = 64
 #: Probe light samples per camera ray, when the scene has emissive triangles.
 LIGHT_SAMPLE_RATIO = 1.0
+#: Camera rays in one wavefront; a path's state is a few hundred bytes, so this bounds memory near 200 MB.
+MAX_WAVEFRONT_RAYS = 1 << 19
 #: Above this many emissive triangles probes choose them by power alone, not by a per-probe table.
 MAX_PROBE_EMITTERS = 4096
 #: Cone samples per round for a sun with a disc (a delta sun needs one).
@@ -201,11 +203,11 @@ def trace_probes(
     done = np.zeros(b, dtype=np.int64)
 
     if quality.target_error is None:
-        rounds_sh[:] = _trace_rounds(ctx, positions, keys, np.arange(total_rounds), n, quality)
+        rounds_sh[:] = _trace_rounds_chunked(ctx, positions, keys, np.arange(total_rounds), n, quality)
         done[:] = total_rounds
     else:
         first = min(MIN_ROUNDS, total_rounds)
-        rounds_sh[:, :first] = _trace_rounds(ctx, positions, keys, np.arange(first), n, quality)
+        rounds_sh[:, :first] = _trace_rounds_chunked(ctx, positions, keys, np.arange(first), n, quality)
         done[:] = first
         # Every live probe has done the same number of rounds, so the schedule depends on the probe alone.
         for _step in range(total_rounds):
@@ -215,7 +217,7 @@ def trace_probes(
                 break
             start = int(done[live[0]])
             stop = min(total_rounds, start + max(1, start // 4))
-            rounds_sh[live, start:stop] = _trace_rounds(
+            rounds_sh[live, start:stop] = _trace_rounds_chunked(
                 ctx, positions[live], keys[live], np.arange(start, stop), n, quality
             )
             done[live] = stop
@@ -260,6 +262,17 @@ def _round_error(rounds_sh: np.ndarray, done: np.ndarray) -> np.ndarray:
     # near-zero irradiance and would make a per-normal ratio meaningless.
     mean_sq = (mean * mean).mean(axis=1)
     return np.sqrt(np.where(mean_sq > 0, se2.mean(axis=1) / np.where(mean_sq > 0, mean_sq, 1.0), 0.0))
+
+
+def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality) -> np.ndarray:
+    """`_trace_rounds` over slices of the probes, so one wavefront holds at most MAX_WAVEFRONT_RAYS camera
+    rays (memory stays bounded whatever the batch; each probe's bits do not depend on its slice)."""
+    per_chunk = max(1, MAX_WAVEFRONT_RAYS // (len(rounds) * n))
+    parts = [
+        _trace_rounds(ctx, positions[i : i + per_chunk], keys[i : i + per_chunk], rounds, n, quality)
+        for i in range(0, len(positions), per_chunk)
+    ]
+    return np.concatenate(parts, axis=0)
 
 
 def _trace_rounds(
