@@ -267,9 +267,8 @@ class _Bake:
         self.task_seconds = {"irradiance": 0.0, "depth": 0.0}  # this run's, summed over batches
         self.volume_sha256 = None
         self.report = None
-        payload = Path(request.scene_path).read_bytes()
-        scene_sha = hashlib.sha256(payload).hexdigest()
-        del payload
+        with open(request.scene_path, "rb") as f:
+            scene_sha = hashlib.file_digest(f, "sha256").hexdigest()
         self.spec = ContextSpec(scene_sha, Path(request.scene_path), tasks.build_context)
         self.store = BatchStore(workdir / "batches", bake_key(scene_sha, request.layout, request.quality))
         self.scene_sha256 = scene_sha
