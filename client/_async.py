@@ -90,10 +90,8 @@ class AsyncClient:
 
     async def cancel(self, bake: AsyncBake | str) -> AsyncBake:
         bake_id = _bake_id(bake)
-        response = await self._request("POST", f"/v1/bakes/{bake_id}/cancel",
-                                       headers={"Idempotency-Key": f"cancel-{bake_id}"})
-        if response.status_code == 202 and not response.content:
-            return await self.get_bake(bake_id)
+        # DESIGN §4 makes cancel idempotent, so it is retried like a GET.
+        response = await self._request("POST", f"/v1/bakes/{bake_id}/cancel", idempotent=True)
         return AsyncBake(self, parse(response, BakeState))
 
     # Transport
@@ -101,9 +99,9 @@ class AsyncClient:
     async def _bake_state(self, bake: AsyncBake | str) -> BakeState:
         return parse(await self._request("GET", f"/v1/bakes/{_bake_id(bake)}"), BakeState)
 
-    async def _request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
+    async def _request(self, method: str, url: str, idempotent: bool = False, **kwargs: Any) -> httpx.Response:
         request = self._http.build_request(method, url, **kwargs)
-        attempts = 1 + (self._config.retries if is_idempotent(request) else 0)
+        attempts = 1 + (self._config.retries if idempotent or is_idempotent(request) else 0)
         for attempt in range(1, attempts + 1):
             try:
                 return await self._http.send(request)

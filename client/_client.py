@@ -110,11 +110,8 @@ class Client:
     def cancel(self, bake: Bake | str) -> Bake:
         """Ask the service to stop a bake (idempotent: cancelling a finished bake changes nothing)."""
         bake_id = _bake_id(bake)
-        # The contract makes cancel idempotent, so it is retried like a GET.
-        response = self._request("POST", f"/v1/bakes/{bake_id}/cancel",
-                                 headers={"Idempotency-Key": f"cancel-{bake_id}"})
-        if response.status_code == 202 and not response.content:
-            return self.get_bake(bake_id)
+        # DESIGN §4 makes cancel idempotent, so it is retried like a GET.
+        response = self._request("POST", f"/v1/bakes/{bake_id}/cancel", idempotent=True)
         return Bake(self, parse(response, BakeState))
 
     # Transport
@@ -122,9 +119,9 @@ class Client:
     def _bake_state(self, bake: Bake | str) -> BakeState:
         return parse(self._request("GET", f"/v1/bakes/{_bake_id(bake)}"), BakeState)
 
-    def _request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
+    def _request(self, method: str, url: str, idempotent: bool = False, **kwargs: Any) -> httpx.Response:
         request = self._http.build_request(method, url, **kwargs)
-        attempts = 1 + (self._config.retries if is_idempotent(request) else 0)
+        attempts = 1 + (self._config.retries if idempotent or is_idempotent(request) else 0)
         for attempt in range(1, attempts + 1):
             try:
                 return self._http.send(request)

@@ -255,9 +255,11 @@ def test_lost_responses_are_retried_only_for_idempotent_requests_and_bake_stays_
                 pb.upload_scene(write_scene(tmp_path / "again"), settings=UNIFORM_SKY)
             with pytest.raises(client.TransportError):
                 pb.bake(scene, {"grid": GRID}, FAST)
+            with pytest.raises(client.TransportError):
+                pb.cancel("bk_0000000000000000")
         sent = [head.split(" ", 2)[:2] for head in proxy.requests]
         assert sent == [["GET", "/v1/bakes/bk_0000000000000000"]] * 3 + [["POST", "/v1/scenes"]] + \
-            [["POST", "/v1/bakes"]] * 3
+            [["POST", "/v1/bakes"]] * 3 + [["POST", "/v1/bakes/bk_0000000000000000/cancel"]] * 3
         keys = {line for head in proxy.requests for line in head.splitlines()
                 if line.lower().startswith("idempotency-key")}
         assert len(keys) == 1, "the retried bake carries one Idempotency-Key"
