@@ -167,7 +167,8 @@ def test_events_survive_a_service_killed_and_restarted_mid_bake(live_service, tm
     service = live_service()
     with Client(service.url, reconnect_timeout=90) as pb:
         scene = pb.upload_scene(write_scene(tmp_path / "box", BOX_OBJ, "box.obj"), settings=BOX_LIGHT)
-        bake = pb.bake(scene, {"grid": BOX_GRID}, {"preset": "draft", "rays_per_probe": 4096})
+        bake = pb.bake(scene, {"grid": {**BOX_GRID, "resolution": [8, 8, 8]}},
+                       {"preset": "draft", "rays_per_probe": 4096})
         ids, restarted = [], threading.Event()
 
         killed_while = []
