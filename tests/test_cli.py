@@ -157,7 +157,8 @@ def test_a_service_error_prints_the_problem_title_and_detail_with_exit_code_1(se
 def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(service, tmp_path):
     box = write_scene(tmp_path / "box", BOX_OBJ, "box.obj")
     (tmp_path / "light.json").write_text(json.dumps(BOX_LIGHT))
-    grid = ":".join(",".join(str(v) for v in BOX_GRID[k]) for k in ("min", "max", "resolution"))
+    big = {**BOX_GRID, "resolution": [8, 8, 8]}
+    grid = ":".join(",".join(str(v) for v in big[k]) for k in ("min", "max", "resolution"))
     process = subprocess.Popen(
         [sys.executable, "-m", "client.cli", "bake", str(box), "--settings", "light.json", "--grid", grid,
          "--preset", "draft", "--rays", "8192", "--url", service.url, "-o", "out.lpv"],
