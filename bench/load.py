@@ -128,6 +128,7 @@ async def phase(client: httpx.AsyncClient, scenes: list[str], subscribers: int, 
     await asyncio.sleep(0.3)
     started = time.time()
     cpu_before = cpu_seconds(pid)
+    client_before = time.process_time()
     bakes = []
     for i, scene in enumerate(scenes):
         body = {"scene": scene, "layout": LAYOUT, "quality": {**QUALITY, "seed": seed + i}}
@@ -140,6 +141,7 @@ async def phase(client: httpx.AsyncClient, scenes: list[str], subscribers: int, 
     await asyncio.wait_for(asyncio.gather(*tasks), timeout=900)
     finished = time.time()
     service_cpu = cpu_seconds(pid) - cpu_before
+    client_cpu = time.process_time() - client_before
     logs = {bake: await full_log(client, bake) for bake in bakes}
     lost = duplicated = 0
     for sub in multiplexed + per_bake:
@@ -157,7 +159,8 @@ async def phase(client: httpx.AsyncClient, scenes: list[str], subscribers: int, 
     return {"bakes": len(bakes), "subscribers": subscribers, "seconds": finished - started,
             "deliveries": deliveries, "events": sum(len(log) for log in logs.values()),
             "delays": np.asarray(delays), "lost": lost, "duplicated": duplicated,
-            "succeeded": statuses.count("succeeded"), "service_cpu": service_cpu}
+            "succeeded": statuses.count("succeeded"), "service_cpu": service_cpu,
+            "client_cpu": client_cpu}
 
 
 def report(name: str, r: dict) -> None:
@@ -167,7 +170,8 @@ def report(name: str, r: dict) -> None:
           f"= {r['deliveries'] / r['seconds']:.0f} events/s; batch-to-subscriber delay p50 {p50:.1f} ms, "
           f"p99 {p99:.1f} ms over {len(r['delays'])} deliveries; lost {r['lost']}, duplicated {r['duplicated']}; "
           f"service process CPU {r['service_cpu']:.1f} s = {r['service_cpu'] / r['deliveries'] * 1e6:.0f} µs "
-          f"per delivery (bake workers excluded); machine load average {os.getloadavg()[0]:.1f}")
+          f"per delivery (bake workers excluded); subscribers' process CPU {r['client_cpu']:.1f} s; "
+          f"machine load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
 async def main_async(args: argparse.Namespace, url: str, pid: int) -> None:

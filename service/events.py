@@ -43,11 +43,17 @@ class EventHub:
                 self._subs.discard(sub)
 
     def notify(self) -> None:
-        """Callable from any thread."""
+        """Callable from any thread. One hand-over per event loop (a self-pipe write each), not per stream."""
         with self._lock:
-            subs = list(self._subs)
-        for sub in subs:
+            loops = {sub.loop for sub in self._subs}
+        for loop in loops:
             try:
-                sub.loop.call_soon_threadsafe(sub.flag.set)
-            except RuntimeError:  # the stream's loop is closed
+                loop.call_soon_threadsafe(self._wake, loop)
+            except RuntimeError:  # that loop is closed
                 pass
+
+    def _wake(self, loop: asyncio.AbstractEventLoop) -> None:
+        with self._lock:
+            subs = [sub for sub in self._subs if sub.loop is loop]
+        for sub in subs:
+            sub.flag.set()
