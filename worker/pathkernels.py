@@ -27,7 +27,7 @@ from worker.sampling import (
 _INV_PI = 1.0 / np.pi
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def shade_vertices(
     ray, point, shade_n, geo_n, face, albedo, beta, ray_key, ray_counter, stream, apply_rr,
     em_face, em_radiance, em_area, em_normal, em_double, em_v0, em_e1, em_e2, em_cdf, em_pmf,
@@ -164,7 +164,7 @@ def shade_vertices(
     return ns, nc
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def add_unoccluded(radiance, s_ray, s_c, occluded):
     """radiance[s_ray] += s_c where not occluded (repeated rays add up)."""
     for i in range(s_ray.shape[0]):
@@ -175,7 +175,7 @@ def add_unoccluded(radiance, s_ray, s_c, occluded):
             radiance[r, 2] += s_c[i, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def gather_hits(
     c_ray, c_d, c_beta, c_pdf, prim, tfar, hu, hv, first,
     face_normals, face_double, face_emissive, face_emission, em_of_face, em_area, em_pmf,
@@ -227,7 +227,7 @@ def gather_hits(
     return nl, nm
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def probe_light_rays(
     positions, group_probe, group_row, shifts, m, probe_cdf, probe_pmf, em_radiance, em_area, em_normal, em_double,
     em_v0, em_e1, em_e2, n_pdf, shift, shorten, s_o, s_d, s_t, s_index, value, dirs,
@@ -283,7 +283,7 @@ def probe_light_rays(
     return ns
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def project_groups(dirs, values, q, n):
     """Σ over each group of n consecutive samples of Y_i(dir) · value: (q·n, 3) × (q·n, 3) → (q, 9, 3),
     the SH basis of `lightprobes.sh` (DESIGN §2) evaluated inline."""

@@ -48,14 +48,14 @@ def _mix64(z: np.ndarray) -> np.ndarray:
 _STREAM = np.uint64(0x632BE59BD9B4E019)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def _mix64_scalar(z):
     z = (z ^ (z >> np.uint64(30))) * _MIX1
     z = (z ^ (z >> np.uint64(27))) * _MIX2
     return z ^ (z >> np.uint64(31))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def uniforms_into(key, counter, stream, out):
     """Fill out (d,) with `hash_uniforms([key], [counter], stream, d)[0]`, for compiled callers."""
     h = _mix64_scalar(key + np.uint64(counter) * _GOLDEN) ^ (np.uint64(stream) * _STREAM)
@@ -90,7 +90,7 @@ def hash_uniforms(keys: np.ndarray, counters: np.ndarray, stream: int, dims: int
 # Frames and rotations -------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def frame(nx, ny, nz):
     """Tangents (tx, ty, tz, bx, by, bz) with (t, b, n) right-handed for a unit normal (Duff et al. 2017)."""
     sign = 1.0 if nz >= 0.0 else -1.0
@@ -99,14 +99,14 @@ def frame(nx, ny, nz):
     return 1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def frame_to_world(lx, ly, lz, nx, ny, nz):
     """A direction given in the frame whose z is the unit normal n, in world coordinates."""
     tx, ty, tz, bx, by, bz = frame(nx, ny, nz)
     return lx * tx + ly * bx + lz * nx, lx * ty + ly * by + lz * ny, lx * tz + ly * bz + lz * nz
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _frames(n):
     t = np.empty_like(n)
     b = np.empty_like(n)
@@ -115,7 +115,7 @@ def _frames(n):
     return t, b
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _to_world(local, n):
     out = np.empty_like(local)
     for i in range(local.shape[0]):
@@ -185,7 +185,7 @@ def invert_uniform_sphere_sample(w: np.ndarray) -> np.ndarray:
 # Hemisphere -----------------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def cosine_hemisphere(u0, u1):
     """(u0, u1) → local direction (x, y, z) about +z with pdf cosθ/π (Malley's method, polar disc)."""
     r = np.sqrt(u0)
@@ -193,7 +193,7 @@ def cosine_hemisphere(u0, u1):
     return r * np.cos(phi), r * np.sin(phi), np.sqrt(max(0.0, 1.0 - u0))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cosine_many(u):
     out = np.empty((u.shape[0], 3))
     for i in range(u.shape[0]):
@@ -219,7 +219,7 @@ def invert_cosine_hemisphere_sample(w: np.ndarray) -> np.ndarray:
 # Cone (the sun's disc) ------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def uniform_cone(u0, u1, cos_max):
     """(u0, u1) → local direction (x, y, z) uniform in the cone about +z of half-angle acos(cos_max)."""
     z = 1.0 - u0 * (1.0 - cos_max)
@@ -228,7 +228,7 @@ def uniform_cone(u0, u1, cos_max):
     return r * np.cos(phi), r * np.sin(phi), z
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _cone_many(u, cos_max):
     out = np.empty((u.shape[0], 3))
     for i in range(u.shape[0]):
@@ -254,7 +254,7 @@ def invert_uniform_cone_sample(w: np.ndarray, cos_max: float) -> np.ndarray:
 # Triangles ------------------------------------------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def triangle_barycentrics(u0, u1):
     """(u0, u1) → barycentrics (b1, b2) uniform by area: point = v0 + b1 (v1 − v0) + b2 (v2 − v0).
 
@@ -264,7 +264,7 @@ def triangle_barycentrics(u0, u1):
     return s * (1.0 - u1), s * u1
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _triangle_many(u, v0, v1, v2):
     out = np.empty((u.shape[0], 3))
     for i in range(u.shape[0]):
@@ -307,7 +307,7 @@ def discrete_cdf(weights: np.ndarray) -> np.ndarray:
     return np.where(total > 0, c / np.where(total > 0, total, 1.0), 0.0)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def discrete_remapped(cdf, u):
     """Index drawn from the inclusive CDF (n,) by u, and u rescaled into [0, 1) within the chosen bin,
     so one uniform both picks the bin and stays usable (pbrt's `SampleDiscrete` with `uRemapped`)."""
@@ -319,7 +319,7 @@ def discrete_remapped(cdf, u):
     return j, min(max(ur, 0.0), 0.9999999999999999)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _discrete_many(u, cdf, rows):
     idx = np.empty(u.shape[0], np.int64)
     ur = np.empty(u.shape[0])
@@ -344,7 +344,7 @@ def sample_discrete(u: np.ndarray, cdf: np.ndarray, rows: np.ndarray | None = No
     return sample_discrete_remapped(u, cdf, rows)[0]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", error_model="numpy")
 def lattice_point(k, n, shift0, shift1):
     """Point k of the n-point Fibonacci lattice (k/n, frac(kφ)) under a Cranley–Patterson shift."""
     return (k / n + shift0) % 1.0, ((k * _GOLDEN_FRACTION) % 1.0 + shift1) % 1.0
