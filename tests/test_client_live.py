@@ -280,3 +280,17 @@ def test_a_bearer_token_is_sent_and_a_missing_one_is_an_authentication_error(liv
         assert alice.get_scene(scene.id).id == scene.id
         with pytest.raises(client.NotFoundError):
             bob.get_scene(scene.id)
+
+
+def test_waiting_on_a_cancelled_bake_raises_bake_cancelled_and_cancel_again_changes_nothing(service, tmp_path):
+    with Client(service.url) as pb:
+        scene = pb.upload_scene(write_scene(tmp_path / "box", BOX_OBJ, "box.obj"), settings=BOX_LIGHT)
+        bake = pb.bake(scene, {"grid": {**BOX_GRID, "resolution": [8, 8, 8]}}, {"preset": "draft"})
+        bake.cancel()
+        with pytest.raises(client.BakeCancelledError) as info:
+            bake.wait(progress=False)
+        assert info.value.bake.status is client.BakeStatus.CANCELLED
+        assert bake.cancel().status is client.BakeStatus.CANCELLED, "a terminal state never changes"
+        with pytest.raises(client.BakeNotFinishedError):
+            bake.download_volume(tmp_path / "never.lpv")
+        assert not (tmp_path / "never.lpv").exists()
