@@ -186,7 +186,7 @@ def responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI `responses` entries declaring problem+json for the given statuses."""
     out: dict[int | str, dict[str, Any]] = {}
     for status in statuses:
-        out[status] = {"model": Problem, "description": _DESCRIPTIONS.get(status, "Error"),
+        out[status] = {"description": _DESCRIPTIONS.get(status, "Error"),
                        "content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}}
     return out
 
