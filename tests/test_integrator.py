@@ -442,3 +442,20 @@ def test_wavefront_size_cap_splits_the_batch_without_changing_bits(monkeypatch):
     monkeypatch.setattr(integrator, "MAX_WAVEFRONT_RAYS", 600)  # one probe per wavefront
     split = trace_probes(ctx, positions, np.arange(5), quality)
     assert whole[0].tobytes() == split[0].tobytes() and whole[1].tobytes() == split[1].tobytes()
+
+
+def test_many_lights_are_shaded_in_slices_without_changing_bits(monkeypatch):
+    import worker.integrator as integrator
+
+    scene = closed_box(1.0, 0.6, 0.0)
+    rng = np.random.default_rng(8)
+    scene.lights = [
+        PointLight(position=rng.uniform(-0.8, 0.8, 3), intensity=np.full(3, 0.5)) for _ in range(40)
+    ]
+    positions = rng.uniform(-0.7, 0.7, (3, 3))
+    quality = Quality(rays_per_probe=256, rounds=8)
+    whole = bake(scene, positions, quality)
+    monkeypatch.setattr(integrator, "MAX_SHADOW_RAYS", 1000)
+    sliced = bake(scene, positions, quality)
+    assert whole[0].tobytes() == sliced[0].tobytes()
+    assert np.isfinite(whole[0]).all() and whole[0][:, 0].min() > 0

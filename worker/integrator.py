@@ -67,6 +67,8 @@ ERROR_NORMALS = 64
 LIGHT_SAMPLE_RATIO = 1.0
 #: Camera rays in one wavefront; a path's state is a few hundred bytes, so this bounds memory near 200 MB.
 MAX_WAVEFRONT_RAYS = 1 << 19
+#: Shadow rays prepared at once at path vertices (a slice of the vertices when lights are many).
+MAX_SHADOW_RAYS = 1 << 21
 #: Above this many emissive triangles probes choose them by power alone, not by a per-probe table.
 MAX_PROBE_EMITTERS = 4096
 #: Cone samples per round for a sun with a disc (a delta sun needs one).
@@ -449,27 +451,35 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n
         k = len(ray)
         if k == 0:
             break
-        s_o = np.empty((k * n_shadow, 3), np.float32)
-        s_d = np.empty((k * n_shadow, 3), np.float32)
-        s_t = np.empty(k * n_shadow, np.float32)
-        s_c = np.empty((k * n_shadow, 3))
-        s_ray = np.empty(k * n_shadow, np.int64)
+        albedo = ctx.face_albedo[face]
+        if ctx.surface is not None:  # textured faces: the texel under the hit, not the texture's mean
+            albedo = ctx.surface.modulate(face, point, albedo)
         c_o = np.empty((k, 3), np.float32)
         c_d = np.empty((k, 3), np.float32)
         c_beta = np.empty((k, 3))
         c_pdf = np.empty(k)
         c_ray = np.empty(k, np.int64)
-        albedo = ctx.face_albedo[face]
-        if ctx.surface is not None:  # textured faces: the texel under the hit, not the texture's mean
-            albedo = ctx.surface.modulate(face, point, albedo)
-        ns, nc = shade_vertices(
-            ray, point, shade_n, geo_n, face, albedo, beta, ray_key, ray_counter, _S_BOUNCE + bounce,
-            bounce >= quality.min_bounces_rr, *tables["shade"], tracer.shift, tracer.epsilon,
-            tracer.shadow_shorten, s_o, s_d, s_t, s_c, s_ray, c_o, c_d, c_beta, c_pdf, c_ray,
-        )  # fmt: skip
-        if ns:
-            occluded = tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns])
-            add_unoccluded(radiance, s_ray[:ns], s_c[:ns], occluded)
+        nc = 0
+        # Vertices in slices so that the shadow rays of a scene with many lights stay bounded in memory.
+        step = max(1, MAX_SHADOW_RAYS // max(n_shadow, 1))
+        for i0 in range(0, k, step):
+            sl = slice(i0, min(k, i0 + step))
+            kk = sl.stop - sl.start
+            s_o = np.empty((kk * n_shadow, 3), np.float32)
+            s_d = np.empty((kk * n_shadow, 3), np.float32)
+            s_t = np.empty(kk * n_shadow, np.float32)
+            s_c = np.empty((kk * n_shadow, 3))
+            s_ray = np.empty(kk * n_shadow, np.int64)
+            ns, nck = shade_vertices(
+                ray[sl], point[sl], shade_n[sl], geo_n[sl], face[sl], albedo[sl], beta[sl], ray_key, ray_counter,
+                _S_BOUNCE + bounce, bounce >= quality.min_bounces_rr, *tables["shade"], tracer.shift,
+                tracer.epsilon, tracer.shadow_shorten, s_o, s_d, s_t, s_c, s_ray,
+                c_o[nc:], c_d[nc:], c_beta[nc:], c_pdf[nc:], c_ray[nc:],
+            )  # fmt: skip
+            nc += nck
+            if ns:
+                occluded = tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns])
+                add_unoccluded(radiance, s_ray[:ns], s_c[:ns], occluded)
         if ctx.sky_dist is not None:
             _vertex_sky_samples(
                 ctx, radiance, ray, point, shade_n, geo_n, albedo, beta, ray_key, ray_counter, bounce
