@@ -91,8 +91,10 @@ class BakeEvent(_Resource):
 
     @property
     def status(self) -> BakeStatus | None:
-        value = self.data.get("status")
-        return BakeStatus(value) if value in BakeStatus._value2member_map_ else None
+        try:
+            return BakeStatus(self.data.get("status"))
+        except ValueError:
+            return None
 
     @property
     def stage(self) -> str | None:
