@@ -58,12 +58,22 @@ def timed_bake(request: BakeRequest, executor, workdir: Path) -> tuple[float, di
 
 
 def warm(executor, request: BakeRequest) -> None:
-    """Start every worker and build its context, so the timings compare baking, not start-up."""
+    """Start every worker, build its context and trace one probe (compiling what compiles on first
+    use), so the timings compare baking, not start-up."""
     spec = ContextSpec(hashlib.sha256(request.scene_path.read_bytes()).hexdigest(), request.scene_path,
                        _build_bake_context)
-    futures = [executor.submit(spec, _sleep, 0.3) for _ in range(executor.workers)]
+    futures = [executor.submit(spec, _trace_one, request.layout.positions[:1], request.quality)
+               for _ in range(executor.workers)]
     for f in futures:
         f.result()
+
+
+def _trace_one(ctx, positions, quality):
+    from worker import graph
+
+    graph._irradiance_task(ctx, graph.default_tasks(), positions, np.zeros(1, np.int64), quality)
+    graph._depth_task(ctx, graph.default_tasks(), positions, np.zeros(1, np.int64), np.ones(1), quality)
+    time.sleep(0.3)  # keep this worker busy so the next warm-up task goes to another one
 
 
 def _sleep(ctx, seconds):
