@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import random
 import uuid
 from collections.abc import Mapping, Sequence
@@ -40,7 +39,9 @@ ModelT = TypeVar("ModelT", bound=BaseModel)
 
 
 def backoff_delay(attempt: int, server_retry_ms: int | None = None) -> float:
-    """Seconds to wait before retry `attempt` (1-based): exponential with full jitter, capped."""
+    """Seconds to wait before retry `attempt` (1-based): doubling from 0.25 s up to 5 s, each scaled by
+    a random factor in [0.5, 1] so that clients cut off together do not come back together; or the
+    delay the server asked for in its stream's `retry:` field."""
     if server_retry_ms is not None:
         return server_retry_ms / 1000.0
     return random.uniform(0.5, 1.0) * min(_BACKOFF_MAX, _BACKOFF_BASE * 2 ** (attempt - 1))
@@ -304,13 +305,6 @@ def file_sha256(path: Path) -> str:
         for chunk in iter(lambda: file.read(CHUNK_SIZE), b""):
             digest.update(chunk)
     return digest.hexdigest()
-
-
-def finite_floats(values: Sequence[float], name: str) -> list[float]:
-    out = [float(v) for v in values]
-    if not all(math.isfinite(v) for v in out):
-        raise ValueError(f"{name}: must be finite numbers")
-    return out
 
 
 def write_json(path: Path, value: Any) -> Path:
