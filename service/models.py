@@ -111,6 +111,8 @@ class SceneSettings(Input):
 class SceneUpload(BaseModel):
     """The multipart body of `POST /v1/scenes` (documented; parsed by a streaming reader)."""
 
+    model_config = ConfigDict(extra="forbid")
+
     file: bytes = Field(json_schema_extra={"format": "binary"},
                         description="glb, gltf with embedded buffers, obj (or a zip of obj + mtl), ply")
     settings: str | None = Field(default=None, description="JSON text of `SceneSettings`",

@@ -120,7 +120,7 @@ async def receive_upload(request: Request, max_bytes: int, tmp_dir: Path) -> Upl
     """Parse a `multipart/form-data` request with parts `file` and optional `settings`.
 
     Raises ProblemError: 415 (not multipart), 413 (over `max_bytes`, by Content-Length or while
-    streaming), 400 (malformed multipart), 422 (no file part).
+    streaming), 400 (malformed multipart), 422 (no file part, or a part of another name).
     """
     content_type, params = parse_options_header(request.headers.get("content-type", ""))
     if content_type != b"multipart/form-data" or b"boundary" not in params:
@@ -152,6 +152,10 @@ async def receive_upload(request: Request, max_bytes: int, tmp_dir: Path) -> Upl
     receiver.close()
     if receiver.upload.path is None:
         raise field_error(422, "validation", "file", "a `file` part is required")
+    if receiver.upload.unknown_parts:
+        _discard(receiver.upload)
+        name = receiver.upload.unknown_parts[0]
+        raise field_error(422, "validation", name or "body", "unknown part (the parts are `file` and `settings`)")
     return receiver.upload
 
 

@@ -334,3 +334,8 @@ def test_deleting_a_scene_does_not_reveal_another_tenants_bakes(make_client):
     assert client.get(f"/v1/scenes/{scene}", headers=alice).status_code == 200
     assert_problem(client.delete(f"/v1/scenes/{scene}", headers=alice), 409, "conflict")
     client.post(f"/v1/bakes/{bake['id']}/cancel", headers=alice)
+
+
+def test_an_upload_part_of_an_unknown_name_is_refused_by_name(client):
+    response = client.post("/v1/scenes", files={"file": ("floor.obj", FLOOR_OBJ)}, data={"setting": UNIFORM_SKY})
+    assert_problem(response, 422, "validation", "setting")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 from typing import Any
 
 import numpy as np
@@ -11,11 +10,10 @@ from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from service.deps import ServiceDep, Tenant
-from service.models import SceneInfo, SceneSettings, SceneUpload
+from service.models import SceneInfo
 from service.problems import ProblemError, field_error, limit_error, responses
 from service.uploads import receive_upload
 
-log = logging.getLogger("probebake.service")
 router = APIRouter(prefix="/v1/scenes", tags=["scenes"])
 
 _UPLOAD_BODY = {"requestBody": {"required": True, "content": {"multipart/form-data": {
@@ -130,5 +128,3 @@ def delete_scene(scene_id: str, service: ServiceDep, tenant: Tenant) -> Response
         service.artifacts.remove(scene_id.removeprefix("sha256:"))
     return Response(status_code=204)
 
-
-__all__ = ["router", "SceneSettings", "SceneUpload"]
