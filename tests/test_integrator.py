@@ -459,3 +459,16 @@ def test_many_lights_are_shaded_in_slices_without_changing_bits(monkeypatch):
     sliced = bake(scene, positions, quality)
     assert whole[0].tobytes() == sliced[0].tobytes()
     assert np.isfinite(whole[0]).all() and whole[0][:, 0].min() > 0
+
+
+def test_adaptive_bakes_are_bit_identical_whatever_the_batch_split():
+    scene = closed_box(1.0, 0.6, 0.0, light=(0.2, 20.0))
+    ctx = BakeContext.from_scene(scene)
+    positions = np.random.default_rng(1).uniform(-0.7, 0.7, (40, 3))
+    quality = Quality(rays_per_probe=256, rounds=32, seed=2, target_error=0.05)
+    whole = trace_probes(ctx, positions, np.arange(40), quality)
+    parts = [
+        trace_probes(ctx, positions[i:j], np.arange(i, j), quality) for i, j in ((0, 1), (1, 23), (23, 40))
+    ]
+    assert whole[0].tobytes() == np.concatenate([p[0] for p in parts]).tobytes()
+    assert whole[1].tobytes() == np.concatenate([p[1] for p in parts]).tobytes()
