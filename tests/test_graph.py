@@ -197,3 +197,26 @@ def test_the_python_bake_with_workers_or_an_executor_runs_the_graph_and_equals_t
             for name, v in volumes.items()}
     assert data["two workers"] == data["serial"] == data["executor"]
     assert list(dict.fromkeys(stages)) == list(STAGES)
+
+
+def test_cancelling_one_of_two_bakes_sharing_a_pool_leaves_the_other_to_succeed(pool, tmp_path):
+    reference, _ = graph_tasks.bake(tmp_path, pool, "reference", sizing=BatchSizing(fixed=4))
+    cancel = threading.Event()
+    results = {}
+
+    def run(name, **kwargs):
+        results[name] = graph_tasks.bake(tmp_path, pool, name, sizing=BatchSizing(fixed=4), **kwargs)
+
+    doomed = threading.Thread(target=run, args=("doomed",), kwargs={"cancel": cancel, "seconds_per_probe": 0.05})
+    doomed.start()
+    time.sleep(0.3)
+    survivor = threading.Thread(target=run, args=("survivor",))
+    survivor.start()
+    time.sleep(0.2)
+    cancel.set()
+    doomed.join(60)
+    survivor.join(60)
+    assert results["doomed"][0].status == "cancelled"
+    result, events = results["survivor"]
+    assert result.status == "succeeded", result.error
+    assert graph_tasks.volume_content(result.volume_path) == graph_tasks.volume_content(reference.volume_path)
