@@ -102,14 +102,38 @@ def measure(label: str, ctx: BakeContext, positions: np.ndarray, args) -> None:
     for name, seconds in [
         ("embree closest hit", inside["intersect"]),
         ("embree occlusion", inside["occluded"]),
-        ("numpy: sampling, shading, SH", rest),
+        ("everything else (below)", rest),
     ]:
         print(f"  {name:30s} {seconds:7.2f} s  {100 * seconds / wall:5.1f} %")
     print(f"  embree-only rate during the bake: {rays / sum(inside.values()) / 1e6:.2f} M rays/s")
+    print("  everything else, by function (one batch under cProfile, own time):")
+    for name, share in _profile_rest(ctx, positions[: args.batch], quality):
+        print(f"    {name:44s} {100 * share:5.1f} % of the batch")
     probes_per_s = count / wall
     print(f"probes/s (production, one core, CPU time; wall was {cpu:.1f} s): {probes_per_s:.1f}")
     how = "measured" if count >= 1000 else f"extrapolated from {count} probes"
     print(f"1000-probe bake (irradiance) : {1000 / probes_per_s:.1f} s CPU on one core ({how})")
+
+
+def _profile_rest(ctx, positions, quality, top: int = 8):
+    """(function, share of the batch's time) for the largest non-embree costs."""
+    import cProfile
+    import pstats
+
+    profiler = cProfile.Profile(time.process_time)
+    profiler.runcall(trace_probes, ctx, positions, np.arange(len(positions)), quality)
+    stats = pstats.Stats(profiler).stats
+    total = sum(v[2] for v in stats.values())
+    rows = []
+    for (filename, _line, func), (_cc, _nc, tottime, _ct, _callers) in stats.items():
+        if (
+            func in ("intersect_prepared", "occluded_prepared", "intersect", "occluded")
+            or "rtcore" in filename
+        ):
+            continue  # embree itself (its Cython calls are timed inside these), reported above
+        short = f"{Path(filename).stem}.{func}" if filename.startswith("/") else func
+        rows.append((short, tottime / total))
+    return sorted(rows, key=lambda r: -r[1])[:top]
 
 
 if __name__ == "__main__":

@@ -254,7 +254,8 @@ def _round_error(rounds_sh: np.ndarray, done: np.ndarray) -> np.ndarray:
     """Relative standard error of the mean irradiance (luminance) over the error normals, from the
     spread of the first done[p] rounds of each probe: RMS standard error / RMS irradiance.
     rounds_sh (B, R, 9, 3) → (B,)."""
-    e = np.einsum("bric,im,c->brm", rounds_sh, _ERROR_MATRIX, LUMINANCE)  # (B, R, M)
+    # Two plain contractions: a three-operand einsum takes a slow generic path.
+    e = np.einsum("bri,im->brm", np.einsum("bric,c->bri", rounds_sh, LUMINANCE), _ERROR_MATRIX)  # (B, R, M)
     mask = (np.arange(e.shape[1])[None, :] < done[:, None])[:, :, None]
     k = done[:, None].astype(np.float64)
     mean = (e * mask).sum(1) / k

@@ -44,7 +44,8 @@ def shade_vertices(
     """
     k = ray.shape[0]
     n_em = em_face.shape[0]
-    u = np.empty(9)
+    # Uniforms: continuation 0-1, roulette 2, emitter 3-4, sun cone 5-6 (hashed only with a sun).
+    u = np.empty(7 if dl_dir.shape[0] > 0 else 5)
     ns = 0
     nc = 0
     for i in range(k):
@@ -99,7 +100,7 @@ def shade_vertices(
             wx, wy, wz = dl_dir[si, 0], dl_dir[si, 1], dl_dir[si, 2]
             ch = dl_cos_half[si]
             if ch < 1.0:
-                lx, ly, lz = uniform_cone(u[3], u[4], ch)
+                lx, ly, lz = uniform_cone(u[5], u[6], ch)
                 wx, wy, wz = frame_to_world(lx, ly, lz, wx, wy, wz)
             cos_s = wx * nx + wy * ny + wz * nz
             if cos_s <= 0:
@@ -115,8 +116,8 @@ def shade_vertices(
 
         # Next-event estimation: one emissive triangle by power, balance-weighted against the bsdf.
         if n_em > 0:
-            j, ua = discrete_remapped(em_cdf, u[5])
-            b1, b2 = triangle_barycentrics(ua, u[6])
+            j, ua = discrete_remapped(em_cdf, u[3])
+            b1, b2 = triangle_barycentrics(ua, u[4])
             yx = em_v0[j, 0] + b1 * em_e1[j, 0] + b2 * em_e2[j, 0]
             yy = em_v0[j, 1] + b1 * em_e1[j, 1] + b2 * em_e2[j, 1]
             yz = em_v0[j, 2] + b1 * em_e1[j, 2] + b2 * em_e2[j, 2]
