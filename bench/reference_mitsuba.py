@@ -14,7 +14,7 @@ truncation alone is far off for normals facing away from a small light). Figures
   rms_rel      the same over every normal; dominated by normals facing away from the light, where the
                L2 reconstruction of the reference itself is near zero or negative
 
-Usage: .venv/bin/python bench/reference_mitsuba.py [--probes 16] [--passes 256] [--fresh]
+Usage: .venv/bin/python bench/reference_mitsuba.py [--probes 16] [--passes 768] [--fresh]
 Needs `pip install mitsuba`; uses `llvm_ad_rgb` when an LLVM library is found (DRJIT_LIBLLVM_PATH or a
 system libLLVM), else `scalar_rgb` (slow). The reference is cached in bench/out/.
 """
@@ -205,7 +205,7 @@ def load_or_render(probes: int, passes: int, fresh: bool):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--probes", type=int, default=16)
-    parser.add_argument("--passes", type=int, default=256)
+    parser.add_argument("--passes", type=int, default=768)
     parser.add_argument("--fresh", action="store_true")
     parser.add_argument("--presets", default="preview,draft,production,reference")
     args = parser.parse_args()
