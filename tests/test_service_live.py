@@ -215,6 +215,13 @@ def test_multiplexed_stream_carries_every_bake_of_the_tenant_once(live_service):
         mine = [json.loads(e["data"]) for e in collected if json.loads(e["data"])["bake_id"] == bake]
         direct = [json.loads(e["data"]) for e in read_events(client, f"/v1/bakes/{bake}/events")]
         assert mine == direct
+    # the multiplexed cursor replays too: from the middle, exactly the rest
+    middle = len(collected) // 2
+    for event in collected:
+        event.pop("retry", None)
+    replay = read_events(client, "/v1/events", headers={"Last-Event-ID": collected[middle]["id"]},
+                         stop_after=len(collected) - middle - 1)
+    assert replay == collected[middle + 1:]
 
 
 def test_an_idle_stream_sends_pings(live_service):
