@@ -21,6 +21,7 @@ from scipy.spatial import Delaunay
 
 from lightprobes.layout import Layout
 from lightprobes.volume import FLAG_VALID, NO_NEIGHBOUR, Volume
+from worker.executors import TaskStopped, stop_requested
 from worker.graph import BakeRequest, BakeTasks, BatchSizing, Event, RetryPolicy, run_bake
 from worker.quality import Quality
 
@@ -82,8 +83,17 @@ def _per_probe(ctx, probe_indices, quality):
                 os.kill(os.getpid(), signal.SIGKILL)
             except FileExistsError:
                 pass
-        time.sleep(knobs.get("seconds_per_probe", 0.0))
+        _sleep_unless_stopped(knobs.get("seconds_per_probe", 0.0))
         yield i, np.random.default_rng([quality.seed, i])
+
+
+def _sleep_unless_stopped(seconds: float) -> None:
+    """Sleep in slices, checking between them as a path tracer checks between rounds of rays."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if stop_requested():
+            raise TaskStopped()
+        time.sleep(min(0.01, max(0.0, end - time.monotonic())))
 
 
 def irradiance(ctx, positions, probe_indices, quality) -> Irradiance:
@@ -142,6 +152,12 @@ def echo(ctx, value):
 def sleep_then_echo(ctx, seconds, value):
     time.sleep(seconds)
     return echo(ctx, value)
+
+
+def sleep_until_stopped(ctx, seconds):
+    """Cooperates with abort: returns early, raising TaskStopped, when asked to stop."""
+    _sleep_unless_stopped(seconds)
+    return echo(ctx, "not stopped")
 
 
 def fail(ctx, message):

@@ -86,6 +86,31 @@ def test_abort_kills_the_worker_of_a_running_task_and_drops_queued_ones(pool, tm
     assert pool.submit(spec, graph_tasks.echo, 4).result().value["value"] == 4
 
 
+def test_abort_asks_running_tasks_to_stop_and_kills_only_those_that_do_not_in_time(pool, tmp_path):
+    spec = _spec(tmp_path)
+    cooperative = pool.submit(spec, graph_tasks.sleep_until_stopped, 60.0)
+    stubborn = pool.submit(spec, graph_tasks.sleep_then_echo, 60.0, "stubborn")
+    deadline = time.monotonic() + 30
+    while len(pool.busy_pids()) < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    pids_before = set(pool.worker_pids())
+    pool.abort([cooperative, stubborn], grace_s=1.0)
+    for future in (cooperative, stubborn):
+        with pytest.raises(TaskAborted):
+            future.result(timeout=5)
+    survivors = pids_before & set(pool.worker_pids())
+    assert len(survivors) == 1  # the cooperative worker stayed, with its context
+    survivor = survivors.pop()
+    values = [pool.submit(spec, graph_tasks.sleep_then_echo, 0.2, i).result().value for i in range(4)]
+    assert any(v["pid"] == survivor and v["builds"] == 1 for v in values)
+
+
+def test_stop_requested_is_false_outside_a_worker():
+    from worker.executors import stop_requested
+
+    assert stop_requested() is False
+
+
 def test_a_payload_whose_content_hash_differs_from_its_key_is_refused(pool, tmp_path):
     spec = _spec(tmp_path)
     forged = ContextSpec("0" * 64, spec.path, spec.build)

@@ -130,7 +130,8 @@ def test_cancel_drops_pending_batches_stops_running_ones_and_cleans_the_store(po
     assert not any(e.kind == "succeeded" for e in events)
     assert not (tmp_path / "bake" / "batches").exists()
     assert not (tmp_path / "bake" / "volume.lpv").exists()
-    assert busy_at_cancel and not any(graph_tasks.process_alive(pid) for pid in busy_at_cancel)
+    # the toy tasks check stop_requested() between probes: their workers stop without being killed
+    assert busy_at_cancel and set(busy_at_cancel) <= set(pool.worker_pids())
     assert elapsed < 10.0  # an uncut batch alone takes 15 s
     again, _ = graph_tasks.bake(tmp_path, pool, "after-cancel")
     assert again.status == "succeeded"

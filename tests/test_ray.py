@@ -115,7 +115,8 @@ def test_cancel_on_ray_kills_running_actors_and_cleans_the_store(ray_executor, t
                                       seconds_per_probe=0.5)
     assert result.status == "cancelled" and events[-1].kind == "cancelled"
     assert not (tmp_path / "bake" / "batches").exists()
-    assert busy_at_cancel and not set(busy_at_cancel) & set(ray_executor.worker_pids())
+    # the toy tasks check stop_requested() between probes: their actors stop without being killed
+    assert busy_at_cancel and set(busy_at_cancel) <= set(ray_executor.worker_pids())
 
 
 def test_a_real_cornell_bake_on_ray_equals_the_local_pool_byte_for_byte(ray_executor, tmp_path):
@@ -137,3 +138,21 @@ def test_a_real_cornell_bake_on_ray_equals_the_local_pool_byte_for_byte(ray_exec
                            sizing=BatchSizing(fixed=3))
     assert on_ray.status == on_pool.status == "succeeded", (on_ray.error, on_pool.error)
     assert on_ray.volume_path.read_bytes() == on_pool.volume_path.read_bytes()
+
+
+def test_abort_on_ray_stops_cooperative_tasks_and_kills_actors_that_do_not_stop(ray_executor, tmp_path):
+    from worker.executors import TaskAborted
+
+    path = graph_tasks.write_scene(tmp_path / "scene.json", tag="abort")
+    spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
+    cooperative = ray_executor.submit(spec, graph_tasks.sleep_until_stopped, 60.0)
+    stubborn = ray_executor.submit(spec, graph_tasks.sleep_then_echo, 60.0, "stubborn")
+    time.sleep(1.0)  # both running
+    before = set(ray_executor.worker_pids())
+    ray_executor.abort([cooperative, stubborn], grace_s=1.0)
+    for future in (cooperative, stubborn):
+        with pytest.raises(TaskAborted):
+            future.result(timeout=5)
+    after = set(ray_executor.worker_pids())
+    assert len(before & after) == 1 and len(after) == 2  # one kept, one replaced
+    assert ray_executor.submit(spec, graph_tasks.echo, "again").result(timeout=60).value["value"] == "again"

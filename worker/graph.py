@@ -216,8 +216,9 @@ def run_bake(
 
     workdir receives ``batches/`` (the stored task results), then ``volume.lpv``, ``textures/<name>.bin``,
     ``textures/manifest.json`` and ``report.json``. Never raises for a failing task or a cancel: the result
-    and the last event say how the bake ended. On `cancel`, running tasks get `cancel_grace_s` to finish
-    before their workers are stopped, the stored batches are removed and the bake ends `cancelled`.
+    and the last event say how the bake ended. On `cancel`, running tasks are asked to stop
+    (`worker.executors.stop_requested`) and their workers killed if they still run after
+    `cancel_grace_s`; the stored batches are removed and the bake ends `cancelled`.
     `interrupt` (a service shutting down) stops the same way but keeps the stored batches and sends no
     final event: the result's status is ``"interrupted"`` and a later call on `workdir` resumes.
     """
@@ -242,7 +243,7 @@ def run_bake(
             batch, message = None, f"{type(exc).__name__}: {exc}"
             where = f"{stage}: {message}"
         if bake:
-            bake.stop_in_flight(0.0)
+            bake.stop_in_flight(cancel_grace_s)
         done, total = (bake.done, bake.total) if bake else (0, request.layout.probe_count)
         on_event(Event("failed", stage, done, total, where))
         return BakeResult("failed", Path(workdir),
@@ -349,13 +350,11 @@ class _Bake:
             raise BakeFailed(self.stage, None, str(exc)) from exc
 
     def stop_in_flight(self, grace_s: float) -> None:
-        """Give running tasks `grace_s` to finish (their results are dropped), then abort the rest."""
-        if not self.in_flight:
-            return
-        pending = wait(list(self.in_flight), timeout=grace_s)[1] if grace_s > 0 else set(self.in_flight)
-        if pending:
-            self.executor.abort(list(pending))
-        self.in_flight.clear()
+        """Abort the running tasks (their results are dropped): they are asked to stop, and their workers
+        are killed if they still run after `grace_s`."""
+        if self.in_flight:
+            self.executor.abort(list(self.in_flight), grace_s)
+            self.in_flight.clear()
 
     def batched(self, stage: str, make_args) -> bool:
         """Run `stage` over every probe without a stored result; False when all were stored already."""

@@ -3,7 +3,8 @@
 The graph sees one interface and never knows which executor it talks to:
 
     future = executor.submit(spec, fn, *args)   # concurrent.futures.Future of an Outcome
-    executor.abort(futures)                      # stop those tasks now (their workers are replaced)
+    executor.abort(futures, grace_s)             # ask those tasks to stop; kill the workers of any
+                                                 # still running after grace_s (they are replaced)
     executor.busy_pids()                         # process ids of workers running a task now
     executor.workers                             # how many tasks run at once
     executor.close()
@@ -11,6 +12,10 @@ The graph sees one interface and never knows which executor it talks to:
 A worker calls ``fn(context, *args)``, where ``context = spec.build(payload)`` is built once per worker
 from the bytes of ``spec.path`` and kept, keyed by ``spec.key`` (the payload's content hash), for all
 later tasks of that key: the embree scene is built once per worker, not once per batch.
+
+A long task calls `stop_requested()` between rounds of work and raises `TaskStopped` when it is True:
+the worker then stays, with its context, for the next task. A task that does not check is killed
+after the grace period.
 
 A future fails with `WorkerLost` when the process or actor running the task died (the task may be
 retried elsewhere), with `TaskFailed` when the task itself raised (retrying would raise again), and
@@ -52,6 +57,22 @@ class TaskFailed(ExecutorError):
 
 class TaskAborted(ExecutorError):
     """The task was stopped by `abort`."""
+
+
+class TaskStopped(Exception):
+    """Raised by a task, inside a worker, that saw `stop_requested()`."""
+
+
+#: Set in each worker process by its executor: a function telling whether the running task should stop.
+_stop_check: Callable[[], bool] | None = None
+
+
+def stop_requested() -> bool:
+    """True when the executor asked the task running in this worker to stop (its bake was cancelled).
+
+    Cheap (a shared-memory read): call it between rounds of rays and raise `TaskStopped`. Always False
+    outside a worker."""
+    return _stop_check is not None and _stop_check()
 
 
 @dataclass(frozen=True)
@@ -99,6 +120,8 @@ __all__ = [
     "Outcome",
     "TaskAborted",
     "TaskFailed",
+    "TaskStopped",
     "WorkerLost",
     "make_executor",
+    "stop_requested",
 ]

@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import threading
+import time
 import traceback
 from collections import deque
 from concurrent.futures import Future
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
 
+from worker import executors
 from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
 from worker.executors._context import ContextCache, run_task
 
@@ -41,9 +43,11 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)  # the parent died while this process started, before the signal was armed
 
 
-def _worker_main(conn: Connection, parent_pid: int) -> None:
-    """A worker process: run tasks from `conn` until it closes or sends None."""
+def _worker_main(conn: Connection, parent_pid: int, stop_flag) -> None:
+    """A worker process: run tasks from `conn` until it closes or sends None. `stop_flag` is a shared
+    byte the pool sets to ask the running task to stop (`worker.executors.stop_requested`)."""
     _die_with_parent(parent_pid)
+    executors._stop_check = lambda: stop_flag.value != 0
     cache = ContextCache()
     while True:
         try:
@@ -78,6 +82,7 @@ class _Task:
 class _Slot:
     process: multiprocessing.process.BaseProcess
     conn: Connection
+    stop_flag: object  # multiprocessing.Value("b"), read by the worker's stop_requested()
     task: _Task | None = None
     killed: bool = False  # by abort; replaced once the dispatcher sees it gone
 
@@ -110,10 +115,11 @@ class LocalExecutor:
         self._wake()
         return task.future
 
-    def abort(self, futures) -> None:
-        """Fail `futures` with `TaskAborted`: queued ones are dropped, running ones' processes killed."""
+    def abort(self, futures, grace_s: float = 0.0) -> None:
+        """Fail `futures` with `TaskAborted` now. Queued ones are dropped; running ones are asked to stop
+        (`stop_requested()`), and the processes of those still running after `grace_s` are killed."""
         targets = set(map(id, futures))
-        aborted, killed = [], []
+        aborted, stopping = [], []
         with self._lock:
             for task in [t for t in self._pending if id(t.future) in targets]:
                 self._pending.remove(task)
@@ -121,14 +127,25 @@ class LocalExecutor:
             for slot in self._slots:
                 if slot.task is not None and id(slot.task.future) in targets:
                     aborted.append(slot.task)
+                    slot.stop_flag.value = 1
+                    stopping.append((slot, slot.task))
+        for task in aborted:
+            _fail(task.future, TaskAborted("stopped by abort"))
+        deadline = time.monotonic() + grace_s
+        while stopping and time.monotonic() < deadline:
+            time.sleep(0.01)
+            with self._lock:
+                stopping = [(slot, task) for slot, task in stopping if slot.task is task]
+        killed = []
+        with self._lock:
+            for slot, task in stopping:
+                if slot.task is task:  # did not stop in time
                     slot.task = None
                     slot.killed = True
                     killed.append(slot.process)
         for process in killed:
             process.kill()  # the dispatcher sees it gone and starts a fresh process
             process.join(timeout=5.0)
-        for task in aborted:
-            _fail(task.future, TaskAborted("stopped by abort"))
         self._wake()
 
     def busy_pids(self) -> list[int]:
@@ -176,10 +193,12 @@ class LocalExecutor:
 
     def _spawn(self) -> _Slot:
         parent, child = self._mp.Pipe(duplex=True)
-        process = self._mp.Process(target=_worker_main, args=(child, os.getpid()), name="probebake-worker", daemon=True)
+        stop_flag = self._mp.Value("b", 0, lock=False)
+        process = self._mp.Process(target=_worker_main, args=(child, os.getpid(), stop_flag),
+                                   name="probebake-worker", daemon=True)
         process.start()
         child.close()
-        return _Slot(process, parent)
+        return _Slot(process, parent, stop_flag)
 
     @staticmethod
     def _kill(slot: _Slot) -> None:
@@ -227,6 +246,7 @@ class LocalExecutor:
                 if not task.future.set_running_or_notify_cancel():
                     continue
                 slot.task = task
+                slot.stop_flag.value = 0
                 try:
                     slot.conn.send((task.task_id, task.spec, task.fn, task.args))
                 except (OSError, EOFError):
@@ -243,6 +263,8 @@ class LocalExecutor:
         task, slot.task = slot.task, None
         if task is None or task.task_id != task_id:
             return
+        if task.future.done():
+            return  # aborted: the worker stopped or finished, and is free again
         if ok:
             task.future.set_result(payload)
         else:

@@ -9,29 +9,59 @@ it sees the key. Actors are created with ``max_restarts=0``: when one dies its t
 
 from __future__ import annotations
 
+import itertools
 import os
 import sys
 import threading
-from concurrent.futures import Future
+from concurrent.futures import Future, wait
+from dataclasses import dataclass
 from pathlib import Path
 
+from worker import executors
 from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
 from worker.executors._context import ContextCache, run_task
 
 
 class _BakeActor:
-    """One CPU's worth of batch work; keeps its contexts for all the tasks it runs."""
+    """One CPU's worth of batch work; keeps its contexts for all the tasks it runs.
+
+    `run` calls go one at a time (the default concurrency group); `stop` runs on a thread of its own
+    (the "control" group) so it can reach a task while it runs."""
 
     def __init__(self):
         self._cache = ContextCache()
+        self._lock = threading.Lock()
+        self._running: int | None = None
+        self._stop = threading.Event()
+        executors._stop_check = self._stop.is_set
 
     def pid(self) -> int:
         return os.getpid()
 
-    def run(self, spec: ContextSpec, payload_ref: list, fn, args):
+    def stop(self, task_id: int) -> None:
+        with self._lock:
+            if self._running == task_id:  # not a later task that took its place
+                self._stop.set()
+
+    def run(self, task_id: int, spec: ContextSpec, payload_ref: list, fn, args):
         import ray
 
-        return run_task(self._cache, spec, lambda: ray.get(payload_ref[0]), fn, args)
+        with self._lock:
+            self._running = task_id
+            self._stop.clear()
+        try:
+            return run_task(self._cache, spec, lambda: ray.get(payload_ref[0]), fn, args)
+        finally:
+            with self._lock:
+                self._running = None
+
+
+@dataclass(eq=False)
+class _RayTask:
+    task_id: int
+    actor: object
+    outer: Future
+    inner: Future
 
 
 class RayExecutor:
@@ -51,7 +81,8 @@ class RayExecutor:
             ray.init(address=address, **init_kwargs)
             self._owns_ray = True
         self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self._actor_class = ray.remote(num_cpus=1, max_restarts=0)(_BakeActor)
+        self._actor_class = ray.remote(num_cpus=1, max_restarts=0, concurrency_groups={"control": 1})(_BakeActor)
+        self._ids = itertools.count()
         self._lock = threading.Lock()
         self._payloads: dict[str, object] = {}
         self._actors = [self._new_actor() for _ in range(self.workers)]
@@ -73,25 +104,28 @@ class RayExecutor:
         with self._lock:
             slot = min(self._running, key=lambda i: len(self._running[i]))
             actor, _pid = self._actors[slot]
-            ref = actor.run.remote(spec, [self._payload(spec)], fn, args)
-            self._running[slot].append(outer)
-        ref.future().add_done_callback(lambda inner: self._settle(slot, actor, outer, inner))
+            task_id = next(self._ids)
+            ref = actor.run.remote(task_id, spec, [self._payload(spec)], fn, args)
+            task = _RayTask(task_id, actor, outer, ref.future())
+            self._running[slot].append(task)
+        task.inner.add_done_callback(lambda _inner: self._settle(slot, task))
         return outer
 
-    def _settle(self, slot: int, actor, outer: Future, inner: Future) -> None:
+    def _settle(self, slot: int, task: _RayTask) -> None:
         ray_exc = self._ray.exceptions
         with self._lock:
-            if outer in self._running[slot]:
-                self._running[slot].remove(outer)
+            if task in self._running[slot]:
+                self._running[slot].remove(task)
+        outer = task.outer
         if outer.done():
             return  # aborted
         try:
-            outer.set_result(inner.result())
+            outer.set_result(task.inner.result())
         except ray_exc.RayTaskError as exc:
             cause = exc.cause if isinstance(exc.cause, BaseException) else exc
             outer.set_exception(TaskFailed(type(cause).__name__, str(cause), str(exc)))
         except (ray_exc.RayActorError, ray_exc.WorkerCrashedError, ray_exc.ObjectLostError) as exc:
-            self._replace(slot, actor)
+            self._replace(slot, task.actor)
             outer.set_exception(WorkerLost(f"ray actor died: {type(exc).__name__}: {exc}"))
         except ray_exc.RayError as exc:
             outer.set_exception(WorkerLost(f"{type(exc).__name__}: {exc}"))
@@ -102,20 +136,21 @@ class RayExecutor:
                 return  # already replaced
             self._actors[slot] = self._new_actor()
 
-    def abort(self, futures) -> None:
-        """Fail `futures` with `TaskAborted`; actors running them are killed and replaced."""
+    def abort(self, futures, grace_s: float = 0.0) -> None:
+        """Fail `futures` with `TaskAborted` now; their actors are asked to stop them, and actors still
+        running one after `grace_s` are killed and replaced."""
         targets = set(map(id, futures))
-        for slot in list(self._running):
-            with self._lock:
-                hit = [f for f in self._running[slot] if id(f) in targets]
-                actor = self._actors[slot][0]
-            if not hit:
-                continue
-            for f in hit:
-                if not f.done():
-                    f.set_exception(TaskAborted("stopped by abort"))
-            self._ray.kill(actor, no_restart=True)
-            self._replace(slot, actor)
+        with self._lock:
+            hit = [(slot, t) for slot, ts in self._running.items() for t in ts if id(t.outer) in targets]
+        for _slot, task in hit:
+            if not task.outer.done():
+                task.outer.set_exception(TaskAborted("stopped by abort"))
+            task.actor.stop.options(concurrency_group="control").remote(task.task_id)
+        wait([task.inner for _slot, task in hit], timeout=grace_s)
+        for slot, task in hit:
+            if not task.inner.done():
+                self._ray.kill(task.actor, no_restart=True)
+                self._replace(slot, task.actor)
 
     def busy_pids(self) -> list[int]:
         with self._lock:
@@ -130,7 +165,7 @@ class RayExecutor:
     def close(self) -> None:
         with self._lock:
             actors, self._actors = self._actors, []
-            pending = [f for fs in self._running.values() for f in fs]
+            pending = [t.outer for ts in self._running.values() for t in ts]
         for f in pending:
             if not f.done():
                 f.set_exception(TaskAborted("executor closed"))
