@@ -92,6 +92,7 @@ async def create_bake(spec: BakeCreate, response: Response, service: ServiceDep,
     """202 with `Location`; the same `Idempotency-Key` and body give the same bake."""
     if service.store.scene(spec.scene, tenant) is None:
         raise field_error(422, "unknown-reference", "scene", f"no scene {spec.scene} (upload it first)")
+    quality = resolve_quality(service, spec)
     if isinstance(spec.layout, str):
         known = service.store.layout(spec.layout, tenant)
         if known is None:
@@ -105,7 +106,6 @@ async def create_bake(spec: BakeCreate, response: Response, service: ServiceDep,
         raise limit_error(422, "max_probes", service.settings.max_probes,
                           f"layout: {probes} probes, over the limit of {service.settings.max_probes}",
                           field="layout")
-    quality = resolve_quality(service, spec)
     bake_id = "bk_" + secrets.token_hex(8)
     try:
         bake, created = service.store.create_bake(bake_id, tenant, spec.scene, layout_id, quality,
