@@ -15,7 +15,7 @@ truncation alone is far off for normals facing away from a small light). Figures
                L2 reconstruction of the reference itself is near zero or negative
 
 Usage: .venv/bin/python bench/reference_mitsuba.py [--probes 16] [--passes 768] [--fresh]
-Needs `pip install mitsuba`; uses `llvm_ad_rgb` when an LLVM library is found (DRJIT_LIBLLVM_PATH or a
+Needs `pip install -e .[bench]` (Mitsuba 3); uses `llvm_ad_rgb` when an LLVM library is found (DRJIT_LIBLLVM_PATH or a
 system libLLVM), else `scalar_rgb` (slow). The reference is cached in bench/out/.
 """
 
