@@ -124,6 +124,8 @@ class BakeRunner:
             return
         if self.store.set_status(bake_id, BakeStatus.RUNNING) is not None:
             self.hub.notify()
+        elif self.store.bake(bake_id).status.terminal:
+            return  # cancelled while it waited for a slot
         layout = build_layout(LayoutSpec.model_validate(self.store.layout_body(bake.layout)),
                               self.settings.max_probes)
         request = BakeRequest(scene_path=self.artifacts.path(bake.scene.removeprefix("sha256:")),
