@@ -221,3 +221,33 @@ def test_cancelling_one_of_two_bakes_sharing_a_pool_leaves_the_other_to_succeed(
     result, events = results["survivor"]
     assert result.status == "succeeded", result.error
     assert graph_tasks.volume_content(result.volume_path) == graph_tasks.volume_content(reference.volume_path)
+
+
+def test_cancelling_a_real_bake_stops_its_workers_without_killing_them(cornell, tmp_path):
+    import dataclasses
+
+    from lightprobes.layout import grid
+
+    scene, request = cornell
+    lo, hi = scene.bounds
+    request = dataclasses.replace(request, layout=grid(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), resolution=7),
+                                  quality=Quality.from_request("production"))
+    cancel = threading.Event()
+    busy = []
+
+    def cancel_mid_batch():
+        busy.extend(executor.busy_pids())
+        cancel.set()
+
+    def on_event(event):
+        if event.kind == "stage_done" and event.stage == "prepare":
+            threading.Timer(1.0, cancel_mid_batch).start()
+
+    # each worker starts a batch of 250 probes (about 2 s of tracing); a second in, the bake is
+    # cancelled with 0.3 s of grace: only the stop checks between pieces of the batch can meet that
+    with LocalExecutor(workers=2) as executor:
+        result = run_bake(request, tmp_path / "bake", executor, on_event, cancel, sizing=BatchSizing(fixed=250),
+                          cancel_grace_s=0.3)
+        assert result.status == "cancelled"
+        assert len(busy) == 2 and set(busy) <= set(executor.worker_pids())
+    assert not (tmp_path / "bake" / "batches").exists()

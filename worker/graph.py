@@ -36,7 +36,7 @@ import numpy as np
 from lightprobes.atomic import write_atomic
 from lightprobes.layout import Layout
 from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID, write_volume
-from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
+from worker.executors import ContextSpec, TaskAborted, TaskFailed, TaskStopped, WorkerLost, stop_requested
 from worker.quality import Quality
 from worker.store import BatchStore, gaps
 
@@ -175,15 +175,39 @@ def _prepare_task(context, tasks: BakeTasks, layout, quality):
     return tasks.prepare(context, layout, quality)
 
 
+#: A batch is traced in pieces of about this many camera rays, with a stop check between them: a
+#: cancelled bake's workers stop within a fraction of a second without being killed. The integrator is
+#: as fast on a few probes as on many (measured: 4 probes per call cost no more per probe than 48), and
+#: randomness is per probe, so the pieces give the same bits as one call.
+STOP_CHECK_RAYS = 1 << 15
+#: Depth maps are cheaper per probe (R² texels of a few rays): this many probes per piece.
+STOP_CHECK_DEPTH_PROBES = 256
+
+
+def _pieces(n: int, step: int):
+    for a in range(0, n, step):
+        if a and stop_requested():
+            raise TaskStopped()
+        yield slice(a, min(n, a + step))
+
+
 def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, quality) -> dict[str, np.ndarray]:
-    r = tasks.irradiance(context, positions, probe_indices, quality)
-    return {"sh": np.asarray(r.sh, np.float64), "error": np.asarray(r.error, np.float64),
-            "rays_traced": np.int64(r.rays_traced)}
+    sh, error, rays = [], [], 0
+    for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // quality.rays_per_probe)):
+        r = tasks.irradiance(context, positions[piece], probe_indices[piece], quality)
+        sh.append(np.asarray(r.sh, np.float64))
+        error.append(np.asarray(r.error, np.float64))
+        rays += int(r.rays_traced)
+    return {"sh": np.concatenate(sh), "error": np.concatenate(error), "rays_traced": np.int64(rays)}
 
 
 def _depth_task(context, tasks: BakeTasks, positions, probe_indices, depth_max, quality) -> dict[str, np.ndarray]:
-    r = tasks.depth(context, positions, probe_indices, depth_max, quality)
-    return {"depth": np.asarray(r.depth, np.float32), "rays_traced": np.int64(r.rays_traced)}
+    depth, rays = [], 0
+    for piece in _pieces(len(probe_indices), STOP_CHECK_DEPTH_PROBES):
+        r = tasks.depth(context, positions[piece], probe_indices[piece], depth_max[piece], quality)
+        depth.append(np.asarray(r.depth, np.float32))
+        rays += int(r.rays_traced)
+    return {"depth": np.concatenate(depth), "rays_traced": np.int64(rays)}
 
 
 def bake_key(scene_sha256: str, layout: Layout, quality: Quality) -> str:
