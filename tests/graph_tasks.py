@@ -30,7 +30,8 @@ BUILDS = {"count": 0}
 
 def write_scene(path: Path, **knobs) -> Path:
     """knobs: seconds_per_probe, raise_at_probe, prepare_raises, kill_at_probe (every time),
-    kill_once_at_probe + marker (a file: the first worker to reach the probe creates it and dies)."""
+    kill_once_at_probe or kill_once_in_prepare + marker (a file: the first worker to get there creates
+    it and dies)."""
     path.write_bytes(json.dumps(knobs, sort_keys=True).encode())
     return path
 
@@ -52,6 +53,8 @@ class Setup:
 def prepare(ctx, layout, quality) -> Setup:
     if ctx["knobs"].get("prepare_raises"):
         raise ValueError("scene has no triangles")
+    if ctx["knobs"].get("kill_once_in_prepare"):
+        _kill_once(ctx["knobs"]["marker"])
     n = layout.probe_count
     return Setup(np.asarray(layout.positions, np.float64), np.full(n, FLAG_VALID, np.uint8),
                  np.full(n, 2.0), {"valid": n}, 10 * n)
@@ -78,13 +81,18 @@ def _per_probe(ctx, probe_indices, quality):
         if i == knobs.get("kill_at_probe"):
             os.kill(os.getpid(), signal.SIGKILL)
         if i == knobs.get("kill_once_at_probe"):
-            try:
-                os.close(os.open(knobs["marker"], os.O_CREAT | os.O_EXCL))
-                os.kill(os.getpid(), signal.SIGKILL)
-            except FileExistsError:
-                pass
+            _kill_once(knobs["marker"])
         _sleep_unless_stopped(knobs.get("seconds_per_probe", 0.0))
         yield i, np.random.default_rng([quality.seed, i])
+
+
+def _kill_once(marker: str) -> None:
+    """SIGKILL this worker the first time any worker gets here (`marker` records that it happened)."""
+    try:
+        os.close(os.open(marker, os.O_CREAT | os.O_EXCL))
+    except FileExistsError:
+        return
+    os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _sleep_unless_stopped(seconds: float) -> None:

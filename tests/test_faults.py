@@ -155,3 +155,14 @@ def test_an_interrupted_bake_keeps_its_batches_sends_no_final_event_and_resumes(
     assert second.status == "succeeded", second.error
     assert [e for e in again if e.stage == "irradiance" and e.kind == "progress"][0].done >= 8
     assert graph_tasks.volume_content(second.volume_path) == reference
+
+
+def test_a_worker_killed_in_prepare_has_prepare_retried(pool, tmp_path, reference):
+    marker = tmp_path / "killed-in-prepare"
+    result, events = graph_tasks.bake(tmp_path, pool, sizing=BatchSizing(fixed=4), kill_once_in_prepare=True,
+                                      marker=str(marker))
+    assert marker.exists()
+    assert result.status == "succeeded", result.error
+    assert result.report["retries"] == 1
+    assert any(e.stage == "prepare" and "prepare retried" in e.message for e in events)
+    assert graph_tasks.volume_content(result.volume_path) == reference

@@ -312,8 +312,7 @@ class _Bake:
         t0 = time.perf_counter()
         setup = self.store.get_object("setup")
         if setup is None:
-            setup = self.wait_one(self.executor.submit(self.spec, _prepare_task, self.tasks, self.request.layout,
-                                                       self.request.quality))
+            setup = self.prepare()
             self.store.put_object("setup", setup)
             timings["prepare"] = time.perf_counter() - t0
             self.store.put_object("timings", timings)
@@ -361,17 +360,25 @@ class _Bake:
         if self.interrupt.is_set():
             raise _Interrupted()
 
-    def wait_one(self, future: Future):
-        """The value of one task (prepare), watching the cancel flag."""
-        self.in_flight[future] = (0, self.total, 0)
-        while not future.done():
-            self.check_cancel()
-            wait([future], timeout=_POLL_S)
-        del self.in_flight[future]
-        try:
-            return future.result().value
-        except (TaskFailed, WorkerLost) as exc:
-            raise BakeFailed(self.stage, None, str(exc)) from exc
+    def prepare(self):
+        """The prepare task's value, retried like a batch when its worker dies, watching the cancel flag."""
+        for attempt in range(1, self.retry.max_attempts + 1):
+            future = self.executor.submit(self.spec, _prepare_task, self.tasks, self.request.layout,
+                                          self.request.quality)
+            self.in_flight[future] = (0, self.total, attempt)
+            while not future.done():
+                self.check_cancel()
+                wait([future], timeout=_POLL_S)
+            del self.in_flight[future]
+            try:
+                return future.result().value
+            except WorkerLost as exc:
+                if attempt == self.retry.max_attempts:
+                    raise BakeFailed(self.stage, None, f"worker lost {attempt} times; last: {exc}") from exc
+                self.retries += 1
+                self.emit("progress", f"prepare retried after {exc}")
+            except (TaskFailed, TaskAborted) as exc:
+                raise BakeFailed(self.stage, None, str(exc)) from exc
 
     def stop_in_flight(self, grace_s: float) -> None:
         """Abort the running tasks (their results are dropped): they are asked to stop, and their workers
@@ -401,7 +408,8 @@ class _Bake:
                     a, b, attempt = retry_queue.popleft()
                 else:
                     a, stop = todo.popleft()
-                    n = size if rate is None else min(size, math.ceil(undispatched / workers))
+                    # near the end of a stage, split what is left evenly so no worker idles
+                    n = size if rate is None or self.sizing.fixed else min(size, math.ceil(undispatched / workers))
                     b = min(stop, a + max(1, n))
                     if b < stop:
                         todo.appendleft((b, stop))
