@@ -226,7 +226,27 @@ def test_concurrent_bakes_per_tenant_are_limited_with_429(make_client):
     assert first.status_code == 202
     body = assert_problem(client.post("/v1/bakes", json=slow_bake_body(scene)), 429, "too-many-bakes")
     assert body["limit"] == "max_concurrent_bakes" and body["maximum"] == 1
+    assert client.post("/v1/bakes", json=slow_bake_body(scene)).headers["retry-after"] == "5"
+    other = make_client(max_concurrent_bakes=1, tokens="a:1,b:2")
+    scene_b = upload(other, headers={"Authorization": "Bearer 2"}).json()["id"]
+    assert other.post("/v1/bakes", json=slow_bake_body(upload(other, headers={"Authorization": "Bearer 1"}).json()["id"]),
+                      headers={"Authorization": "Bearer 1"}).status_code == 202
+    # the limit is per tenant: b may still start one while a's runs
+    assert other.post("/v1/bakes", json=slow_bake_body(scene_b), headers={"Authorization": "Bearer 2"}).status_code == 202
     client.post(f"/v1/bakes/{first.json()['id']}/cancel")
+    for tenant in ("1", "2"):
+        for bake in other.get("/v1/bakes", headers={"Authorization": f"Bearer {tenant}"}).json()["items"]:
+            other.post(f"/v1/bakes/{bake['id']}/cancel", headers={"Authorization": f"Bearer {tenant}"})
+
+
+def test_bakes_can_be_listed_by_status(client):
+    scene = upload(client).json()["id"]
+    bake = client.post("/v1/bakes", json=slow_bake_body(scene)).json()
+    client.post(f"/v1/bakes/{bake['id']}/cancel")
+    wait_terminal(client, bake["id"])
+    assert [b["id"] for b in client.get("/v1/bakes?status=cancelled").json()["items"]] == [bake["id"]]
+    assert client.get("/v1/bakes?status=running").json()["items"] == []
+    assert_problem(client.get("/v1/bakes?status=sleeping"), 422, "validation", "query.status")
 
 
 def test_deleting_a_scene_in_use_is_409_and_a_bake_on_a_deleted_scene_is_422(client):

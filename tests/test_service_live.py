@@ -393,3 +393,22 @@ def test_the_in_process_server_serves_on_a_free_port_and_stops(tmp_path):
         assert httpx.get(url + "/healthz").json()["status"] == "ok"
     with pytest.raises(httpx.TransportError):
         httpx.get(url + "/healthz", timeout=2)
+
+
+def test_the_multiplexed_stream_carries_only_the_callers_tenant(live_service):
+    service = live_service(PROBEBAKE_TOKENS="alice:a-secret,bob:b-secret", PROBEBAKE_SSE_PING_SECONDS="0.3")
+    alice = httpx.Client(base_url=service.url, timeout=60, headers={"Authorization": "Bearer a-secret"})
+    bob = httpx.Client(base_url=service.url, timeout=60, headers={"Authorization": "Bearer b-secret"})
+    bake = start_bake(alice, upload_floor(alice))
+    read_events(alice, f"/v1/bakes/{bake}/events")
+    seen_by_alice = read_events(alice, "/v1/events", headers={"Last-Event-ID": "0"}, stop_after=3)
+    assert all(json.loads(e["data"])["bake_id"] == bake for e in seen_by_alice)
+    pings = 0
+    with bob.stream("GET", "/v1/events", headers={"Last-Event-ID": "0"}) as response:
+        for event in sse_events(response.iter_lines()):
+            assert "id" not in event, event  # nothing of alice's, even replaying from the start
+            pings += event.get("comment") == "ping"
+            if pings == 2:
+                break
+    unauthenticated = httpx.get(service.url + "/v1/events", timeout=10)
+    assert unauthenticated.status_code == 401
