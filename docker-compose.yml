@@ -48,6 +48,8 @@ services:
       PROBEBAKE_DATA_DIR: /data
       PROBEBAKE_EXECUTOR: ray
       PROBEBAKE_RAY_ADDRESS: ray://ray-head:10001
+      # bake actors on the cluster, one per CPU they may take: raise it with --scale ray-worker=N
+      PROBEBAKE_WORKERS: ${PROBEBAKE_WORKERS:-4}
       PROBEBAKE_TOKENS: ${PROBEBAKE_TOKENS:-}
     ports:
       - "8000:8000"
