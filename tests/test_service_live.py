@@ -106,6 +106,10 @@ def test_volume_download_has_a_strong_sha256_etag_ranges_and_304(baked):
     assert json.loads(response.content[8:8 + header_length])["__metadata__"]["format"] == "probebake.lpv"
     tail = client.get(f"/v1/bakes/{bake}/volume", headers={"Range": "bytes=-10"})
     assert tail.status_code == 206 and tail.content == response.content[-10:]
+    several = client.get(f"/v1/bakes/{bake}/volume", headers={"Range": "bytes=0-3,16-19"})
+    assert several.status_code == 206
+    assert several.headers["content-type"].startswith("multipart/byteranges")
+    assert response.content[0:4] in several.content and response.content[16:20] in several.content
     cached = client.get(f"/v1/bakes/{bake}/volume", headers={"If-None-Match": f'"{sha}"'})
     assert cached.status_code == 304 and cached.content == b""
     outside = client.get(f"/v1/bakes/{bake}/volume", headers={"Range": f"bytes={len(response.content) + 5}-"})
