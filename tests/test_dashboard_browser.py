@@ -11,10 +11,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import ROOT
-
 pytestmark = pytest.mark.browser
 
+ROOT = Path(__file__).resolve().parent.parent
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
@@ -84,6 +83,7 @@ def test_a_bake_started_in_the_page_streams_to_succeeded_and_shows_its_report(
         assert text == f"{stage['done']}/{stage['total']}"
 
     row.locator("button.report").click()
+    page.wait_for_selector(f"#report-id:text-is('{bake_id}')")
     report = json.loads(page.inner_text("#report-body"))
     assert report == httpx.get(f"{service.url}/v1/bakes/{bake_id}/report").json()
     assert set(report["stage_seconds"]) >= {"prepare", "irradiance", "depth", "assemble"}

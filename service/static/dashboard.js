@@ -4,10 +4,12 @@
 
 const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
 const bakes = new Map();          // id -> status object as GET /v1/bakes/{id} returns it
+let tenantGeneration = 0;         // bumped on a token change, so answers fetched for the old tenant are dropped
 const tokenInput = document.getElementById("token");
 tokenInput.value = localStorage.getItem("probebake.token") || "";
 tokenInput.addEventListener("change", () => {
   localStorage.setItem("probebake.token", tokenInput.value.trim());
+  tenantGeneration += 1;
   bakes.clear();
   render();
   refreshAll();
@@ -83,19 +85,26 @@ function render() {
 // ---- data ------------------------------------------------------------------------------------------
 
 async function refreshAll() {
+  const generation = tenantGeneration;
   try {
     const res = await api("/v1/bakes");
     const body = await res.json();
+    if (generation !== tenantGeneration) return;
     const list = Array.isArray(body) ? body : (body.items || body.bakes || []);
     for (const b of list) bakes.set(b.id, b);
     render();
-  } catch (e) { setFormError(`listing bakes: ${e.message}`); }
+  } catch (e) {
+    if (generation === tenantGeneration) setFormError(`listing bakes: ${e.message}`);
+  }
 }
 
 async function refreshBake(id) {
+  const generation = tenantGeneration;
   try {
     const res = await api(`/v1/bakes/${encodeURIComponent(id)}`);
-    bakes.set(id, await res.json());
+    const status = await res.json();
+    if (generation !== tenantGeneration) return;
+    bakes.set(id, status);
     render();
   } catch (_) { /* a bake of another tenant or deleted: ignore */ }
 }
@@ -119,8 +128,9 @@ async function download(id) {
 async function showReport(id) {
   try {
     const res = await api(`/v1/bakes/${encodeURIComponent(id)}/report`);
+    const report = await res.json();
+    document.getElementById("report-body").textContent = JSON.stringify(report, null, 2);
     document.getElementById("report-id").textContent = id;
-    document.getElementById("report-body").textContent = JSON.stringify(await res.json(), null, 2);
     document.getElementById("report-panel").hidden = false;
   } catch (e) { setFormError(`report: ${e.message}`); }
 }
