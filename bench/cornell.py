@@ -18,7 +18,6 @@ ROOT = Path(__file__).resolve().parents[1]
 CANDIDATES = [
     ROOT / "examples" / "cornell-box" / "CornellBox-Original.obj",
     ROOT.parent / "shared" / "scenes" / "cornell-box-original" / "CornellBox-Original.obj",
-    Path("/work/shared/scenes/cornell-box-original/CornellBox-Original.obj"),
 ]
 
 
