@@ -88,11 +88,13 @@ def test_abort_kills_the_worker_of_a_running_task_and_drops_queued_ones(pool, tm
 
 def test_abort_asks_running_tasks_to_stop_and_kills_only_those_that_do_not_in_time(pool, tmp_path):
     spec = _spec(tmp_path)
+    started = set()
+    while len(started) < 2:  # both workers up, with their context, so the tasks below run at once
+        started |= {f.result().value["pid"] for f in [pool.submit(spec, graph_tasks.sleep_then_echo, 0.3, i)
+                                                      for i in range(2)]}
     cooperative = pool.submit(spec, graph_tasks.sleep_until_stopped, 60.0)
     stubborn = pool.submit(spec, graph_tasks.sleep_then_echo, 60.0, "stubborn")
-    deadline = time.monotonic() + 30
-    while len(pool.busy_pids()) < 2 and time.monotonic() < deadline:
-        time.sleep(0.02)
+    time.sleep(0.3)
     pids_before = set(pool.worker_pids())
     pool.abort([cooperative, stubborn], grace_s=1.0)
     for future in (cooperative, stubborn):

@@ -166,3 +166,25 @@ def test_a_worker_killed_in_prepare_has_prepare_retried(pool, tmp_path, referenc
     assert result.report["retries"] == 1
     assert any(e.stage == "prepare" and "prepare retried" in e.message for e in events)
     assert graph_tasks.volume_content(result.volume_path) == reference
+
+
+def test_closing_the_executor_under_a_bake_interrupts_it_and_a_new_pool_resumes(tmp_path, pool, reference):
+    scene = graph_tasks.write_scene(tmp_path / "scene.json", seconds_per_probe=0.02)
+    request = BakeRequest(scene, graph_tasks.grid_layout(), Quality(depth_resolution=4),
+                          metadata={"created": "2026-01-01T00:00:00"})
+    doomed_pool = LocalExecutor(workers=2)
+    events = []
+
+    def on_event(event):
+        events.append(event)
+        if event.kind == "progress" and event.stage == "irradiance" and event.done >= 8:
+            threading.Thread(target=doomed_pool.close).start()  # as a service shutting down does
+
+    first = run_bake(request, tmp_path / "bake", doomed_pool, on_event, threading.Event(), tasks=graph_tasks.TASKS,
+                     sizing=BatchSizing(fixed=4))
+    assert first.status == "interrupted"
+    assert events[-1].kind == "progress"
+    again = run_bake(request, tmp_path / "bake", pool, lambda e: None, threading.Event(), tasks=graph_tasks.TASKS,
+                     sizing=BatchSizing(fixed=4))
+    assert again.status == "succeeded", again.error
+    assert graph_tasks.volume_content(again.volume_path) == reference

@@ -246,6 +246,9 @@ def test_cancelling_a_real_bake_stops_its_workers_without_killing_them(cornell, 
     # each worker starts a batch of 250 probes (about 2 s of tracing); a second in, the bake is
     # cancelled with 0.3 s of grace: only the stop checks between pieces of the batch can meet that
     with LocalExecutor(workers=2) as executor:
+        warm = dataclasses.replace(request, layout=cornell[1].layout)  # start both workers, compile kernels
+        assert run_bake(warm, tmp_path / "warm", executor, lambda e: None, threading.Event(),
+                        sizing=BatchSizing(fixed=1)).status == "succeeded"
         result = run_bake(request, tmp_path / "bake", executor, on_event, cancel, sizing=BatchSizing(fixed=250),
                           cancel_grace_s=0.3)
         assert result.status == "cancelled"

@@ -36,7 +36,15 @@ import numpy as np
 from lightprobes.atomic import write_atomic
 from lightprobes.layout import Layout
 from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID, write_volume
-from worker.executors import ContextSpec, TaskAborted, TaskFailed, TaskStopped, WorkerLost, stop_requested
+from worker.executors import (
+    ContextSpec,
+    ExecutorClosed,
+    TaskAborted,
+    TaskFailed,
+    TaskStopped,
+    WorkerLost,
+    stop_requested,
+)
 from worker.quality import Quality
 from worker.store import BatchStore, gaps
 
@@ -244,7 +252,8 @@ def run_bake(
     (`worker.executors.stop_requested`) and their workers killed if they still run after
     `cancel_grace_s`; the stored batches are removed and the bake ends `cancelled`.
     `interrupt` (a service shutting down) stops the same way but keeps the stored batches and sends no
-    final event: the result's status is ``"interrupted"`` and a later call on `workdir` resumes.
+    final event: the result's status is ``"interrupted"`` and a later call on `workdir` resumes. Closing
+    the executor under a running bake interrupts it the same way.
     """
     bake = None
     try:
@@ -360,11 +369,16 @@ class _Bake:
         if self.interrupt.is_set():
             raise _Interrupted()
 
+    def submit(self, fn, *args) -> Future:
+        try:
+            return self.executor.submit(self.spec, fn, *args)
+        except ExecutorClosed as exc:  # a shutdown closed it under the bake
+            raise _Interrupted() from exc
+
     def prepare(self):
         """The prepare task's value, retried like a batch when its worker dies, watching the cancel flag."""
         for attempt in range(1, self.retry.max_attempts + 1):
-            future = self.executor.submit(self.spec, _prepare_task, self.tasks, self.request.layout,
-                                          self.request.quality)
+            future = self.submit(_prepare_task, self.tasks, self.request.layout, self.request.quality)
             self.in_flight[future] = (0, self.total, attempt)
             while not future.done():
                 self.check_cancel()
@@ -377,7 +391,9 @@ class _Bake:
                     raise BakeFailed(self.stage, None, f"worker lost {attempt} times; last: {exc}") from exc
                 self.retries += 1
                 self.emit("progress", f"prepare retried after {exc}")
-            except (TaskFailed, TaskAborted) as exc:
+            except TaskAborted as exc:  # the graph aborts only on its way out: the executor was closed
+                raise _Interrupted() from exc
+            except TaskFailed as exc:
                 raise BakeFailed(self.stage, None, str(exc)) from exc
 
     def stop_in_flight(self, grace_s: float) -> None:
@@ -416,7 +432,7 @@ class _Bake:
                     undispatched -= b - a
                     attempt = 0
                 fn, *args = make_args(a, b)
-                self.in_flight[self.executor.submit(self.spec, fn, *args)] = (a, b, attempt)
+                self.in_flight[self.submit(fn, *args)] = (a, b, attempt)
             finished, _ = wait(list(self.in_flight), timeout=_POLL_S, return_when=FIRST_COMPLETED)
             for future in finished:
                 a, b, attempt = self.in_flight.pop(future)
@@ -429,7 +445,9 @@ class _Bake:
                     retry_queue.append((a, b, attempt + 1))
                     self.emit("progress", f"batch {a}-{b} retried after {exc}")
                     continue
-                except (TaskFailed, TaskAborted) as exc:
+                except TaskAborted as exc:  # the executor was closed under the bake (a shutdown)
+                    raise _Interrupted() from exc
+                except TaskFailed as exc:
                     raise BakeFailed(stage, (a, b), str(exc)) from exc
                 self.store.put_batch(stage, a, b, outcome.value)
                 self.task_seconds[stage] += outcome.seconds

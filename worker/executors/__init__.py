@@ -26,7 +26,8 @@ Exceptions::
     ExecutorError
      ├── WorkerLost
      ├── TaskFailed
-     └── TaskAborted
+     ├── TaskAborted
+     └── ExecutorClosed  (raised by submit, not a future)
 """
 
 from __future__ import annotations
@@ -56,7 +57,11 @@ class TaskFailed(ExecutorError):
 
 
 class TaskAborted(ExecutorError):
-    """The task was stopped by `abort`."""
+    """The task was stopped by `abort`, or by `close` while it ran."""
+
+
+class ExecutorClosed(ExecutorError):
+    """`submit` after `close`."""
 
 
 class TaskStopped(Exception):
@@ -116,6 +121,7 @@ def make_executor(kind: str = "local", workers: int | None = None, address: str 
 
 __all__ = [
     "ContextSpec",
+    "ExecutorClosed",
     "ExecutorError",
     "Outcome",
     "TaskAborted",

@@ -24,7 +24,7 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 
 from worker import executors
-from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
+from worker.executors import ContextSpec, ExecutorClosed, TaskAborted, TaskFailed, WorkerLost
 from worker.executors._context import ContextCache, run_task
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
@@ -107,7 +107,7 @@ class LocalExecutor:
         task = _Task(next(self._ids), spec, fn, args)
         with self._lock:
             if self._closed:
-                raise RuntimeError("executor is closed")
+                raise ExecutorClosed("the executor is closed")
             self._pending.append(task)
             if self._thread is None:
                 self._thread = threading.Thread(target=self._dispatch, name="probebake-local-pool", daemon=True)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from worker import executors
-from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost
+from worker.executors import ContextSpec, ExecutorClosed, TaskAborted, TaskFailed, WorkerLost
 from worker.executors._context import ContextCache, run_task
 
 
@@ -83,6 +83,7 @@ class RayExecutor:
         self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._actor_class = ray.remote(num_cpus=1, max_restarts=0, concurrency_groups={"control": 1})(_BakeActor)
         self._ids = itertools.count()
+        self._closed = False
         self._lock = threading.Lock()
         self._payloads: dict[str, object] = {}
         self._actors = [self._new_actor() for _ in range(self.workers)]
@@ -102,6 +103,8 @@ class RayExecutor:
         outer: Future = Future()
         outer.set_running_or_notify_cancel()
         with self._lock:
+            if self._closed:
+                raise ExecutorClosed("the executor is closed")
             slot = min(self._running, key=lambda i: len(self._running[i]))
             actor, _pid = self._actors[slot]
             task_id = next(self._ids)
@@ -132,8 +135,8 @@ class RayExecutor:
 
     def _replace(self, slot: int, actor) -> None:
         with self._lock:
-            if self._actors[slot][0] is not actor:
-                return  # already replaced
+            if self._closed or self._actors[slot][0] is not actor:
+                return  # closed, or already replaced
             self._actors[slot] = self._new_actor()
 
     def abort(self, futures, grace_s: float = 0.0) -> None:
@@ -141,6 +144,8 @@ class RayExecutor:
         running one after `grace_s` are killed and replaced."""
         targets = set(map(id, futures))
         with self._lock:
+            if self._closed:
+                return  # close() failed every task and took the actors down
             hit = [(slot, t) for slot, ts in self._running.items() for t in ts if id(t.outer) in targets]
         for _slot, task in hit:
             if not task.outer.done():
@@ -154,7 +159,7 @@ class RayExecutor:
 
     def busy_pids(self) -> list[int]:
         with self._lock:
-            refs = [self._actors[i][1] for i, fs in self._running.items() if fs]
+            refs = [] if self._closed else [self._actors[i][1] for i, fs in self._running.items() if fs]
         return self._ray.get(refs)
 
     def worker_pids(self) -> list[int]:
@@ -164,6 +169,9 @@ class RayExecutor:
 
     def close(self) -> None:
         with self._lock:
+            if self._closed:
+                return
+            self._closed = True
             actors, self._actors = self._actors, []
             pending = [t.outer for ts in self._running.values() for t in ts]
         for f in pending:
