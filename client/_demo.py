@@ -77,7 +77,7 @@ def slice_irradiance(volume: Any, axis: int = 2, pixels: int = PREVIEW_PIXELS) -
     normals = np.zeros_like(points)
     normals[:, axis] = 1.0
     result = sample(volume, points, normals)
-    inside = np.asarray(result.tet).reshape(height, width) >= 0
+    inside = np.asarray(result.inside).reshape(height, width)
     image = np.asarray(result.irradiance, dtype=np.float64).reshape(height, width, 3)
     return {"image": image, "inside": inside, "axes": (u_axis, v_axis),
             "extent": (low[u_axis], high[u_axis], low[v_axis], high[v_axis])}

@@ -28,6 +28,9 @@ MAX_PROBES = 1_000_000
 #: any useful probe spacing (1e-6 relative spacing still counts as distinct), far above float64
 #: rounding of coordinates (~1e-16 relative).
 DUPLICATE_EPSILON = 1e-9
+#: Coordinates beyond this are refused: volumes store float32 positions, and squared distances of
+#: larger ones overflow float64 in the duplicate search. Matches the scene loader's bound.
+MAX_COORDINATE = 1e12
 
 
 class LayoutError(ValueError):
@@ -37,6 +40,14 @@ class LayoutError(ValueError):
         super().__init__(f"{field}: {reason}")
         self.field = field
         self.reason = reason
+
+
+class ProbeLimitError(LayoutError):
+    """The layout has (or a spacing would make) more probes than `limit` allows."""
+
+    def __init__(self, field: str, reason: str, limit: int):
+        super().__init__(field, reason)
+        self.limit = limit
 
 
 @dataclass
@@ -77,6 +88,8 @@ def _finite_vector(value, name: str, length: int = 3) -> np.ndarray:
             raise LayoutError(f"{name}[{i}]", f"expected a number, got {type(v).__name__}")
         if not math.isfinite(float(v)):
             raise LayoutError(f"{name}[{i}]", f"must be finite, got {v}")
+        if abs(float(v)) > MAX_COORDINATE:
+            raise LayoutError(f"{name}[{i}]", f"must be within ±{MAX_COORDINATE:g}, got {v}")
         out[i] = float(v)
     return out
 
@@ -92,7 +105,7 @@ def _per_axis(value, name: str) -> list:
 
 def _check_count(count: int, max_probes: int, name: str) -> None:
     if count > max_probes:
-        raise LayoutError(name, f"{count} probes, over the limit of {max_probes}")
+        raise ProbeLimitError(name, f"{count} probes, over the limit of {max_probes}", max_probes)
 
 
 def grid(min, max, resolution=None, spacing=None, max_probes: int = MAX_PROBES) -> Layout:
@@ -128,7 +141,7 @@ def grid(min, max, resolution=None, spacing=None, max_probes: int = MAX_PROBES) 
                 raise LayoutError(name, f"expected a positive finite number, got {v}")
             n = (hi[axis] - lo[axis]) / float(v)
             if not math.isfinite(n) or n > max_probes:
-                raise LayoutError(name, f"spacing {v} gives over {max_probes} cells on axis {axis}")
+                raise ProbeLimitError(name, f"spacing {v} gives over {max_probes} cells on axis {axis}", max_probes)
             cells.append(builtins.max(1, round(n)))
     _check_count(math.prod(c + 1 for c in cells), max_probes, "grid.resolution" if resolution is not None else "grid.spacing")
     axes = [np.linspace(lo[a], hi[a], cells[a] + 1) for a in range(3)]
@@ -154,6 +167,10 @@ def points(pts, max_probes: int = MAX_PROBES) -> Layout:
         if len(bad):
             i, j = bad[0]
             raise LayoutError(f"points[{i}][{j}]", f"must be finite, got {arr[i, j]}")
+        far = np.argwhere(np.abs(arr) > MAX_COORDINATE)
+        if len(far):
+            i, j = far[0]
+            raise LayoutError(f"points[{i}][{j}]", f"must be within ±{MAX_COORDINATE:g}, got {arr[i, j]}")
     else:
         if isinstance(pts, (str, bytes)) or not isinstance(pts, Sequence):
             raise LayoutError("points", f"expected a list of [x, y, z], got {type(pts).__name__}")

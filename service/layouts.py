@@ -25,8 +25,7 @@ def build_layout(spec: LayoutSpec, max_probes: int, prefix: str = "") -> core.La
         return core.layout_from_spec(spec.model_dump(mode="json", exclude_none=True), max_probes=max_probes)
     except core.LayoutError as exc:
         field = f"{prefix}.{exc.field}" if prefix else exc.field
-        # the core words every probe-count refusal with the limit it was given
-        over = f"over the limit of {max_probes}" in exc.reason or f"over {max_probes} cells" in exc.reason
+        over = isinstance(exc, core.ProbeLimitError)
         extra = {"limit": "max_probes", "maximum": max_probes} if over else {}
         raise ProblemError(422, "limit-exceeded" if over else "invalid-layout", f"{field}: {exc.reason}",
                            field=field, errors=[{"field": field, "reason": exc.reason}], **extra) from None

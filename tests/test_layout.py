@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from lightprobes.layout import (
     DUPLICATE_EPSILON,
     LayoutError,
+    ProbeLimitError,
     combine,
     grid,
     layout_from_spec,
@@ -153,3 +154,24 @@ def test_any_grid_has_its_corners_on_the_box_and_uniform_spacing(lo, size, cells
     spacing = (hi - lo) / cells
     np.testing.assert_allclose(np.diff(p[0, 0, :, 0]), spacing[0], rtol=1e-6, atol=1e-9 * np.abs(lo).max())
     np.testing.assert_allclose(np.diff(p[:, 0, 0, 2]), spacing[2], rtol=1e-6, atol=1e-9 * np.abs(lo).max())
+
+
+@pytest.mark.parametrize("spec, field", [
+    ({"points": [[0, 0, 0], [1e300, 0, 0]]}, "points[1][0]"),
+    ({"grid": {"min": [0, 0, -1e13], "max": [1, 1, 1], "resolution": 1}}, "grid.min[2]"),
+])
+def test_coordinates_beyond_the_bound_are_refused_naming_the_component(spec, field):
+    with pytest.raises(LayoutError) as info:
+        layout_from_spec(spec)
+    assert info.value.field == field
+    with pytest.raises(LayoutError) as info:
+        points(np.array([[0.0, 0.0, 0.0], [0.0, -1e300, 0.0]]))
+    assert info.value.field == "points[1][1]"
+
+
+def test_too_many_probes_is_a_probe_limit_error_carrying_the_limit():
+    with pytest.raises(ProbeLimitError) as info:
+        grid([0, 0, 0], [1, 1, 1], resolution=(9, 9, 9), max_probes=999)
+    assert info.value.limit == 999 and info.value.field == "grid.resolution"
+    with pytest.raises(ProbeLimitError):
+        grid([0, 0, 0], [1, 1, 1], spacing=1e-9, max_probes=999)
