@@ -171,7 +171,11 @@ def _kuhn_grid(grid_shape) -> np.ndarray:
     return np.concatenate(tets, axis=0)
 
 
-def _signed_volumes(coords: np.ndarray, tets: np.ndarray) -> np.ndarray:
+def signed_volumes(coords: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Six times the signed volume of each tet: float64 (T,), positive for positive orientation.
+
+    coords : float (N, 3); tets : int (T, 4) indices into coords.
+    """
     a = coords[tets[:, 0]]
     return np.einsum("ij,ij->i", np.cross(coords[tets[:, 1]] - a, coords[tets[:, 2]] - a), coords[tets[:, 3]] - a)
 
@@ -181,7 +185,7 @@ def _orient(positions: np.ndarray, tets: np.ndarray) -> np.ndarray:
     lo, hi = positions.min(axis=0), positions.max(axis=0)
     coords = (positions - 0.5 * (lo + hi)) / max(float((hi - lo).max()), np.finfo(float).tiny)
     tets = tets.copy()
-    neg = _signed_volumes(coords, tets) < 0
+    neg = signed_volumes(coords, tets) < 0
     tets[neg, 2], tets[neg, 3] = tets[neg, 3], tets[neg, 2].copy()
     return tets
 

@@ -22,7 +22,7 @@ import numpy as np
 from lightprobes.layout import Layout, LayoutError
 from lightprobes.lookup import build_lookup
 from lightprobes.octahedral import OCTAHEDRAL
-from lightprobes.tetmesh import TetMesh, build_mesh
+from lightprobes.tetmesh import TetMesh, build_mesh, signed_volumes
 from lightprobes.volume import FLAG_VALID, FORMAT, FORMAT_VERSION, SH_BASIS, Volume
 from worker.classify import classify_probes
 from worker.depth import DEPTH_MAX_RULE, depth_maps, depth_max_per_probe
@@ -118,18 +118,10 @@ def _mesh(layout: Layout, positions: np.ndarray, valid: np.ndarray) -> TetMesh:
         tets = mesh.vertices.astype(np.int64)
         # build_mesh oriented each tet positively on the moved positions; the same vertex order must be
         # positive, and not much larger, on the layout's, or the move folded or flattened that tet
-        before, after = _signed_volumes(layout.positions, tets), _signed_volumes(positions, tets)
+        before, after = signed_volumes(layout.positions, tets), signed_volumes(positions, tets)
         if np.all(before > 0) and np.all(after >= MIN_GRID_TET_VOLUME_RATIO * before):
             return mesh
     return build_mesh(positions, grid_shape=None, valid=valid)
-
-
-def _signed_volumes(positions: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """Six times the signed volume of each tet, float64 (T,)."""
-    a = positions[tets[:, 0]]
-    return np.einsum(
-        "ij,ij->i", np.cross(positions[tets[:, 1]] - a, positions[tets[:, 2]] - a), positions[tets[:, 3]] - a
-    )
 
 
 def irradiance_batch(
