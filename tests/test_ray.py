@@ -20,6 +20,34 @@ ray = pytest.importorskip("ray")
 
 
 @pytest.fixture(scope="module")
+def local_reference(tmp_path_factory):
+    with LocalExecutor(workers=2) as pool:
+        result, _ = graph_tasks.bake(tmp_path_factory.mktemp("local"), pool, sizing=BatchSizing(fixed=5))
+    return result
+
+
+def test_a_bake_on_a_two_node_cluster_reached_by_address_equals_the_local_pool(local_reference, tmp_path):
+    # first in this module: it needs Ray not yet initialised in this process
+    from ray.cluster_utils import Cluster
+
+    from worker.executors.ray_executor import RayExecutor
+
+    assert not ray.is_initialized()
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        cluster.add_node(num_cpus=1)
+        tests_dir = str(Path(__file__).parent)
+        with RayExecutor(address=cluster.address, runtime_env={"env_vars": {"PYTHONPATH": tests_dir}}) as executor:
+            assert executor.workers == 2  # one actor per CPU of the cluster, across both nodes
+            result, _ = graph_tasks.bake(tmp_path, executor)
+        assert result.status == "succeeded", result.error
+        assert result.volume_path.read_bytes() == local_reference.volume_path.read_bytes()
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+
+
+@pytest.fixture(scope="module")
 def ray_executor():
     from worker.executors.ray_executor import RayExecutor
 
@@ -31,13 +59,6 @@ def ray_executor():
             yield executor
     finally:
         ray.shutdown()
-
-
-@pytest.fixture(scope="module")
-def local_reference(tmp_path_factory):
-    with LocalExecutor(workers=2) as pool:
-        result, _ = graph_tasks.bake(tmp_path_factory.mktemp("local"), pool, sizing=BatchSizing(fixed=5))
-    return result
 
 
 def test_a_bake_on_ray_gives_the_same_bytes_as_on_the_local_pool(ray_executor, local_reference, tmp_path):
