@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lightprobes.errors import FieldError
+
 #: Default limit on the number of probes in one layout (the service passes its own setting).
 MAX_PROBES = 1_000_000
 #: Probes closer than this fraction of the layout's bounding-box diagonal are duplicates. Far below
@@ -33,13 +35,8 @@ DUPLICATE_EPSILON = 1e-9
 MAX_COORDINATE = 1e12
 
 
-class LayoutError(ValueError):
+class LayoutError(FieldError):
     """A layout field is invalid. `field` names it (e.g. ``"grid.resolution[1]"``, ``"points[3][2]"``)."""
-
-    def __init__(self, field: str, reason: str):
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
 
 
 class ProbeLimitError(LayoutError):

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 
+from lightprobes.errors import FieldError
+
 #: Caps that keep one request from asking for an unbounded amount of work or memory.
 MAX_RAYS_PER_PROBE = 1 << 22
 MAX_BOUNCES = 256
@@ -16,13 +18,8 @@ MAX_ROUNDS = 4096
 MAX_DEPTH_RESOLUTION = 64
 
 
-class QualityError(ValueError):
+class QualityError(FieldError):
     """A quality field is invalid. `field` names it (e.g. ``"quality.rays_per_probe"``)."""
-
-    def __init__(self, field: str, reason: str):
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from lightprobes.errors import FieldError
+
 #: Albedo is clamped to this per channel so that every bounce loses energy and paths terminate
 #: (a closed box of albedo 1 would trace until `max_bounces` without ever converging).
 ALBEDO_MAX = 0.999
@@ -24,13 +26,8 @@ DEFAULT_ALBEDO = 0.8
 SCENE_FORMAT = "probebake.scene/1"
 
 
-class SceneError(ValueError):
+class SceneError(FieldError):
     """The scene (or its settings) is unusable. `field` names the part, e.g. ``"settings.sky.radiance"``."""
-
-    def __init__(self, field: str, reason: str):
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
 
 
 @dataclass
