@@ -56,6 +56,19 @@ class _BakeActor:
                 self._running = None
 
 
+def _actor_with_control_group(ray) -> type:
+    """`_BakeActor` with `stop` in the "control" concurrency group. Declared on the class rather than
+    per call, because Ray Client (``ray://``) refuses a per-call ``concurrency_group`` option; and here
+    rather than at import, so this module imports without Ray."""
+
+    class BakeActor(_BakeActor):
+        @ray.method(concurrency_group="control")
+        def stop(self, task_id: int) -> None:
+            super().stop(task_id)
+
+    return BakeActor
+
+
 @dataclass(eq=False)
 class _RayTask:
     task_id: int
@@ -81,13 +94,14 @@ class RayExecutor:
             ray.init(address=address, **init_kwargs)
             self._owns_ray = True
         self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-        self._actor_class = ray.remote(num_cpus=1, max_restarts=0, concurrency_groups={"control": 1})(_BakeActor)
+        self._actor_class = ray.remote(num_cpus=1, max_restarts=0, concurrency_groups={"control": 1})(
+            _actor_with_control_group(ray))
         self._ids = itertools.count()
         self._closed = False
         self._lock = threading.Lock()
         self._payloads: dict[str, object] = {}
         self._actors = [self._new_actor() for _ in range(self.workers)]
-        self._running: dict[int, list[Future]] = {i: [] for i in range(self.workers)}
+        self._running: dict[int, list[_RayTask]] = {i: [] for i in range(self.workers)}
 
     def _new_actor(self):
         actor = self._actor_class.remote()
@@ -150,7 +164,7 @@ class RayExecutor:
         for _slot, task in hit:
             if not task.outer.done():
                 task.outer.set_exception(TaskAborted("stopped by abort"))
-            task.actor.stop.options(concurrency_group="control").remote(task.task_id)
+            task.actor.stop.remote(task.task_id)
         wait([task.inner for _slot, task in hit], timeout=grace_s)
         for slot, task in hit:
             if not task.inner.done():
