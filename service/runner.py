@@ -141,6 +141,8 @@ class BakeRunner:
         result = run_bake(request, workdir, self.executor(), on_event, stop)
         if result.status == "cancelled":
             self._after_stop(bake_id)
+        elif result.status == "interrupted":
+            return  # the executor closed under it (shutdown): batches are kept and the next start resumes it
         elif result.status == "succeeded":
             sha = result.volume_sha256 or sha256_file(result.volume_path)
             self._finish(bake_id, BakeStatus.SUCCEEDED, volume_sha256=sha)
