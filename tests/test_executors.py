@@ -27,6 +27,14 @@ def _spec(tmp_path, **knobs) -> ContextSpec:
     return ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
 
 
+def _wait_until_busy(pool, count: int, timeout: float = 30.0) -> None:
+    """Wait until `count` workers are running a task (a condition, not a guess at how long dispatch takes)."""
+    deadline = time.monotonic() + timeout
+    while len(pool.busy_pids()) < count:
+        assert time.monotonic() < deadline, f"fewer than {count} workers busy after {timeout} s"
+        time.sleep(0.02)
+
+
 def test_each_worker_builds_the_context_once_and_keeps_it_for_all_its_tasks(pool, tmp_path):
     spec = _spec(tmp_path)
     outcomes = [f.result() for f in [pool.submit(spec, graph_tasks.sleep_then_echo, 0.05, i) for i in range(12)]]
@@ -58,7 +66,7 @@ def test_a_killed_worker_fails_only_its_own_task_and_is_replaced(pool, tmp_path)
     spec = _spec(tmp_path)
     before = set(pool.worker_pids())
     slow = pool.submit(spec, graph_tasks.sleep_then_echo, 1.0, "survivor")
-    time.sleep(0.2)  # let the slow task start on one worker
+    _wait_until_busy(pool, 1)  # the slow task has a worker of its own before the other one dies
     doomed = pool.submit(spec, graph_tasks.die)
     with pytest.raises(WorkerLost):
         doomed.result()
@@ -72,9 +80,7 @@ def test_abort_kills_the_worker_of_a_running_task_and_drops_queued_ones(pool, tm
     spec = _spec(tmp_path)
     running = [pool.submit(spec, graph_tasks.sleep_then_echo, 60.0, i) for i in range(2)]
     queued = pool.submit(spec, graph_tasks.echo, "queued")
-    deadline = time.monotonic() + 30
-    while len(pool.busy_pids()) < 2 and time.monotonic() < deadline:
-        time.sleep(0.02)
+    _wait_until_busy(pool, 2)
     busy = pool.busy_pids()
     pool.abort(running + [queued])
     done, not_done = wait(running + [queued], timeout=10)
@@ -94,7 +100,7 @@ def test_abort_asks_running_tasks_to_stop_and_kills_only_those_that_do_not_in_ti
                                                       for i in range(2)]}
     cooperative = pool.submit(spec, graph_tasks.sleep_until_stopped, 60.0)
     stubborn = pool.submit(spec, graph_tasks.sleep_then_echo, 60.0, "stubborn")
-    time.sleep(0.3)
+    _wait_until_busy(pool, 2)
     pids_before = set(pool.worker_pids())
     pool.abort([cooperative, stubborn], grace_s=1.0)
     for future in (cooperative, stubborn):
