@@ -203,20 +203,32 @@ def test_the_python_bake_with_workers_or_an_executor_runs_the_graph_and_equals_t
 def test_cancelling_one_of_two_bakes_sharing_a_pool_leaves_the_other_to_succeed(pool, tmp_path):
     reference, _ = graph_tasks.bake(tmp_path, pool, "reference", sizing=BatchSizing(fixed=4))
     cancel = threading.Event()
+    doomed_stored = threading.Event()
     results = {}
 
     def run(name, **kwargs):
         results[name] = graph_tasks.bake(tmp_path, pool, name, sizing=BatchSizing(fixed=4), **kwargs)
 
-    doomed = threading.Thread(target=run, args=("doomed",), kwargs={"cancel": cancel, "seconds_per_probe": 0.05})
+    def on_doomed(event):
+        if event.kind == "progress" and event.stage == "irradiance":
+            doomed_stored.set()
+
+    def on_survivor(event):
+        # both bakes have batches in the pool now: cancel the one while the other is mid-stage
+        if event.kind == "progress" and event.stage == "irradiance":
+            cancel.set()
+
+    # uncut, the doomed bake takes 64 probes × 2 stages × 0.1 s / 2 workers ≈ 6 s
+    doomed = threading.Thread(target=run, args=("doomed",),
+                              kwargs={"cancel": cancel, "on_event": on_doomed, "seconds_per_probe": 0.1})
     doomed.start()
-    time.sleep(0.3)
-    survivor = threading.Thread(target=run, args=("survivor",))
+    assert doomed_stored.wait(30)
+    survivor = threading.Thread(target=run, args=("survivor",),
+                                kwargs={"on_event": on_survivor, "seconds_per_probe": 0.01})
     survivor.start()
-    time.sleep(0.2)
-    cancel.set()
     doomed.join(60)
     survivor.join(60)
+    assert cancel.is_set()
     assert results["doomed"][0].status == "cancelled"
     result, events = results["survivor"]
     assert result.status == "succeeded", result.error
