@@ -182,7 +182,7 @@ def test_bad_hdr_is_refused_with_the_reason(data, reason):
 
 
 def _hdr_sky(h=16, w=32) -> Sky:
-    image = RNG.random((h, w, 3)).astype(np.float32) * 0.1
+    image = np.random.default_rng(3).random((h, w, 3)).astype(np.float32) * 0.1  # the same sky in any test order
     image[3, 20] = [500.0, 400.0, 300.0]  # a sun
     return Sky("equirect", image=image)
 
@@ -207,7 +207,9 @@ def test_sampled_directions_carry_the_pdf_that_sky_pdf_gives_them():
 def test_importance_sampled_sky_integral_matches_quadrature_with_low_variance():
     sky = _hdr_sky()
     dist = sky_distribution(sky)
-    dirs, pdf = sample_sky(dist, RNG.random((20_000, 2)))
+    rng = np.random.default_rng(11)  # its own stream: the module's depends on which tests ran before
+    count = 200_000
+    dirs, pdf = sample_sky(dist, rng.random((count, 2)))
     lum = sky_radiance(sky, dirs) @ [0.2126, 0.7152, 0.0722] / pdf
     # closed form of ∫ L dω for the piecewise-bilinear lookup is awkward; a fine quadrature stands in
     n = 400_000
@@ -216,8 +218,10 @@ def test_importance_sampled_sky_integral_matches_quadrature_with_low_variance():
     r = np.sqrt(1 - y * y)
     grid = np.stack([r * np.cos(phi), y, r * np.sin(phi)], axis=1)
     truth = (sky_radiance(sky, grid) @ [0.2126, 0.7152, 0.0722]).mean() * 4 * np.pi
-    assert lum.mean() == pytest.approx(truth, rel=0.02)
-    uniform = (sky_radiance(sky, _random_dirs(20_000)) @ [0.2126, 0.7152, 0.0722]) * 4 * np.pi
+    # unbiased: within four standard errors of the estimate (about 1.5 % here)
+    assert lum.mean() == pytest.approx(truth, abs=4 * lum.std() / np.sqrt(count))
+    d = rng.normal(size=(count, 3))
+    uniform = (sky_radiance(sky, d / np.linalg.norm(d, axis=1, keepdims=True)) @ [0.2126, 0.7152, 0.0722]) * 4 * np.pi
     assert lum.std() < uniform.std() / 4
 
 
