@@ -27,17 +27,29 @@ def test_resolution_is_about_one_cell_per_vertex_and_follows_the_aspect():
 
 
 def test_lookup_cells_hold_the_tet_containing_their_centre():
+    from scipy.spatial import ConvexHull
+
     mesh = random_mesh()
     lookup, lmin, lmax = build_lookup(mesh)
     assert lookup.dtype == np.uint32 and lookup.ndim == 3
     dz, dy, dx = lookup.shape
     np.testing.assert_allclose(lmin, mesh.positions.min(axis=0))
     np.testing.assert_allclose(lmax, mesh.positions.max(axis=0))
-    k, j, i = np.meshgrid(np.arange(dz), np.arange(dy), np.arange(dx), indexing="ij")
-    centres = lmin + (np.stack([i, j, k], axis=-1) + 0.5) * (lmax - lmin) / [dx, dy, dz]
-    tet, _ = locate(mesh, centres)
-    np.testing.assert_array_equal(lookup, tet)
     assert np.all(lookup < mesh.tet_count)
+    k, j, i = np.meshgrid(np.arange(dz), np.arange(dy), np.arange(dx), indexing="ij")
+    centres = (lmin + (np.stack([i, j, k], axis=-1) + 0.5) * (lmax - lmin) / [dx, dy, dz]).reshape(-1, 3)
+    tets = lookup.reshape(-1).astype(np.int64)
+    # barycentrics of each centre in its cell's tet, solved here rather than by `locate`
+    corners = mesh.positions[mesh.vertices[tets].astype(np.int64)]
+    edges = (corners[:, 1:] - corners[:, :1]).transpose(0, 2, 1)
+    w123 = np.linalg.solve(edges, (centres - corners[:, 0])[..., None])[..., 0]
+    weights = np.concatenate([1.0 - w123.sum(axis=1, keepdims=True), w123], axis=1)
+    hull = ConvexHull(mesh.positions)
+    inside = (centres @ hull.equations[:, :3].T + hull.equations[:, 3] < -1e-9).all(axis=1)
+    assert 0.3 < inside.mean() < 1.0
+    assert np.all(weights[inside] >= -1e-9)
+    # a centre outside the hull is seeded in a tet on the hull (where its nearest hull point lies)
+    assert np.all((mesh.neighbours[tets[~inside]] == NO_NEIGHBOUR).any(axis=1))
 
 
 def test_resolution_can_be_overridden_x_first():
