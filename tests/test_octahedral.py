@@ -108,7 +108,10 @@ def test_texel_solid_angles_agree_with_monte_carlo_counts():
     uv = oct_.texel_of(d, r)
     counts = np.zeros((r, r))
     np.add.at(counts, (uv[:, 1], uv[:, 0]), 1)
-    np.testing.assert_allclose(counts / len(d) * 4 * np.pi, oct_.texel_solid_angles(r), rtol=0.03)
+    # each count is binomial: within 5 of its standard deviations (about 2 % of the texel's area here)
+    p = oct_.texel_solid_angles(r) / (4 * np.pi)
+    sigma = np.sqrt(len(d) * p * (1 - p))
+    assert np.all(np.abs(counts - len(d) * p) < 5 * sigma), np.abs(counts - len(d) * p).max() / sigma.max()
 
 
 def test_bad_input_is_refused_with_the_field_named():
