@@ -140,10 +140,13 @@ def test_white_furnace_bakes_to_emission_times_one_plus_albedo_at_one_bounce():
     assert np.all((volume.probe_positions > lo) & (volume.probe_positions < hi))
     radiance = volume.probe_sh[:, 0, :].astype(float) / (2.0 * np.sqrt(np.pi))
     assert radiance.mean() == pytest.approx(1.5, rel=0.005)
-    assert np.allclose(radiance, 1.5, rtol=0.03)
+    # per probe, within four of its own error estimates (honest by test_integrator; under 1 % at 1024 rays)
+    error = volume.probe_error.astype(float)[:, None]
+    assert np.all(error < 0.01)
+    assert np.all(np.abs(radiance / 1.5 - 1) < 4 * error)
     normals = np.array([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
     e = irradiance(volume.probe_sh.astype(float), normals)
-    assert np.allclose(e, np.pi * 1.5, rtol=0.05)
+    assert np.all(np.abs(e / (np.pi * 1.5) - 1) < 4 * error[:, None])
 
 
 def test_empty_scene_under_a_uniform_sky_bakes_pi_l_irradiance_and_open_depth():
