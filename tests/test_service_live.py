@@ -196,7 +196,9 @@ def test_multiplexed_stream_carries_every_bake_of_the_tenant_once(live_service):
     ready = threading.Event()
 
     def listen():
-        with client.stream("GET", "/v1/events") as response:
+        # from cursor 0 (the service is new: nothing before the bakes) rather than "from now", which the
+        # server fixes only once the body starts, after the headers: a bake started then would be missed
+        with client.stream("GET", "/v1/events", headers={"Last-Event-ID": "0"}) as response:
             ready.set()
             done = 0
             for event in sse_events(response.iter_lines()):
@@ -208,8 +210,7 @@ def test_multiplexed_stream_carries_every_bake_of_the_tenant_once(live_service):
 
     listener = threading.Thread(target=listen, daemon=True)
     listener.start()
-    ready.wait(10)
-    time.sleep(0.2)
+    assert ready.wait(10)
     bakes = {start_bake(client, scene), start_bake(client, scene, quality={**FAST_QUALITY, "seed": 1})}
     listener.join(120)
     assert not listener.is_alive()
