@@ -145,6 +145,21 @@ def test_inspect_and_sample_refuse_a_file_that_is_not_a_volume(tmp_path):
         assert "FILE.lpv" in result.stderr
 
 
+def test_inspect_into_a_pipe_closed_early_stops_quietly(tmp_path):
+    from lpv_factory import tiny_volume
+
+    from lightprobes.volume import write_volume
+
+    write_volume(tmp_path / "v.lpv", tiny_volume())
+    proc = subprocess.Popen([sys.executable, "-m", "client.cli", "inspect", "v.lpv"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc.stdout.close()  # as `probebake inspect v.lpv | head -0` would, before anything is written
+    stderr = proc.stderr.read().decode()
+    assert proc.wait(60) == 0, stderr
+    assert stderr == ""
+
+
 def test_a_service_error_prints_the_problem_title_and_detail_with_exit_code_1(service, tmp_path):
     (tmp_path / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00truncated")
     result = probebake("bake", "broken.glb", "--spacing", "1", "--url", service.url, "-o", "out.lpv",
