@@ -115,7 +115,10 @@ def test_settings_errors_name_the_field(client):
                    "settings.sky.type")
     assert_problem(upload(client, settings='{"sky": '), 400, "malformed-body", "settings")
     assert_problem(upload(client, settings='{"sun": {"direction": [0, NaN, 0], "irradiance": [1, 1, 1]}}'),
-                   400, "malformed-body", "settings")
+                   422, "invalid-scene", "settings.sun.direction[1]")
+    assert_problem(upload(client, settings='{"lights": [{"type": "point", "position": [0, 1, 0], '
+                                           '"intensity": [1, Infinity, 1]}]}'),
+                   422, "invalid-scene", "settings.lights[0].intensity[1]")
 
 
 def test_upload_without_file_part_or_not_multipart_is_refused(client):

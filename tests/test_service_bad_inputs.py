@@ -92,7 +92,7 @@ CASES = [
          "settings"),
     Case("settings with NaN", lambda c: upload(c, FLOOR_OBJ, "f.obj", '{"sky": {"type": "uniform", "radiance": '
                                                                      '[NaN, 1, 1]}}'),
-         400, "malformed-body", "settings"),
+         422, "invalid-scene", "settings.sky.radiance[0]"),
     Case("settings with a negative radiance",
          lambda c: upload(c, FLOOR_OBJ, "f.obj", '{"sky": {"type": "uniform", "radiance": [1, -1, 1]}}'), 422,
          "invalid-scene", "settings.sky.radiance[1]"),

@@ -31,16 +31,13 @@ def parse_settings_part(raw: bytes | None) -> dict[str, Any] | None:
         raise ProblemError(400, "malformed-body", f"settings: not valid UTF-8 ({exc.reason} at byte {exc.start})",
                            field="settings") from None
     try:
-        value = json.loads(text, parse_constant=_refuse_constant)
+        # NaN and Infinity parse as numbers, so the loader refuses them naming the field, as in JSON bodies
+        value = json.loads(text)
     except ValueError as exc:
         raise ProblemError(400, "malformed-body", f"settings: not valid JSON ({exc})", field="settings") from None
     if not isinstance(value, dict):
         raise field_error(422, "validation", "settings", f"must be a JSON object, got {type(value).__name__}")
     return value
-
-
-def _refuse_constant(name: str) -> float:
-    raise ValueError(f"{name} is not a finite number")
 
 
 def _vector(v: Any) -> Any:
