@@ -106,7 +106,7 @@ def test_the_report_counts_probes_rays_stage_times_and_workers(pool, tmp_path):
 def test_cancel_drops_pending_batches_stops_running_ones_and_cleans_the_store(pool, tmp_path):
     cancel = threading.Event()
     two_stored = threading.Event()
-    busy_at_cancel = []
+    busy_at_cancel, cancelled_at = [], []
 
     def on_event(event):
         if event.kind == "progress" and event.stage == "irradiance" and event.done >= 2:
@@ -118,13 +118,13 @@ def test_cancel_drops_pending_batches_stops_running_ones_and_cleans_the_store(po
         while not busy_at_cancel:
             busy_at_cancel.extend(pool.busy_pids())
             time.sleep(0.02)
+        cancelled_at.append(time.monotonic())
         cancel.set()
 
     threading.Thread(target=cancel_while_a_long_batch_runs, daemon=True).start()
     sizing = BatchSizing(first_batch=1, max_growth=1000, target_seconds=100.0)
-    t0 = time.monotonic()
     result, events = graph_tasks.bake(tmp_path, pool, sizing=sizing, cancel=cancel, on_event=on_event, seconds_per_probe=0.5)
-    elapsed = time.monotonic() - t0
+    after_cancel = time.monotonic() - cancelled_at[0]
     assert result.status == "cancelled"
     assert events[-1].kind == "cancelled" and events[-1].stage == "irradiance"
     assert not any(e.kind == "succeeded" for e in events)
@@ -132,7 +132,9 @@ def test_cancel_drops_pending_batches_stops_running_ones_and_cleans_the_store(po
     assert not (tmp_path / "bake" / "volume.lpv").exists()
     # the toy tasks check stop_requested() between probes: their workers stop without being killed
     assert busy_at_cancel and set(busy_at_cancel) <= set(pool.worker_pids())
-    assert elapsed < 10.0  # an uncut batch alone takes 15 s
+    # from the cancel, not the start, so a slow start under load does not count: the running batches are
+    # cut (0.5 s grace and the stop checks) where an uncut one would take 15 s more
+    assert after_cancel < 7.5
     again, _ = graph_tasks.bake(tmp_path, pool, "after-cancel")
     assert again.status == "succeeded"
 
