@@ -157,13 +157,21 @@ def echo(ctx, value):
     return {"pid": os.getpid(), "builds": ctx["builds"], "context_pid": ctx["pid"], "value": value}
 
 
-def sleep_then_echo(ctx, seconds, value):
+def _announce(started: str | None) -> None:
+    """Create the file `started` (when given): the test's sign that the task is running."""
+    if started:
+        Path(started).touch()
+
+
+def sleep_then_echo(ctx, seconds, value, started=None):
+    _announce(started)
     time.sleep(seconds)
     return echo(ctx, value)
 
 
-def sleep_until_stopped(ctx, seconds):
+def sleep_until_stopped(ctx, seconds, started=None):
     """Cooperates with abort: returns early, raising TaskStopped, when asked to stop."""
+    _announce(started)
     _sleep_unless_stopped(seconds)
     return echo(ctx, "not stopped")
 

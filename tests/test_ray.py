@@ -166,9 +166,14 @@ def test_abort_on_ray_stops_cooperative_tasks_and_kills_actors_that_do_not_stop(
 
     path = graph_tasks.write_scene(tmp_path / "scene.json", tag="abort")
     spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
-    cooperative = ray_executor.submit(spec, graph_tasks.sleep_until_stopped, 60.0)
-    stubborn = ray_executor.submit(spec, graph_tasks.sleep_then_echo, 60.0, "stubborn")
-    time.sleep(1.0)  # both running
+    markers = [tmp_path / "cooperative-started", tmp_path / "stubborn-started"]
+    cooperative = ray_executor.submit(spec, graph_tasks.sleep_until_stopped, 60.0, str(markers[0]))
+    stubborn = ray_executor.submit(spec, graph_tasks.sleep_then_echo, 60.0, "stubborn", str(markers[1]))
+    # both running in their actors: a stop that reaches an actor before its task starts is not kept
+    deadline = time.monotonic() + 60
+    while not all(m.exists() for m in markers):
+        assert time.monotonic() < deadline, "the two tasks never started"
+        time.sleep(0.02)
     before = set(ray_executor.worker_pids())
     ray_executor.abort([cooperative, stubborn], grace_s=1.0)
     for future in (cooperative, stubborn):
