@@ -341,6 +341,17 @@ def test_gltf_external_image_uri_is_refused_naming_the_image():
     assert err.value.field == "images[0].uri"
 
 
+@pytest.mark.parametrize("key", ["buffers", "images"])
+@pytest.mark.parametrize("uri", ["/etc/passwd", "file:///etc/passwd", "http://example.com/x.bin", "../up.bin"])
+def test_gltf_external_uri_is_refused_even_where_nothing_uses_it(key, uri):
+    doc = _doc()
+    doc[key].append({"uri": uri, "byteLength": 4} if key == "buffers" else {"uri": uri})
+    with pytest.raises(SceneError) as err:
+        _load_doc(doc)
+    assert err.value.field == f"{key}[{len(doc[key]) - 1}].uri"
+    assert "external URI" in err.value.reason
+
+
 def test_gltf_image_that_fails_to_decode_is_refused_naming_the_image():
     doc = _doc()
     doc["images"][0].pop("bufferView")

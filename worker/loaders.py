@@ -389,20 +389,36 @@ def _data_uri(uri: str, field_name: str) -> bytes:
         raise SceneError(field_name, f"malformed base64 in data: URI ({exc})") from exc
 
 
+def _refuse_uri(uri: str, field_name: str, where: str):
+    raise SceneError(
+        field_name, f"external URI {uri[:80]!r} refused ({where}): embed it as a data: URI or use a .glb"
+    )
+
+
+def _uri_inside(uri: str, resolve: Resolver | None) -> bool:
+    """Whether a non-data URI names a file of the upload (a relative path that stays inside it)."""
+    scheme = urllib.parse.urlsplit(uri).scheme
+    return resolve is not None and not scheme and _safe_join("", urllib.parse.unquote(uri)) is not None
+
+
+def _check_uris(doc: dict, resolve: Resolver | None) -> None:
+    """Refuse every buffer and image URI that points outside the upload, used or not."""
+    for key in ("buffers", "images"):
+        for i, item in enumerate(_seq(doc, key, "")):
+            uri = item.get("uri") if isinstance(item, dict) else None
+            if isinstance(uri, str) and not uri.startswith("data:") and not _uri_inside(uri, resolve):
+                _refuse_uri(uri, f"{key}[{i}].uri", "outside the upload")
+
+
 def _uri_bytes(uri, field_name: str, resolve: Resolver | None) -> bytes:
     if not isinstance(uri, str):
         raise SceneError(field_name, "must be a string")
     if uri.startswith("data:"):
         return _data_uri(uri, field_name)
-    scheme = urllib.parse.urlsplit(uri).scheme
-    path = urllib.parse.unquote(uri)
-    inside = resolve is not None and not scheme and _safe_join("", path) is not None
-    data = resolve(path) if inside else None
+    inside = _uri_inside(uri, resolve)
+    data = resolve(urllib.parse.unquote(uri)) if inside else None
     if data is None:
-        where = "outside the upload" if not inside else "not in the upload"
-        raise SceneError(
-            field_name, f"external URI {uri[:80]!r} refused ({where}): embed it as a data: URI or use a .glb"
-        )
+        _refuse_uri(uri, field_name, "outside the upload" if not inside else "not in the upload")
     return data
 
 
@@ -783,6 +799,7 @@ def _read_gltf(doc: dict, binary: bytes | None, resolve: Resolver | None) -> _Pa
                 "extensionsRequired",
                 f"required extension {name!r} is not supported (supported: {', '.join(SUPPORTED_REQUIRED_EXTENSIONS)})",
             )
+    _check_uris(doc, resolve)
     g = _Gltf(doc, binary, resolve)
     parts = g.parts
     lights_def = _seq(
