@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterable
 from typing import Annotated
 
-from fastapi import APIRouter, Header
+from fastapi import APIRouter, Depends, Header
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from service.deps import ServiceDep, Tenant
@@ -61,15 +61,20 @@ async def stream_bake_events(bake: OwnedBake, service: ServiceDep,
                 yield ServerSentEvent(comment="ping")
 
 
+def stream_start(service: ServiceDep, last_event_id: LastEventId = None) -> int:
+    """The multiplexed stream's starting cursor, fixed before the response starts: read inside the body it
+    would come after the headers, and a bake the client starts on seeing them could be missed."""
+    return service.store.last_pos() if last_event_id is None else last_event_id
+
+
 @router.get("/v1/events", response_class=EventSourceResponse, operation_id="stream_events",
             summary="All of the tenant's bake events, multiplexed (SSE)",
             responses={200: {"description": "like a bake's stream, for every bake; `id` is a cursor over all "
                                             "events, data carries `bake_id` and the bake's `seq`"},
                        **responses(401, 422)})
 async def stream_events(service: ServiceDep, tenant: Tenant,
-                        last_event_id: LastEventId = None) -> AsyncIterable[ServerSentEvent]:
+                        pos: Annotated[int, Depends(stream_start)]) -> AsyncIterable[ServerSentEvent]:
     """Without `Last-Event-ID` the stream starts with the next event; it never ends by itself."""
-    pos = service.store.last_pos() if last_event_id is None else last_event_id
     first = True
     with service.hub.subscribe() as sub:
         while True:
