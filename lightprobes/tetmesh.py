@@ -274,6 +274,10 @@ def _delaunay_mesh(positions: np.ndarray, used: np.ndarray) -> TetMesh:
             warnings.append(f"{repeated} faces are shared by more than two tets")
     if d == 3:
         return TetMesh(positions, simplices.astype(np.uint32), _to_u32(neighbours), warnings=warnings)
+    spans, by = {2: ("a plane", "over triangles in it"), 1: ("a line", "along segments of it"),
+                 0: ("a single point", "not at all (one probe)")}[d]
+    warnings.insert(0, f"degenerate layout: the probes span only {spans}, so the mesh has no tetrahedra "
+                       f"(T = 0) and sampling interpolates {by}")
     return TetMesh(positions, np.zeros((0, 4), np.uint32), np.zeros((0, 4), np.uint32), dimension=d,
                    lower_simplices=simplices.astype(np.int64), lower_neighbours=neighbours,
                    frame_origin=origin, frame_basis=basis, warnings=warnings)

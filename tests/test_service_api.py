@@ -161,6 +161,18 @@ def test_layout_counts_probes_and_tets_and_is_content_addressed(client):
     assert client.get(f"/v1/layouts/{body['id']}").json() == body
 
 
+@pytest.mark.parametrize("points, spans", [
+    ([[0, 0, 0], [1, 0, 0], [0, 0, 1], [1, 0, 1]], "a plane"),
+    ([[0, 0, 0], [1, 1, 1], [2, 2, 2]], "a line"),
+    ([[0, 0, 0]], "a single point"),
+])  # fmt: skip
+def test_a_layout_with_no_tetrahedra_says_it_is_degenerate(client, points, spans):
+    body = client.post("/v1/layouts", json={"points": points}).json()
+    assert body["tet_count"] == 0
+    assert any("degenerate" in w and spans in w for w in body["warnings"]), body["warnings"]
+    assert not any("degenerate" in w for w in client.post("/v1/layouts", json=SMALL_GRID).json()["warnings"])
+
+
 def test_layout_of_grid_points_and_removals_keeps_the_combined_count(client):
     spec = {**SMALL_GRID, "points": [[0, 0.3, 0], [0.1, 0.3, 0.1]], "remove": [0]}
     body = client.post("/v1/layouts", json=spec).json()
