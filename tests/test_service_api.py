@@ -96,8 +96,8 @@ def test_scene_upload_describes_the_scene_and_the_same_upload_gives_the_same_id(
     assert body["bounds"]["min"] == [-1, 0, -1] and body["bounds"]["max"] == [1, 0, 1]
     assert first.headers["location"] == f"/v1/scenes/{body['id']}"
     again = upload(client)
-    assert again.status_code == 200
-    assert again.json()["id"] == body["id"]
+    assert again.status_code == 201
+    assert again.json() == body and again.headers["location"] == first.headers["location"]
     assert client.get(f"/v1/scenes/{body['id']}").json() == body
 
 

@@ -57,8 +57,7 @@ def describe_lights(lights: list[Any]) -> list[dict[str, Any]]:
 
 @router.post("", status_code=201, response_model=SceneInfo, operation_id="create_scene",
              openapi_extra=_UPLOAD_BODY, summary="Upload a scene",
-             responses={200: {"model": SceneInfo, "description": "the same scene was already uploaded"},
-                        **responses(400, 401, 413, 415, 422)})
+             responses=responses(400, 401, 413, 415, 422))
 async def create_scene(request: Request, response: Response, service: ServiceDep, tenant: Tenant) -> SceneInfo:
     """multipart `file` (glb, gltf with embedded buffers, obj or zip of obj + mtl, ply) and optional
     `settings` (JSON, see `SceneSettings`). The id is the sha256 of the loaded scene."""
@@ -89,13 +88,13 @@ async def create_scene(request: Request, response: Response, service: ServiceDep
                      bounds={"min": _vector(scene.bounds[0]), "max": _vector(scene.bounds[1])},
                      materials=[m.name for m in scene.materials], lights=describe_lights(scene.lights),
                      warnings=list(scene.warnings))
+    # 201 also for the same upload again (DESIGN §4): the body and id are the same either way
+    response.headers["Location"] = f"/v1/scenes/{info.id}"
     if service.store.scene(info.id, tenant) is not None:
-        response.status_code = 200
         return info
     if not service.artifacts.has(sha):
         await run_in_threadpool(service.artifacts.put_bytes, scene.to_bytes(), sha)
     service.store.add_scene(info.id, tenant, upload.filename or "", info.model_dump(mode="json"))
-    response.headers["Location"] = f"/v1/scenes/{info.id}"
     return info
 
 
