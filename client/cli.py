@@ -61,6 +61,18 @@ def _join_dashed_values(argv: Sequence[str]) -> list[str]:
     return out
 
 
+def _grid_over(bounds, spacing: float) -> dict:
+    """A grid of `spacing` over the scene's bounds. An axis the scene is flat along (a lone floor) gets
+    one spacing of height above it (+ along the axis), so the probes have room to sit off the surface."""
+    lo, hi = list(bounds.min), list(bounds.max)
+    for axis in range(3):
+        if hi[axis] - lo[axis] <= 1e-9 * max(spacing, 1.0):
+            hi[axis] = lo[axis] + spacing
+            print(f"note: the scene is flat along {'xyz'[axis]}; the grid extends {spacing:g} beyond it",
+                  file=sys.stderr)
+    return {"min": lo, "max": hi, "spacing": spacing}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(_join_dashed_values(sys.argv[1:] if argv is None else argv))
@@ -276,8 +288,7 @@ def _bake(args: argparse.Namespace) -> int:
         for warning in scene.warnings:
             print(f"warning: {warning}", file=sys.stderr)
         if args.spacing is not None:
-            grid = {"min": list(scene.bounds.min), "max": list(scene.bounds.max), "spacing": args.spacing}
-            layout = client.create_layout(grid=grid)
+            layout = client.create_layout(grid=_grid_over(scene.bounds, args.spacing))
         else:
             layout = client.create_layout(grid=args.grid, points=points)
         for warning in layout.warnings:

@@ -145,6 +145,21 @@ def test_inspect_and_sample_refuse_a_file_that_is_not_a_volume(tmp_path):
         assert "FILE.lpv" in result.stderr
 
 
+def test_bake_with_spacing_over_a_flat_floor_lays_probes_one_spacing_above_it(service, tmp_path):
+    from conftest import FLOOR_OBJ
+
+    (tmp_path / "floor.obj").write_bytes(FLOOR_OBJ)
+    (tmp_path / "sky.json").write_text(json.dumps(UNIFORM_SKY))
+    result = probebake("bake", "floor.obj", "--settings", "sky.json", "--spacing", "1", *quality_args(),
+                       "--url", service.url, "-o", "floor.lpv", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "flat along y" in result.stderr
+    info = json.loads(probebake("inspect", "floor.lpv", "--json", cwd=tmp_path, timeout=60).stdout)
+    # x, z: -1..1 at spacing 1 (3 probes each); y: a layer on the floor (relocated off it) and one at 1
+    assert info["probes"] == 3 * 2 * 3
+    assert 0.0 < info["bounds"]["min"][1] < 0.5 and info["bounds"]["max"][1] == 1.0
+
+
 def test_inspect_into_a_pipe_closed_early_stops_quietly(tmp_path):
     from lpv_factory import tiny_volume
 
