@@ -111,7 +111,7 @@ def grid(min, max, resolution=None, spacing=None, max_probes: int = MAX_PROBES) 
     min, max   : 3 finite numbers each, min < max on every axis
     resolution : cells per axis, an int or (nx, ny, nz), each ≥ 1
     spacing    : instead of resolution, the wanted distance between probes, a number or 3, each > 0;
-                 the resolution is then ``max(1, round((max - min) / spacing))`` per axis, so the
+                 the resolution is then ``max(1, floor((max - min) / spacing + 0.5))`` per axis (halves round up), so the
                  box stays the hull and the actual spacing is (max - min) / resolution
     Returns a Layout of (nx+1)(ny+1)(nz+1) probes, x fastest, then y, then z, with grid_shape set.
     """
@@ -139,7 +139,7 @@ def grid(min, max, resolution=None, spacing=None, max_probes: int = MAX_PROBES) 
             n = (hi[axis] - lo[axis]) / float(v)
             if not math.isfinite(n) or n > max_probes:
                 raise ProbeLimitError(name, f"spacing {v} gives over {max_probes} cells on axis {axis}", max_probes)
-            cells.append(builtins.max(1, round(n)))
+            cells.append(builtins.max(1, math.floor(n + 0.5)))  # halves up, not Python's to-even
     _check_count(math.prod(c + 1 for c in cells), max_probes, "grid.resolution" if resolution is not None else "grid.spacing")
     axes = [np.linspace(lo[a], hi[a], cells[a] + 1) for a in range(3)]
     # Exact bounds at the ends, whatever linspace rounds to in between.

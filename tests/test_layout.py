@@ -175,3 +175,9 @@ def test_too_many_probes_is_a_probe_limit_error_carrying_the_limit():
     assert info.value.limit == 999 and info.value.field == "grid.resolution"
     with pytest.raises(ProbeLimitError):
         grid([0, 0, 0], [1, 1, 1], spacing=1e-9, max_probes=999)
+
+
+def test_spacing_rounds_half_cells_up():
+    # 2.5 and 0.5 cells: Python's round() would give 2 and 0 (to even); a user expects 3 and 1
+    lay = grid([0, 0, 0], [2.5, 0.5, 3.5], spacing=1.0)
+    assert lay.grid_shape == (3, 1, 4)
