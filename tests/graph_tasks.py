@@ -230,3 +230,33 @@ def volume_content(path: Path) -> tuple[dict[str, bytes], dict[str, str]]:
         tensors = {k: f.get_tensor(k).tobytes() for k in f.keys()}
     meta.pop("scene_sha256", None)
     return tensors, meta
+
+
+def bake_cancelled_mid_batch(tmp_path: Path, executor):
+    """Bake on `executor` and cancel it while a long batch runs; the executor must offer `busy_pids()`.
+
+    The first two batches are one probe each; the next are half the rest each (15 s), so the cancel lands
+    inside one. Returns (result, events, pids busy at the cancel, seconds from the cancel to the end).
+    """
+    cancel = threading.Event()
+    two_stored = threading.Event()
+    busy_at_cancel: list[int] = []
+    cancelled_at: list[float] = []
+
+    def on_event(event):
+        if event.kind == "progress" and event.stage == "irradiance" and event.done >= 2:
+            two_stored.set()
+
+    def cancel_while_a_long_batch_runs():
+        two_stored.wait(30)
+        while not busy_at_cancel:
+            busy_at_cancel.extend(executor.busy_pids())
+            time.sleep(0.02)
+        cancelled_at.append(time.monotonic())
+        cancel.set()
+
+    threading.Thread(target=cancel_while_a_long_batch_runs, daemon=True).start()
+    sizing = BatchSizing(first_batch=1, max_growth=1000, target_seconds=100.0)
+    result, events = bake(tmp_path, executor, sizing=sizing, cancel=cancel, on_event=on_event,
+                          seconds_per_probe=0.5)
+    return result, events, busy_at_cancel, time.monotonic() - cancelled_at[0]

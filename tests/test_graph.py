@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from pathlib import Path
 
 import graph_tasks
@@ -104,27 +103,7 @@ def test_the_report_counts_probes_rays_stage_times_and_workers(pool, tmp_path):
 
 
 def test_cancel_drops_pending_batches_stops_running_ones_and_cleans_the_store(pool, tmp_path):
-    cancel = threading.Event()
-    two_stored = threading.Event()
-    busy_at_cancel, cancelled_at = [], []
-
-    def on_event(event):
-        if event.kind == "progress" and event.stage == "irradiance" and event.done >= 2:
-            two_stored.set()
-
-    def cancel_while_a_long_batch_runs():
-        # the first two batches are one probe each; the next ones are half the rest each (15 s)
-        two_stored.wait(30)
-        while not busy_at_cancel:
-            busy_at_cancel.extend(pool.busy_pids())
-            time.sleep(0.02)
-        cancelled_at.append(time.monotonic())
-        cancel.set()
-
-    threading.Thread(target=cancel_while_a_long_batch_runs, daemon=True).start()
-    sizing = BatchSizing(first_batch=1, max_growth=1000, target_seconds=100.0)
-    result, events = graph_tasks.bake(tmp_path, pool, sizing=sizing, cancel=cancel, on_event=on_event, seconds_per_probe=0.5)
-    after_cancel = time.monotonic() - cancelled_at[0]
+    result, events, busy_at_cancel, after_cancel = graph_tasks.bake_cancelled_mid_batch(tmp_path, pool)
     assert result.status == "cancelled"
     assert events[-1].kind == "cancelled" and events[-1].stage == "irradiance"
     assert not any(e.kind == "succeeded" for e in events)

@@ -114,26 +114,7 @@ def test_a_task_error_on_ray_keeps_its_type_and_message(ray_executor, tmp_path):
 
 
 def test_cancel_on_ray_kills_running_actors_and_cleans_the_store(ray_executor, tmp_path):
-    cancel = threading.Event()
-    two_stored = threading.Event()
-    busy_at_cancel = []
-
-    def on_event(event):
-        if event.kind == "progress" and event.stage == "irradiance" and event.done >= 2:
-            two_stored.set()
-
-    def cancel_while_a_long_batch_runs():
-        # the first two batches are one probe each; the next ones are half the rest each (15 s)
-        two_stored.wait(30)
-        while not busy_at_cancel:
-            busy_at_cancel.extend(ray_executor.busy_pids())
-            time.sleep(0.02)
-        cancel.set()
-
-    threading.Thread(target=cancel_while_a_long_batch_runs, daemon=True).start()
-    sizing = BatchSizing(first_batch=1, max_growth=1000, target_seconds=100.0)
-    result, events = graph_tasks.bake(tmp_path, ray_executor, sizing=sizing, cancel=cancel, on_event=on_event,
-                                      seconds_per_probe=0.5)
+    result, events, busy_at_cancel, _ = graph_tasks.bake_cancelled_mid_batch(tmp_path, ray_executor)
     assert result.status == "cancelled" and events[-1].kind == "cancelled"
     assert not (tmp_path / "bake" / "batches").exists()
     # the toy tasks check stop_requested() between probes: their actors stop without being killed
