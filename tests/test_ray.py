@@ -114,8 +114,9 @@ def test_a_task_error_on_ray_keeps_its_type_and_message(ray_executor, tmp_path):
 
 
 def test_cancel_on_ray_kills_running_actors_and_cleans_the_store(ray_executor, tmp_path):
-    result, events, busy_at_cancel, _ = graph_tasks.bake_cancelled_mid_batch(tmp_path, ray_executor)
+    result, events, busy_at_cancel, after_cancel = graph_tasks.bake_cancelled_mid_batch(tmp_path, ray_executor)
     assert result.status == "cancelled" and events[-1].kind == "cancelled"
+    assert after_cancel < 7.5, "the running batches were not cut (an uncut one takes 15 s more)"
     assert not (tmp_path / "bake" / "batches").exists()
     # the toy tasks check stop_requested() between probes: their actors stop without being killed
     assert busy_at_cancel and set(busy_at_cancel) <= set(ray_executor.worker_pids())
