@@ -64,6 +64,22 @@ def client(make_client):
     return make_client()
 
 
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+def wait_for_terminal(client, bake_id: str, timeout: float = 60.0, poll: float = 0.05) -> dict:
+    """Poll `GET /v1/bakes/{id}` on `client` (a TestClient or an httpx.Client with a base_url) until the
+    bake ends; its final status."""
+    deadline = time.monotonic() + timeout
+    status = None
+    while time.monotonic() < deadline:
+        status = client.get(f"/v1/bakes/{bake_id}").json()
+        if status["status"] in TERMINAL:
+            return status
+        time.sleep(poll)
+    raise AssertionError(f"bake {bake_id} did not finish in {timeout} s: {status}")
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

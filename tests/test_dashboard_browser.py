@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 import zipfile
 from pathlib import Path
 
 import httpx
 import pytest
+from conftest import wait_for_terminal
 
 pytestmark = pytest.mark.browser
 
@@ -41,16 +41,6 @@ def cornell_zip(tmp_path: Path) -> Path:
     return out
 
 
-def wait_for_terminal(url: str, bake_id: str, timeout: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        status = httpx.get(f"{url}/v1/bakes/{bake_id}").json()
-        if status["status"] in ("succeeded", "failed", "cancelled"):
-            return status
-        time.sleep(0.2)
-    raise AssertionError(f"bake {bake_id} did not finish in {timeout} s")
-
-
 def submit_bake(page, scene: Path, spacing: float, preset: str) -> str:
     page.set_input_files("#scene-file", str(scene))
     page.fill("#spacing", str(spacing))
@@ -71,7 +61,8 @@ def test_a_bake_started_in_the_page_streams_to_succeeded_and_shows_its_report(
 
     bake_id = submit_bake(page, cornell_zip, spacing=1.0, preset="preview")
     row = page.locator(f"tr[data-bake='{bake_id}']")
-    status = wait_for_terminal(service.url, bake_id)
+    with httpx.Client(base_url=service.url) as http:
+        status = wait_for_terminal(http, bake_id, timeout=120.0, poll=0.2)
     assert status["status"] == "succeeded"
     # The page learns of it from the event stream: its fallback poll is 15 s, so allow well under that.
     page.wait_for_selector(f"tr[data-bake='{bake_id}'] .status-succeeded", timeout=5_000)

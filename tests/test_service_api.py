@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import FAST_QUALITY, FLOOR_OBJ, SMALL_GRID, UNIFORM_SKY
+from conftest import FAST_QUALITY, FLOOR_OBJ, SMALL_GRID, UNIFORM_SKY, wait_for_terminal
 
 PROBLEM = "application/problem+json"
 TYPE = "https://probebake.dev/problems/"
@@ -258,7 +258,7 @@ def test_bakes_can_be_listed_by_status(client):
     scene = upload(client).json()["id"]
     bake = client.post("/v1/bakes", json=slow_bake_body(scene)).json()
     client.post(f"/v1/bakes/{bake['id']}/cancel")
-    wait_terminal(client, bake["id"])
+    wait_for_terminal(client, bake["id"])
     assert [b["id"] for b in client.get("/v1/bakes?status=cancelled").json()["items"]] == [bake["id"]]
     assert client.get("/v1/bakes?status=running").json()["items"] == []
     assert_problem(client.get("/v1/bakes?status=sleeping"), 422, "validation", "query.status")
@@ -271,28 +271,16 @@ def test_deleting_a_scene_in_use_is_409_and_a_bake_on_a_deleted_scene_is_422(cli
     assert body["bakes"] == [bake["id"]]
     cancelled = client.post(f"/v1/bakes/{bake['id']}/cancel").json()
     assert cancelled["status"] in ("cancelling", "cancelled")
-    wait_terminal(client, bake["id"])
+    wait_for_terminal(client, bake["id"])
     assert client.delete(f"/v1/scenes/{scene}").status_code == 204
     assert_problem(client.post("/v1/bakes", json=slow_bake_body(scene)), 422, "unknown-reference", "scene")
-
-
-def wait_terminal(client, bake_id, timeout=60.0):
-    import time
-
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        status = client.get(f"/v1/bakes/{bake_id}").json()
-        if status["status"] in ("succeeded", "failed", "cancelled"):
-            return status
-        time.sleep(0.05)
-    raise AssertionError(f"bake {bake_id} did not finish: {status}")
 
 
 def test_cancel_is_idempotent_and_terminal_states_never_change(client):
     scene = upload(client).json()["id"]
     bake = client.post("/v1/bakes", json=slow_bake_body(scene)).json()
     client.post(f"/v1/bakes/{bake['id']}/cancel")
-    final = wait_terminal(client, bake["id"])
+    final = wait_for_terminal(client, bake["id"])
     assert final["status"] == "cancelled" and final["finished"] is not None
     again = client.post(f"/v1/bakes/{bake['id']}/cancel").json()
     assert again == final
@@ -303,7 +291,7 @@ def test_bake_event_stream_replays_from_the_store_and_ends_after_done(client):
     scene = upload(client).json()["id"]
     bake = client.post("/v1/bakes", json=slow_bake_body(scene)).json()
     client.post(f"/v1/bakes/{bake['id']}/cancel")
-    wait_terminal(client, bake["id"])
+    wait_for_terminal(client, bake["id"])
     with client.stream("GET", f"/v1/bakes/{bake['id']}/events") as response:
         assert response.headers["content-type"].startswith("text/event-stream")
         events = [e for e in sse(response) if "id" in e]
