@@ -1,12 +1,18 @@
-"""Automatic placement by geometry against uniform grids, on the receiver benchmark (bench/receivers.py).
+"""Automatic placement by geometry and by lighting against uniform grids, on the receiver benchmark
+(bench/receivers.py).
 
-For each probe budget, `layout: {"auto": {"max_probes": N}}` is placed (worker/placement.py), baked at
-the receiver benchmark's quality and scored at its receivers against its Mitsuba truth; the uniform
-grids are the benchmark's own (cached volumes in bench/out/ are reused). Figures: nrms of luminance
-(bench/receivers.py `figures`) with the sampler variants that apply to any layout ("mesh": plain
-barycentric; "default": what `/sample` does), the probes placed, and placement and bake seconds.
+For each probe budget, `layout: {"auto": {"max_probes": N}}` is placed by geometry and
+`{"auto": {"max_probes": N, "target_error": --target}}` by lighting error (worker/placement.py; the
+target is small enough that the budget is spent), baked at the receiver benchmark's quality and scored
+at its receivers against its Mitsuba truth (independent of the placement's own validation points, which
+the engine traces); the uniform grids are the benchmark's own (cached volumes in bench/out/ are
+reused). Figures: nrms of luminance (bench/receivers.py `figures`) with the sampler variants that apply
+to any layout ("mesh": plain barycentric; "default": what `/sample` does), the probes placed, placement
+and bake seconds, the placement's own error estimate, and for each kind of layout the probes it needs
+for the best grid's error (log-log interpolation along its measured curve).
 
-Usage: .venv/bin/python bench/placement.py [--scene cornell|atrium] [--budgets 125,343,1000]
+Usage: .venv/bin/python bench/placement.py [--scene cornell|atrium|sponza] [--budgets 125,343,1000]
+  [--target 0.001] [--no-lighting]
 Writes bench/results/placement_<scene>.json and placement_<scene>.png; prints a Markdown table.
 """
 
@@ -27,7 +33,7 @@ from receivers import OUT, RESULTS, VARIANTS, baked, figures, load_scene, truth 
 from lightprobes.layout import grid, points  # noqa: E402
 from lightprobes.sampler import sample  # noqa: E402
 from lightprobes.volume import FLAG_VALID, read_volume, write_volume  # noqa: E402
-from worker.placement import AutoParams, place_by_geometry  # noqa: E402
+from worker.placement import AutoParams, place_by_geometry, place_by_lighting  # noqa: E402
 from worker.quality import PRESETS  # noqa: E402
 
 MEASURED = ("mesh", "default")
@@ -42,15 +48,19 @@ def score(volume, data, parts, part_names) -> dict:
     return out
 
 
-def auto_volume(name, scene, budget, quality):
+def auto_volume(name, scene, budget, quality, target=None):
     from worker.api import bake
 
     t0 = time.perf_counter()
-    placement = place_by_geometry(scene, AutoParams(max_probes=budget))
+    if target is None:
+        placement = place_by_geometry(scene, AutoParams(max_probes=budget))
+    else:
+        placement = place_by_lighting(scene, AutoParams(max_probes=budget, target_error=target, seed=quality.seed))
     place_s = time.perf_counter() - t0
     # cached by the positions themselves: a change of the placement rules bakes again
     digest = hashlib.sha256(placement.positions.tobytes()).hexdigest()[:12]
-    path = OUT / f"placement_{name}_auto{budget}_{digest}.lpv"
+    kind = "auto" if target is None else "light"
+    path = OUT / f"placement_{name}_{kind}{budget}_{digest}.lpv"
     seconds = path.with_suffix(".seconds")
     if path.exists() and seconds.exists():
         return read_volume(path), placement, place_s, float(seconds.read_text())
@@ -68,6 +78,8 @@ def main() -> None:
     parser.add_argument("--scene", default="cornell")
     parser.add_argument("--budgets", default="64,125,343,1000")
     parser.add_argument("--receivers", type=int, default=2048)
+    parser.add_argument("--target", type=float, default=0.001, help="auto.target_error of the lighting rows")
+    parser.add_argument("--no-lighting", action="store_true", help="placement by geometry only")
     args = parser.parse_args()
     scene, grids = load_scene(args.scene)
     quality = PRESETS["production"]
@@ -84,18 +96,51 @@ def main() -> None:
                                                                                                 part_names)}
         result["rows"].append(row)
         print(_line(row), flush=True)
-    for budget in (int(b) for b in args.budgets.split(",")):
-        volume, placement, place_s, bake_s = auto_volume(args.scene, scene, budget, quality)
-        row = {"layout": f"auto max_probes={budget}", "probes": len(placement.positions),
-               "valid": int(((volume.probe_flags & FLAG_VALID) != 0).sum()), "place_seconds": round(place_s, 3),
-               "bake_seconds": None if bake_s is None else round(bake_s, 1), "placement": placement.counts,
-               "figures": score(volume, data, parts, part_names)}
-        result["rows"].append(row)
-        print(_line(row), flush=True)
+    targets = [None] if args.no_lighting else [None, args.target]
+    for target in targets:
+        for budget in (int(b) for b in args.budgets.split(",")):
+            volume, placement, place_s, bake_s = auto_volume(args.scene, scene, budget, quality, target)
+            kind = "auto" if target is None else "lighting"
+            row = {"layout": f"{kind} max_probes={budget}", "probes": len(placement.positions),
+                   "valid": int(((volume.probe_flags & FLAG_VALID) != 0).sum()), "place_seconds": round(place_s, 3),
+                   "bake_seconds": None if bake_s is None else round(bake_s, 1), "placement": placement.counts,
+                   "figures": score(volume, data, parts, part_names)}
+            if placement.lighting is not None:
+                row["lighting"] = placement.lighting
+            result["rows"].append(row)
+            print(_line(row), flush=True)
+    result["probes_for_best_grid_error"] = probes_for_best_grid(result)
+    print(json.dumps(result["probes_for_best_grid_error"]))
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"placement_{args.scene}.json").write_text(json.dumps(result, indent=1) + "\n")
     plot(result, RESULTS / f"placement_{args.scene}.png")
     print(markdown_table(result))
+
+
+KINDS = (("grid", "o-"), ("auto", "s-"), ("lighting", "^-"))
+
+
+def probes_for_best_grid(result: dict, variant: str = "default") -> dict:
+    """The best grid's error and, for each kind of layout, the probes its measured curve needs for that
+    error (log-log interpolation between the two budgets around it; None where the curve never gets
+    there), beside the best grid's own count."""
+    grids = [r for r in result["rows"] if r["layout"].startswith("grid")]
+    best = min(grids, key=lambda r: r["figures"][variant]["nrms"])
+    target = best["figures"][variant]["nrms"]
+    out = {"variant": variant, "best_grid": best["layout"], "error": round(target, 4), "probes": {}}
+    for kind, _ in KINDS:
+        rows = sorted((r for r in result["rows"] if r["layout"].startswith(kind)), key=lambda r: r["probes"])
+        need = None
+        for a, b in zip(rows, rows[1:], strict=False):
+            ea, eb = a["figures"][variant]["nrms"], b["figures"][variant]["nrms"]
+            if ea > target >= eb:
+                f = np.log(ea / target) / np.log(ea / eb)
+                need = int(round(np.exp(np.log(a["probes"]) + f * np.log(b["probes"] / a["probes"]))))
+                break
+        if rows and rows[0]["figures"][variant]["nrms"] <= target:
+            need = rows[0]["probes"]  # at most this many
+        out["probes"][kind] = need
+    return out
 
 
 def _line(row) -> str:
@@ -105,12 +150,15 @@ def _line(row) -> str:
 
 
 def markdown_table(result: dict) -> str:
-    rows = ["| layout | probes | " + " | ".join(f"{v} nrms / leaks" for v in MEASURED) + " | place s | bake s |",
-            "|---|---|" + "---|" * len(MEASURED) + "---|---|"]
+    rows = ["| layout | probes | " + " | ".join(f"{v} nrms / leaks" for v in MEASURED)
+            + " | own estimate before → after | place s | bake s |",
+            "|---|---|" + "---|" * len(MEASURED) + "---|---|---|"]
     for r in result["rows"]:
+        light = r.get("lighting")
+        own = f"{light['error_before']} → {light['error_after']}" if light and light["error_before"] is not None else ""
         rows.append(f"| {r['layout']} | {r['probes']} | " + " | ".join(
             f"{r['figures'][v]['nrms']:.3f} / {r['figures'][v]['leaks']:.3f}" for v in MEASURED)
-            + f" | {r.get('place_seconds', '')} | {r.get('bake_seconds') or ''} |")
+            + f" | {own} | {r.get('place_seconds', '')} | {r.get('bake_seconds') or ''} |")
     return "\n".join(rows)
 
 
@@ -121,7 +169,7 @@ def plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
-    for kind, marker in (("grid", "o-"), ("auto", "s-")):
+    for kind, marker in KINDS:
         rows = [r for r in result["rows"] if r["layout"].startswith(kind)]
         for v in MEASURED:
             ax.plot([r["probes"] for r in rows], [r["figures"][v]["nrms"] for r in rows], marker,
@@ -129,7 +177,7 @@ def plot(result: dict, path: Path) -> None:
     ax.set_xscale("log")
     ax.set_xlabel("probes")
     ax.set_ylabel("normalised RMS luminance error at receivers")
-    ax.set_title(f"{result['scene']}: placement by geometry vs uniform grid")
+    ax.set_title(f"{result['scene']}: placement by geometry and by lighting vs uniform grid")
     ax.legend()
     fig.savefig(path, dpi=120)
 

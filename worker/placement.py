@@ -1,6 +1,7 @@
-"""Automatic probe placement by geometry (docs/placement.md).
+"""Automatic probe placement by geometry and by lighting error (docs/placement.md).
 
-    positions, info = place_by_geometry(scene, AutoParams(...), hand_points)
+    placement = place_by_geometry(scene, AutoParams(...), hand_points)
+    placement = place_by_lighting(scene, AutoParams(..., target_error=e, seed=s), hand_points)
 
 1. A coarse grid of cells no larger than `max_spacing` covers the bounds.
 2. Octree refinement: a cell that a triangle overlaps (exact separating-axis test) is split in eight,
@@ -15,12 +16,19 @@
 
 Everything is integer lattice arithmetic plus fixed rays, so the same scene and parameters give the
 same positions, in the same order (lattice z, then y, then x fastest, as grids are).
+
+By lighting (`place_by_lighting`, when `target_error` is given): the geometric layout, on a share of
+the budget, is baked cheaply; validation points on (and just off) the visible surfaces get irradiance
+traced directly by the bake's integrator; where the volume's E(x, n) (`lightprobes.sampler.sample`)
+disagrees with it by more than both estimates' Monte-Carlo noise, probes are inserted just off the
+surface, pass by pass, until the estimated surface error is under the target or the budget is spent.
+Its random numbers come from `seed` (the bake's), so the same inputs give the same positions.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -35,6 +43,33 @@ DEFAULT_LEVELS = 2
 #: Empty coarse cells this many cells from geometry still get probes on their corners (the air between
 #: surfaces, where light changes too); beyond it the air is "far from every surface".
 NEAR_CELLS = 1
+#: With target_error, the geometric layout gets this share of the budget; lighting passes spend the rest.
+GEOMETRY_SHARE = 0.5
+#: Rays per probe and per validation point of the deciding bake (its noise is accounted for).
+DECISION_RAYS = 256
+#: Validation points: this many per probe of the budget, within [MIN, MAX].
+VALIDATION_PER_PROBE = 2
+MIN_VALIDATION_POINTS, MAX_VALIDATION_POINTS = 256, 4096
+#: Share of the validation points lifted off their surface (uniformly up to min_spacing): the air a
+#: moving object is lit in, not only the walls.
+LIFTED_SHARE = 0.25
+#: Lighting passes after the geometric one; each inserts at most PASS_GROWTH × the probes it has
+#: (at least MIN_PER_PASS), so the error is re-measured before the budget is spent in one place.
+MAX_PASSES = 8
+PASS_GROWTH = 0.25
+MIN_PER_PASS = 8
+#: A validation point asks for a probe only when the volume misses the traced value by more than this
+#: many standard errors of the two estimates together (else it is chasing noise).
+SIGNIFICANCE = 2.0
+#: An inserted probe keeps this share of min_spacing from every other probe.
+SEPARATION = 0.5
+#: Viewpoints (nearest probes) that may see a validation point's side for it to count as visible.
+VIEWPOINTS = 8
+#: Validation rays start this share of the scene's diagonal off their surface.
+SURFACE_OFFSET = 1e-3
+#: Validation points' stream keys start here, so that they never share random numbers with a probe.
+VALIDATION_KEY_BASE = 1 << 40
+
 #: The separating-axis test widens each cell by this share of its size: a triangle lying exactly on a
 #: cell face counts for both cells (kept probes, never lost ones).
 _OVERLAP_SLACK = 1e-9
@@ -43,8 +78,9 @@ _OVERLAP_SLACK = 1e-9
 @dataclass(frozen=True)
 class AutoParams:
     """bounds_min/max: float64 (3,) or None (the scene's bounds); spacings in scene units or None;
-    max_probes: budget of generated probes or None; target_error: placement by lighting error (not yet
-    used: accepted and reported in the warnings)."""
+    max_probes: budget of generated probes or None; target_error: placement by lighting error until
+    the estimated surface error (relative, luminance) is under it; seed: its random numbers (the
+    bake's seed); validation_points (default from the budget) and decision_rays: its cost."""
 
     bounds_min: np.ndarray | None = None
     bounds_max: np.ndarray | None = None
@@ -52,6 +88,9 @@ class AutoParams:
     max_spacing: float | None = None
     max_probes: int | None = None
     target_error: float | None = None
+    seed: int = 0
+    validation_points: int | None = None
+    decision_rays: int = DECISION_RAYS
 
 
 @dataclass
@@ -63,13 +102,14 @@ class Placement:
     cell: np.ndarray
     counts: dict[str, int]
     warnings: list[str]
+    lighting: dict | None = field(default=None)
 
 
 def params_from_spec(auto: dict) -> AutoParams:
     """AutoParams from the HTTP body's `auto` object; LayoutError names the field (``auto.…``)."""
     if not isinstance(auto, dict):
         raise LayoutError("auto", f"expected an object, got {type(auto).__name__}")
-    known = {"bounds", "min_spacing", "max_spacing", "max_probes", "target_error"}
+    known = {"bounds", "min_spacing", "max_spacing", "max_probes", "target_error", "seed"}
     unknown = sorted(set(auto) - known)
     if unknown:
         raise LayoutError(f"auto.{unknown[0]}", f"unknown field (expected {', '.join(sorted(known))})")
@@ -95,7 +135,11 @@ def params_from_spec(auto: dict) -> AutoParams:
         raise LayoutError("auto.max_probes", f"expected a positive integer, got {n!r}")
     if "min_spacing" in values and "max_spacing" in values and values["min_spacing"] > values["max_spacing"]:
         raise LayoutError("auto.min_spacing", "must not be greater than auto.max_spacing")
-    return AutoParams(lo, hi, values.get("min_spacing"), values.get("max_spacing"), n, values.get("target_error"))
+    seed = auto.get("seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63):
+        raise LayoutError("auto.seed", f"expected an integer in [0, 2**63), got {seed!r}")
+    return AutoParams(lo, hi, values.get("min_spacing"), values.get("max_spacing"), n, values.get("target_error"),
+                      seed or 0)
 
 
 def _vector(value, name: str) -> list[float]:
@@ -132,18 +176,10 @@ def place_by_geometry(scene, params: AutoParams, hand_points: np.ndarray | None 
     tri = np.asarray(scene.vertices, np.float64)[np.asarray(scene.faces)]
     if not len(tri):
         raise LayoutError("auto", "the scene has no triangles to place probes around")
-    lo = params.bounds_min if params.bounds_min is not None else np.asarray(scene.bounds[0], np.float64)
-    hi = params.bounds_max if params.bounds_max is not None else np.asarray(scene.bounds[1], np.float64)
-    extent = np.maximum(hi - lo, 1e-9 * max(1.0, float(np.abs(hi - lo).max())))
-    hi = lo + extent
-    max_spacing = params.max_spacing or float(extent.max()) / DEFAULT_COARSE_CELLS
-    min_spacing = params.min_spacing or max_spacing / 2**DEFAULT_LEVELS
-    min_spacing = min(min_spacing, max_spacing)
+    lo, hi, max_spacing, min_spacing = _extent(scene, params)
+    extent = hi - lo
     budget = params.max_probes or DEFAULT_MAX_PROBES
     warnings = []
-    if params.target_error is not None:
-        warnings.append("auto.target_error: placement by lighting error is not implemented yet; "
-                        "probes were placed by geometry only")
 
     # triangles whose box meets the bounds; cells at level L are integer triples at scale 2**L
     inside = np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
@@ -224,6 +260,16 @@ def place_by_geometry(scene, params: AutoParams, hand_points: np.ndarray | None 
         positions, cell = positions[~near], cell[~near]
     counts["placed"] = len(positions)
     return Placement(positions, cell, counts, warnings)
+
+
+def _extent(scene, params: AutoParams):
+    """(lo, hi, max_spacing, min_spacing) of the placement: the bounds (never flat) and the defaults."""
+    lo = params.bounds_min if params.bounds_min is not None else np.asarray(scene.bounds[0], np.float64)
+    hi = params.bounds_max if params.bounds_max is not None else np.asarray(scene.bounds[1], np.float64)
+    extent = np.maximum(hi - lo, 1e-9 * max(1.0, float(np.abs(hi - lo).max())))
+    max_spacing = params.max_spacing or float(extent.max()) / DEFAULT_COARSE_CELLS
+    min_spacing = params.min_spacing or max_spacing / 2**DEFAULT_LEVELS
+    return lo, lo + extent, max_spacing, min(min_spacing, max_spacing)
 
 
 def _near_empty(cells, occupied, coarse) -> np.ndarray:
@@ -319,16 +365,306 @@ def _corners(leaves, lo, size0):
     return positions, cell
 
 
+def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None = None, ctx=None) -> Placement:
+    """Placement by geometry on GEOMETRY_SHARE of the budget, then probes inserted where the volume's
+    surface irradiance disagrees with irradiance traced there (module docstring, docs/placement.md).
 
-def placer(scene, tracer=None):
-    """The `place` callable `lightprobes.layout.layout_from_spec` takes, for `scene`."""
+    ctx: a `worker.integrator.BakeContext` of `scene` (built here when None). Returns the generated
+    probes, the geometric ones in lattice order then the inserted ones in insertion order, with
+    `lighting` = the report of the passes (estimated error before and after, probes per pass, where
+    they went). The same scene, parameters (seed included) and hand points give the same bits.
+    """
+    from lightprobes.sampler import volume_spacing
+    from worker.integrator import BakeContext
+    from worker.quality import PRESETS, Quality
 
-    def place(auto: dict, hand_points: np.ndarray):
-        placement = place_by_geometry(scene, params_from_spec(auto), hand_points, tracer)
+    if params.target_error is None:
+        raise ValueError("params.target_error: placement by lighting needs a target")
+    ctx = BakeContext.from_scene(scene) if ctx is None else ctx
+    budget = params.max_probes or DEFAULT_MAX_PROBES
+    share = replace(params, max_probes=max(1, int(budget * GEOMETRY_SHARE)))
+    geometric = place_by_geometry(scene, share, hand_points, ctx.tracer)
+    lo, hi, _, min_spacing = _extent(scene, params)
+    hand = np.zeros((0, 3)) if hand_points is None else np.asarray(hand_points, np.float64).reshape(-1, 3)
+    production = PRESETS["production"]
+    quality = Quality(rays_per_probe=params.decision_rays, max_bounces=production.max_bounces,
+                      depth_resolution=production.depth_resolution, seed=params.seed)
+    rng = np.random.default_rng([params.seed, 0x706C6163])  # the placement's own stream of the bake seed
+    count = params.validation_points or int(np.clip(VALIDATION_PER_PROBE * budget, MIN_VALIDATION_POINTS,
+                                                    MAX_VALIDATION_POINTS))
+    known = np.concatenate([hand, geometric.positions])  # decision layouts: hand points first, indices stay
+    points, normals, faces = validation_points(ctx.tracer, scene, known, count, lo, hi, min_spacing, rng)
+    report = {"target_error": params.target_error, "validation_points": len(points),
+              "decision_rays": params.decision_rays, "geometry_probes": len(geometric.positions), "passes": []}
+    if not len(points) or not len(known):
+        report.update(error_before=None, error_after=None, inserted=0, met=False)
+        return replace(geometric, lighting=report, counts={**geometric.counts, "inserted": 0}, warnings=[*geometric.warnings, "auto.target_error: no "
+                       "visible surface to validate the lighting on; probes were placed by geometry only"])
+    truth, truth_sigma = _traced_irradiance(ctx, points, normals, quality)
+    guide = np.arange(len(points)) % 2 == 0  # choose probes on half the points, estimate on the other half
+    baker = _DecisionBake(ctx, quality, scene.sha256)
+    names = [m.name for m in scene.materials]
+    material = np.asarray(scene.face_material)
+    inserted = np.zeros((0, 3))
+    by_material: dict[str, int] = {}
+    for pass_index in range(MAX_PASSES + 1):
+        volume = baker.volume(np.concatenate([known, inserted]))
+        d2, noise = _disagreement(volume, points, normals, truth)
+        noise = noise + truth_sigma**2
+        error = _estimate(d2[~guide], noise[~guide], truth[~guide], truth_sigma[~guide])
+        step = {"probes": len(geometric.positions) + len(inserted), "error": round(error, 5), "inserted": 0}
+        report["passes"].append(step)
+        room = budget - step["probes"]
+        if error <= params.target_error or pass_index == MAX_PASSES or room <= 0:
+            break
+        k = min(room, max(MIN_PER_PASS, math.ceil(PASS_GROWTH * step["probes"])))
+        offset = max(DEFAULT_NORMAL_OFFSET, _bias_of_sampler()) * volume_spacing(volume)
+        chosen, at = _insertions(ctx.tracer, np.concatenate([known, inserted]), points[guide], normals[guide],
+                                 d2[guide], noise[guide], k, offset, SEPARATION * min_spacing)
+        if not len(chosen):
+            break
+        step["inserted"] = len(chosen)
+        for f in faces[guide][at]:
+            name = names[material[f]] if names else "default"
+            by_material[name] = by_material.get(name, 0) + 1
+        inserted = np.concatenate([inserted, chosen])
+    before, after = report["passes"][0]["error"], report["passes"][-1]["error"]
+    report.update(error_before=before, error_after=after, inserted=len(inserted),
+                  inserted_by_material=dict(sorted(by_material.items())), met=after <= params.target_error)
+    counts = {**geometric.counts, "inserted": len(inserted), "placed": len(geometric.positions) + len(inserted)}
+    why = "met" if report["met"] else ("budget spent" if counts["placed"] >= budget else "no more places it helps")
+    note = (f"auto: by lighting error, estimated surface error {before:.3g} -> {after:.3g} (target "
+            f"{params.target_error:.3g}, {why}), {len(inserted)} probes inserted in "
+            f"{sum(1 for s in report['passes'] if s['inserted'])} passes over {len(points)} validation points")
+    cell = np.concatenate([geometric.cell, np.full(len(inserted), min_spacing)])
+    return Placement(np.concatenate([geometric.positions, inserted]), cell, counts, [note, *geometric.warnings],
+                     report)
+
+
+#: Inserted probes sit at least this × the volume's spacing off their surface (the sampler's normal bias
+#: moves a surface point that far before it looks probes up: a probe there answers for the point).
+DEFAULT_NORMAL_OFFSET = 0.25
+
+
+def _bias_of_sampler() -> float:
+    from lightprobes.sampler import DEFAULT_BLEND
+
+    return float(DEFAULT_BLEND.normal_bias)
+
+
+def validation_points(tracer, scene, viewpoints: np.ndarray, count: int, lo: np.ndarray, hi: np.ndarray,
+                      lift: float, rng: np.random.Generator):
+    """Points on and just off the visible sides of the non-emissive faces within [lo, hi], by area.
+
+    A side is visible when one of its VIEWPOINTS nearest `viewpoints` (probes, in free air) sees it
+    unoccluded. LIFTED_SHARE of the points move off their side by up to `lift` (half the free distance at
+    most). Returns points float64 (M, 3), that side's unit normals (M, 3) and faces int64 (M,), M ≤ count.
+    """
+    from scipy.spatial import cKDTree
+
+    empty = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    emission = [np.any(np.asarray(m.emission) > 0) for m in scene.materials]
+    emissive = np.asarray(emission, bool)[np.asarray(scene.face_material)] if emission else np.zeros(
+        len(tracer.faces), bool)
+    tri = tracer.vertices[tracer.faces]
+    in_bounds = np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
+    area = np.where(emissive | ~in_bounds, 0.0, tracer.face_areas)
+    if area.sum() <= 0 or not len(viewpoints) or count < 1:
+        return empty
+    tree = cKDTree(viewpoints)
+    k = min(VIEWPOINTS, len(viewpoints))
+    found = []
+    for _round in range(8):  # each round keeps the visible share of its candidates; bounded for closed scenes
+        f = rng.choice(len(area), size=4 * count, p=area / area.sum())
+        u = rng.random((len(f), 2))
+        flip = u.sum(axis=1) > 1
+        u[flip] = 1 - u[flip]
+        t = tri[f]
+        p = t[:, 0] + u[:, :1] * (t[:, 1] - t[:, 0]) + u[:, 1:] * (t[:, 2] - t[:, 0])
+        n = tracer.face_normals[f] * rng.choice([-1.0, 1.0], size=len(f))[:, None]
+        candidate = np.all((p >= lo) & (p <= hi), axis=1)
+        near = tree.query(p, k=k)[1].reshape(len(p), k)
+        seen = np.zeros(len(f), bool)
+        for j in range(k):
+            d = viewpoints[near[:, j]] - p
+            dist = np.linalg.norm(d, axis=1)
+            d /= np.maximum(dist, 1e-300)[:, None]
+            ask = candidate & ~seen & (np.einsum("ij,ij->i", d, n) > 1e-3) & (dist > tracer.epsilon)
+            hidden = tracer.occluded(p[ask] + tracer.epsilon * n[ask], d[ask], dist[ask] - tracer.shadow_shorten)
+            seen[np.flatnonzero(ask)[~hidden]] = True
+        found.append((p[seen], n[seen], f[seen]))
+        if sum(len(x[0]) for x in found) >= count:
+            break
+    points, normals, faces = (np.concatenate(x)[:count] for x in zip(*found, strict=True))
+    if not len(points):
+        return empty
+    height = np.where(rng.random(len(points)) < LIFTED_SHARE, rng.random(len(points)) * lift, 0.0)
+    lifted = np.flatnonzero(height > 0)
+    if len(lifted):
+        free = tracer.intersect(points[lifted] + tracer.epsilon * normals[lifted], normals[lifted]).t
+        height[lifted] = np.minimum(height[lifted], 0.5 * free)
+    return points + height[:, None] * normals, normals, faces.astype(np.int64)
+
+
+def _rms_luminance(sh: np.ndarray) -> np.ndarray:
+    """RMS over the integrator's error normals of the luminance irradiance of radiance SH (P, 9, 3) ->
+    (P,): the scale that turns `trace_probes`' relative error into an absolute one."""
+    from lightprobes.sh import irradiance
+    from worker.integrator import ERROR_NORMALS
+    from worker.lighting import LUMINANCE
+    from worker.sampling import spherical_fibonacci
+
+    e = irradiance(np.asarray(sh, np.float64), spherical_fibonacci(ERROR_NORMALS)) @ LUMINANCE
+    return np.sqrt(np.mean(e**2, axis=1))
+
+
+def _traced_irradiance(ctx, points, normals, quality):
+    """Luminance irradiance E(x, n) traced at the validation points by the bake's integrator and its
+    standard error, float64 (M,) each; each point draws its own random numbers."""
+    from lightprobes.sh import irradiance_paired
+    from worker.integrator import trace_probes
+    from worker.lighting import LUMINANCE
+
+    origin = points + (SURFACE_OFFSET * ctx.tracer.extent) * normals
+    sh, error = trace_probes(ctx, origin, VALIDATION_KEY_BASE + np.arange(len(points)), quality)
+    return irradiance_paired(sh, normals) @ LUMINANCE, error * _rms_luminance(sh)
+
+
+def _disagreement(volume, points, normals, truth):
+    """Squared difference of the volume's luminance E(x, n) from `truth` and the variance of the volume's
+    side of it (its probes' own error, blended with the sampler's weights), (M,) each."""
+    from lightprobes.sampler import sample
+    from worker.lighting import LUMINANCE
+
+    s = sample(volume, points, normals)
+    probe_sigma = np.asarray(volume.probe_error, np.float64) * _rms_luminance(volume.probe_sh)
+    variance = ((s.weights * probe_sigma[s.probes]) ** 2).sum(axis=1)
+    return (s.irradiance @ LUMINANCE - truth) ** 2, variance
+
+
+def _estimate(d2, noise, truth, truth_sigma) -> float:
+    """Surface error with the noise taken out: E(e − t)² = bias² + σ², so mean σ² comes off the mean
+    squared difference, and the truth's own σ² off its mean square (as bench/receivers.py does)."""
+    if not len(d2):
+        return 0.0
+    scale = max(float(np.mean(truth**2) - np.mean(truth_sigma**2)), 1e-300)
+    return float(np.sqrt(max(0.0, float(np.mean(d2) - np.mean(noise))) / scale))
+
+
+def _insertions(tracer, probes, points, normals, d2, noise, k, offset, separation):
+    """Up to k new probes, offset along the normal from the validation points the volume misses most
+    (significantly: beyond SIGNIFICANCE standard errors), each at least `separation` from every probe.
+    Returns positions (K, 3) and the index of the point each serves (K,)."""
+    from scipy.spatial import cKDTree
+
+    from lightprobes.volume import FLAG_VALID
+    from worker.classify import classify_probes
+
+    worth = d2 - SIGNIFICANCE**2 * noise
+    candidate = np.flatnonzero(worth > 0)
+    if not len(candidate):
+        return np.zeros((0, 3)), np.zeros(0, np.int64)
+    order = candidate[np.lexsort((candidate, -(d2 - noise)[candidate]))][: 8 * k]
+    p, n = points[order], normals[order]
+    free = tracer.intersect(p + tracer.epsilon * n, n).t  # never through the wall in front
+    target = p + np.minimum(offset, 0.5 * free)[:, None] * n
+    classified = classify_probes(tracer, target, spacing=np.full(len(target), 2.0 * offset))
+    valid = (classified.flags & FLAG_VALID) != 0
+    target = classified.positions
+    clear = cKDTree(probes).query(target)[0] >= separation
+    chosen: list[int] = []
+    for i in np.flatnonzero(valid & clear):
+        if chosen and np.min(np.linalg.norm(target[chosen] - target[i], axis=1)) < separation:
+            continue
+        chosen.append(int(i))
+        if len(chosen) == k:
+            break
+    return target[chosen].reshape(-1, 3), order[chosen]
+
+
+class _DecisionBake:
+    """The deciding bake of layouts that grow by appending probes: each probe is traced once for its
+    index and position (a probe's result depends on nothing else); depth maps again when their range
+    changes."""
+
+    def __init__(self, ctx, quality, scene_sha256: str):
+        self.ctx, self.quality, self.scene_sha256 = ctx, quality, scene_sha256
+        self.irradiance: dict[tuple, tuple[np.ndarray, float]] = {}
+        self.depth: dict[tuple, np.ndarray] = {}
+
+    def volume(self, positions: np.ndarray):
+        from lightprobes.layout import Layout
+        from lightprobes.volume import FLAG_VALID
+        from worker.tasks import assemble_volume, bake_metadata, depth_batch, irradiance_batch, prepare_probes
+
+        setup = prepare_probes(self.ctx, Layout(np.asarray(positions, np.float64)), self.quality)
+        n, r = len(positions), self.quality.depth_resolution
+        sh, error, depth = np.zeros((n, 9, 3)), np.zeros(n), np.zeros((n, r, r, 2), np.float32)
+        valid = np.flatnonzero((setup.flags & FLAG_VALID) != 0)
+        keys = [(int(i), setup.positions[i].tobytes()) for i in valid]
+        todo = np.array([i for i, key in zip(valid, keys, strict=True) if key not in self.irradiance], np.int64)
+        if len(todo):
+            batch = irradiance_batch(self.ctx, setup.positions[todo], todo, self.quality)
+            for j, i in enumerate(todo):
+                self.irradiance[(int(i), setup.positions[i].tobytes())] = (batch.sh[j], float(batch.error[j]))
+        depth_keys = [(*key, float(setup.depth_max[i])) for i, key in zip(valid, keys, strict=True)]
+        todo = np.array([i for i, key in zip(valid, depth_keys, strict=True) if key not in self.depth], np.int64)
+        if len(todo):
+            maps = depth_batch(self.ctx, setup.positions[todo], todo, setup.depth_max[todo], self.quality).depth
+            for j, i in enumerate(todo):
+                self.depth[(int(i), setup.positions[i].tobytes(), float(setup.depth_max[i]))] = maps[j]
+        for i, key, depth_key in zip(valid, keys, depth_keys, strict=True):
+            sh[i], error[i] = self.irradiance[key]
+            depth[i] = self.depth[depth_key]
+        metadata = bake_metadata(self.scene_sha256, self.quality, created="1970-01-01T00:00:00Z")
+        return assemble_volume(setup, sh, error, depth, metadata)
+
+
+#: Placements by lighting already made in this process (the service places a layout when it is created
+#: and again when its bake starts): (scene sha256, parameters, hand points) -> Placement.
+_LIGHTING_CACHE: dict[tuple, Placement] = {}
+_LIGHTING_CACHE_SIZE = 8
+
+
+def place(scene, params: AutoParams, hand_points: np.ndarray | None = None, tracer=None) -> Placement:
+    """Placement by lighting when `params.target_error` is set, else by geometry."""
+    if params.target_error is None:
+        return place_by_geometry(scene, params, hand_points, tracer)
+    hand = b"" if hand_points is None else np.asarray(hand_points, np.float64).tobytes()
+    key = (scene.sha256, tuple(v.tobytes() if isinstance(v, np.ndarray) else v for v in vars(params).values()),
+           hand)
+    known = _LIGHTING_CACHE.get(key)
+    if known is None:
+        known = place_by_lighting(scene, params, hand_points)
+        while len(_LIGHTING_CACHE) >= _LIGHTING_CACHE_SIZE:
+            _LIGHTING_CACHE.pop(next(iter(_LIGHTING_CACHE)))
+        _LIGHTING_CACHE[key] = known
+    return replace(known, positions=known.positions.copy(), cell=known.cell.copy())
+
+
+class Placer:
+    """The `place` callable `lightprobes.layout.layout_from_spec` takes, for `scene`; after a call,
+    `lighting` holds the report of placement by lighting (None for placement by geometry)."""
+
+    def __init__(self, scene, tracer=None):
+        self.scene, self.tracer = scene, tracer
+        self.lighting: dict | None = None
+
+    def __call__(self, auto: dict, hand_points: np.ndarray):
+        placement = place(self.scene, params_from_spec(auto), hand_points, self.tracer)
+        self.lighting = placement.lighting
         c = placement.counts
         summary = (f"auto: placed {c['placed']} probes by geometry ({c['generated']} octree corners to level "
                    f"{c['levels']}, {c.get('relocated', 0)} moved out of geometry, {c.get('inside', 0)} "
                    f"dropped inside it, {c.get('near_hand_points', 0)} dropped near hand-placed points)")
+        if placement.lighting is not None:
+            summary = (f"auto: placed {c['placed']} probes, {c['placed'] - c['inserted']} by geometry "
+                       f"({c['generated']} octree corners to level {c['levels']}, {c.get('relocated', 0)} moved out "
+                       f"of geometry, {c.get('inside', 0)} dropped inside it, {c.get('near_hand_points', 0)} "
+                       f"dropped near hand-placed points) and {c['inserted']} by lighting error")
         return placement.positions, [summary, *placement.warnings]
 
-    return place
+
+def placer(scene, tracer=None) -> Placer:
+    """The `place` callable for `scene` (see `Placer`)."""
+    return Placer(scene, tracer)
