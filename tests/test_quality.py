@@ -43,8 +43,7 @@ def test_explicit_fields_override_the_preset():
         ({"target_error": "0.1"}, "quality.target_error"),
         ({"seed": -3}, "quality.seed"),
         ({"depth_resolution": 0}, "quality.depth_resolution"),
-        ({"rounds": 1}, "quality.rounds"),
-        ({"rays_per_probe": 4, "rounds": 8}, "quality.rays_per_probe"),
+        ({"rounds": 0}, "quality.rounds"),
         ({"colour": 1}, "quality.colour"),
     ],
 )

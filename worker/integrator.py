@@ -48,7 +48,7 @@ from worker.lighting import (
     punctual_lights,
 )
 from worker.pathkernels import add_unoccluded, gather_hits, probe_light_rays, project_groups, shade_vertices
-from worker.quality import Quality
+from worker.quality import UNKNOWN_ERROR, Quality
 from worker.sampling import (
     discrete_cdf,
     hash_uniforms,
@@ -220,7 +220,7 @@ def trace_probes(
         return np.zeros((0, 9, 3)), np.zeros(0)
 
     keys = probe_keys(quality.seed, probe_indices)
-    total_rounds = quality.rounds
+    total_rounds = quality.traced_rounds
     n = max(1, quality.rays_per_probe // total_rounds)
     rounds_sh = np.zeros((b, total_rounds, 9, 3))
     done = np.zeros(b, dtype=np.int64)
@@ -287,7 +287,8 @@ def _round_error(rounds_sh: np.ndarray, done: np.ndarray) -> np.ndarray:
     # RMS over normals in numerator and denominator: a normal facing away from every light has
     # near-zero irradiance and would make a per-normal ratio meaningless.
     mean_sq = (mean * mean).mean(axis=1)
-    return np.sqrt(np.where(mean_sq > 0, se2.mean(axis=1) / np.where(mean_sq > 0, mean_sq, 1.0), 0.0))
+    error = np.sqrt(np.where(mean_sq > 0, se2.mean(axis=1) / np.where(mean_sq > 0, mean_sq, 1.0), 0.0))
+    return np.where(done >= 2, error, UNKNOWN_ERROR)  # one round has no spread (Quality.traced_rounds)
 
 
 def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality) -> np.ndarray:

@@ -16,6 +16,9 @@ MAX_RAYS_PER_PROBE = 1 << 22
 MAX_BOUNCES = 256
 MAX_ROUNDS = 4096
 MAX_DEPTH_RESOLUTION = 64
+#: `probe_error` of a probe traced in a single round (one ray per probe): no spread to estimate from, so
+#: the error is unknown; 1.0 (100%) says so, stays finite, and is never under a target_error (< 1).
+UNKNOWN_ERROR = 1.0
 
 
 class QualityError(FieldError):
@@ -34,7 +37,8 @@ class Quality:
     min_bounces_rr: paths are never terminated by Russian roulette before this many bounces.
     rounds: the rays are traced in this many independent rounds of rays_per_probe // rounds rays; the
     spread between rounds is the error estimate. With target_error a probe stops after any round from
-    the 8th on once its estimate is under the target.
+    the 8th on once its estimate is under the target. Fewer rays than rounds trace one ray per round
+    (`traced_rounds`); a single round has no spread, and its error estimate is `UNKNOWN_ERROR`.
     """
 
     rays_per_probe: int = 4096
@@ -71,7 +75,7 @@ class Quality:
             "max_bounces": (0, MAX_BOUNCES),
             "depth_resolution": (1, MAX_DEPTH_RESOLUTION),
             "min_bounces_rr": (1, MAX_BOUNCES),
-            "rounds": (2, MAX_ROUNDS),
+            "rounds": (1, MAX_ROUNDS),
             "seed": (0, 2**63 - 1),
         }
         for key, (lo, hi) in ints.items():
@@ -80,17 +84,17 @@ class Quality:
                 raise QualityError(f"quality.{key}", f"must be an integer, got {value!r}")
             if not lo <= value <= hi:
                 raise QualityError(f"quality.{key}", f"must be in [{lo}, {hi}], got {value}")
-        if self.rays_per_probe < self.rounds:
-            raise QualityError(
-                "quality.rays_per_probe",
-                f"must be at least rounds ({self.rounds}), got {self.rays_per_probe}",
-            )
         t = self.target_error
         if t is not None:
             if isinstance(t, bool) or not isinstance(t, int | float):
                 raise QualityError("quality.target_error", f"must be a number or null, got {t!r}")
             if not math.isfinite(t) or not 0 < t < 1:
                 raise QualityError("quality.target_error", f"must be in (0, 1), got {t}")
+
+    @property
+    def traced_rounds(self) -> int:
+        """Rounds actually traced: `rounds`, or one per ray when there are fewer rays than rounds."""
+        return min(self.rounds, self.rays_per_probe)
 
     def to_dict(self) -> dict:
         return asdict(self)
