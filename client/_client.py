@@ -83,7 +83,8 @@ class Client:
                       remove: Sequence[int] | None = None, auto: Mapping[str, Any] | None = None,
                       scene: Scene | str | None = None) -> Layout:
         """A probe layout: `grid={"min", "max", "resolution" or "spacing"}`, explicit points, removals, and
-        `auto={"bounds", "min_spacing", "max_spacing", "max_probes"}` (placement by geometry in `scene`,
+        `auto={"bounds", "min_spacing", "max_spacing", "max_probes", "target_error", "seed"}` (placement by
+        geometry in `scene`, and by lighting error with `target_error`: `Layout.placement` reports it;
         docs/placement.md)."""
         response = self._request("POST", "/v1/layouts", json=_base.layout_body(grid, points, remove, auto, scene))
         return parse(response, Layout)

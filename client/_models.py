@@ -53,6 +53,8 @@ class Layout(_Resource):
     probe_count: int
     tet_count: int
     warnings: list[str] = Field(default_factory=list)
+    #: placement by lighting's report (`auto.target_error`): error before and after, passes, where probes went
+    placement: dict[str, Any] | None = None
 
 
 class Stage(_Resource):

@@ -182,6 +182,9 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="place probes automatically where the scene has geometry (docs/placement.md)")
     bake.add_argument("--max-probes", type=_number(int, "an integer"), metavar="N",
                       help="with --auto: the budget of placed probes (default 4096)")
+    bake.add_argument("--placement-error", type=_number(float, "a number"), metavar="E",
+                      help="with --auto: also place probes where the volume's surface light misses the traced "
+                           "light, until this estimated relative error or the budget (docs/placement.md)")
     bake.add_argument("--preset", choices=PRESETS)
     bake.add_argument("--rays", type=_number(int, "an integer"), help="rays per probe")
     bake.add_argument("--bounces", type=_number(int, "an integer", allow_zero=True), help="maximum bounces")
@@ -322,6 +325,8 @@ def _bake(args: argparse.Namespace) -> int:
     quality = _quality(args)
     if args.max_probes is not None and not args.auto:
         raise UsageError("--max-probes", "only goes with --auto")
+    if args.placement_error is not None and not args.auto:
+        raise UsageError("--placement-error", "only goes with --auto")
     if args.base is not None and args.url is None:
         raise UsageError("--base", "needs --url: the base bake lives on that service")
 
@@ -330,7 +335,12 @@ def _bake(args: argparse.Namespace) -> int:
         for warning in scene.warnings:
             print(f"warning: {warning}", file=sys.stderr)
         if args.auto:
-            layout = client.create_layout(auto={"max_probes": args.max_probes}, scene=scene)
+            layout = client.create_layout(auto={"max_probes": args.max_probes, "target_error": args.placement_error,
+                                                "seed": args.seed if args.placement_error is not None else None},
+                                          scene=scene)
+            if layout.placement is not None:
+                _say(args, f"placement by lighting: estimated surface error {layout.placement['error_before']} -> "
+                           f"{layout.placement['error_after']}, {layout.placement['inserted']} probes inserted")
         elif args.spacing is not None:
             layout = client.create_layout(grid=_grid_over(scene.bounds, args.spacing))
         else:

@@ -29,12 +29,19 @@ def build_layout(spec: LayoutSpec, max_probes: int, prefix: str = "",
     prefix: where the layout sits in the request (`"layout"` inside a bake body), for field names.
     scene_path: scene id -> its stored `Scene.to_bytes()` file (or None when unknown), for `auto`.
     """
+    return build_layout_placed(spec, max_probes, prefix, scene_path)[0]
+
+
+def build_layout_placed(spec: LayoutSpec, max_probes: int, prefix: str = "",
+                        scene_path: Callable[[str], Path | None] | None = None) -> tuple[core.Layout, dict | None]:
+    """`build_layout` and the report of placement by lighting (None without `auto.target_error`)."""
     place = None
     if spec.auto is not None:
         place = _placer(spec, prefix, scene_path)
     try:
-        return core.layout_from_spec(spec.model_dump(mode="json", exclude_none=True), max_probes=max_probes,
-                                     place=place)
+        layout = core.layout_from_spec(spec.model_dump(mode="json", exclude_none=True), max_probes=max_probes,
+                                       place=place)
+        return layout, getattr(place, "lighting", None)
     except core.LayoutError as exc:
         field = f"{prefix}.{exc.field}" if prefix else exc.field
         over = isinstance(exc, core.ProbeLimitError)

@@ -170,14 +170,18 @@ class BoundsSpec(Input):
 
 
 class AutoSpec(Input):
-    """Automatic placement by geometry (docs/placement.md); every field optional, ranges checked by
-    `worker.placement`."""
+    """Automatic placement by geometry, and by lighting error with `target_error` (docs/placement.md);
+    every field optional, ranges checked by `worker.placement`."""
 
     bounds: BoundsSpec | None = Field(default=None, description="default: the scene's bounds")
     min_spacing: Finite | None = Field(default=None, description="finest octree cell (default max_spacing / 4)")
     max_spacing: Finite | None = Field(default=None, description="coarsest cell (default: largest extent / 8)")
     max_probes: int | None = Field(default=None, description="budget of generated probes (default 4096)")
-    target_error: Finite | None = Field(default=None, description="placement by lighting error: not yet used")
+    target_error: Finite | None = Field(
+        default=None, description="insert probes where the volume's surface irradiance misses the traced one, "
+                                  "until this estimated relative surface error or the budget")
+    seed: int | None = Field(default=None, description="placement by lighting's random numbers (default 0; "
+                                                       "inline in a bake: the bake's seed)")
 
 
 class LayoutSpec(Input):
@@ -196,6 +200,9 @@ class LayoutInfo(Output):
     probe_count: int
     tet_count: int
     warnings: list[str]
+    placement: dict[str, Any] | None = Field(
+        default=None, description="placement by lighting's report: estimated surface error before and after, "
+                                  "probes per pass and where they went (docs/placement.md)")
 
 
 # ---- bakes ------------------------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """Automatic placement through a live service: POST /v1/layouts with `auto` and `scene`, `auto` inline in
-a bake, the SDK's `create_layout(auto=..., scene=...)` and the CLI's `--auto --max-probes N`."""
+a bake, the SDK's `create_layout(auto=..., scene=...)` and the CLI's `--auto --max-probes N`; placement by
+lighting error (`auto.target_error`, `--placement-error`) the same ways."""
 
 import os
 import subprocess
@@ -15,7 +16,7 @@ from client import Client
 from lightprobes.volume import read_volume
 from tests.client_support import shared_service
 from worker.loaders import load_scene_file
-from worker.placement import params_from_spec, place_by_geometry
+from worker.placement import params_from_spec, place, place_by_geometry
 
 ROOT = Path(__file__).resolve().parents[1]
 # live service and CLI subprocesses: the slow tier (.ci/run runs it after the default suite)
@@ -84,3 +85,50 @@ def test_the_cli_bakes_with_auto_and_a_probe_budget(service, tmp_path):
          "-o", "x.lpv"], cwd=tmp_path, capture_output=True, text=True, timeout=60,
         env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert misuse.returncode == 2 and "--max-probes" in misuse.stderr
+
+
+LIGHTING = {"max_probes": 150, "target_error": 0.001}
+
+
+def test_a_layout_placed_by_lighting_reports_its_error_and_matches_the_engine(service):
+    with Client(service.url) as client:
+        scene = client.upload_scene(CORNELL)
+        layout = client.create_layout(auto={**LIGHTING, "seed": 2}, scene=scene)
+        again = client.create_layout(auto={**LIGHTING, "seed": 2}, scene=scene)
+    local = place(load_scene_file(CORNELL), params_from_spec({**LIGHTING, "seed": 2}))
+    assert layout.id == again.id and layout.probe_count == again.probe_count == len(local.positions)
+    report = layout.placement
+    assert report == local.lighting and report["inserted"] > 0
+    assert report["error_after"] < report["error_before"] and len(report["passes"]) >= 2
+    assert any("by lighting error" in w for w in layout.warnings)
+    geometric = place(load_scene_file(CORNELL), params_from_spec({"max_probes": 150}))
+    assert geometric.lighting is None and len(geometric.positions) != len(local.positions)
+
+
+def test_auto_by_lighting_inline_in_a_bake_takes_the_bakes_seed(service, tmp_path):
+    with Client(service.url) as client:
+        scene = client.upload_scene(CORNELL)
+        bake = client.bake(scene, {"auto": LIGHTING}, {**QUALITY, "seed": 5})
+        assert bake.wait(progress=False).status.value == "succeeded"
+        volume = read_volume(bake.download_volume(tmp_path / "lit.lpv"))
+    layout = httpx.get(f"{service.url}/v1/layouts/{bake.state.layout}").json()
+    local = place(load_scene_file(CORNELL), params_from_spec({**LIGHTING, "seed": 5}))
+    positions = np.asarray(volume.probe_positions, np.float64)
+    assert len(positions) == len(local.positions) and layout["placement"] == local.lighting
+    distance = cKDTree(local.positions).query(positions)[0]
+    assert np.all(distance <= 0.5 * local.cell.max())
+
+
+def test_the_cli_places_by_lighting_with_placement_error(service, tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "client.cli", "bake", str(CORNELL), "--auto", "--max-probes", "150",
+         "--placement-error", "0.001", "--rays", "64", "--bounces", "1", "--url", service.url, "-o", "lit.lpv"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=240, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert result.returncode == 0, result.stderr
+    assert "placement by lighting: estimated surface error" in result.stderr
+    assert 0 < len(read_volume(tmp_path / "lit.lpv").probe_positions) <= 150
+    misuse = subprocess.run(
+        [sys.executable, "-m", "client.cli", "bake", str(CORNELL), "--spacing", "1", "--placement-error", "0.1",
+         "-o", "x.lpv"], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+        env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert misuse.returncode == 2 and "--placement-error" in misuse.stderr

@@ -113,6 +113,10 @@ async def create_bake(spec: BakeCreate, response: Response, service: ServiceDep,
     else:
         if spec.layout.auto is not None and spec.layout.scene is None:  # placed in the bake's own scene
             spec = spec.model_copy(update={"layout": spec.layout.model_copy(update={"scene": spec.scene})})
+        auto = spec.layout.auto
+        if auto is not None and auto.target_error is not None and auto.seed is None:  # placed with the bake's seed
+            auto = auto.model_copy(update={"seed": quality["seed"]})
+            spec = spec.model_copy(update={"layout": spec.layout.model_copy(update={"auto": auto})})
         info = await run_in_threadpool(store_layout, service, tenant, spec.layout, "layout")
         layout_id, probes = info.id, info.probe_count
     if probes > service.settings.max_probes:

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Response
 from fastapi.concurrency import run_in_threadpool
 
 from service.deps import Service, ServiceDep, Tenant
-from service.layouts import build_layout, layout_id
+from service.layouts import build_layout_placed, layout_id
 from service.models import MAX_JSON_BYTES, LayoutInfo, LayoutSpec
 from service.problems import ProblemError, responses
 
@@ -31,10 +31,11 @@ def store_layout(service: Service, tenant: str, spec: LayoutSpec, prefix: str = 
     known = service.store.layout(lid, tenant)
     if known is not None:
         return LayoutInfo.model_validate(known[1])
-    layout = build_layout(spec, service.settings.max_probes, prefix, lambda sid: scene_file(service, tenant, sid))
+    layout, placement = build_layout_placed(spec, service.settings.max_probes, prefix,
+                                            lambda sid: scene_file(service, tenant, sid))
     mesh = build_mesh(layout)
     info = LayoutInfo(id=lid, probe_count=layout.probe_count, tet_count=int(mesh.vertices.shape[0]),
-                      warnings=list(layout.warnings) + list(getattr(mesh, "warnings", []) or []))
+                      warnings=list(layout.warnings) + list(getattr(mesh, "warnings", []) or []), placement=placement)
     service.store.add_layout(lid, tenant, spec.model_dump(mode="json"), info.model_dump(mode="json"))
     return info
 
