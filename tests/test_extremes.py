@@ -166,6 +166,27 @@ def test_a_million_rays_per_probe_agree_with_the_ground_and_sky_closed_form(tmp_
     assert np.all(m["estimate"] < 1e-4)
 
 
+def test_rays_beyond_one_wavefront_are_traced_in_slices_of_rounds_with_the_same_bits(tmp_path, monkeypatch):
+    """10⁶ rays on one probe exceed a wavefront (2^19 camera rays): the rounds go in slices, so memory
+    stays bounded; the rounds are independent, so the bits are those of one wavefront."""
+    import worker.integrator
+
+    q = Quality(rays_per_probe=4096, max_bounces=2, depth_resolution=DEPTH_R)
+    layout = points([[0, 1, 0], [0, 2, 0]])
+    whole = bake(ground_scene(0.5, 1.0), layout, q).probe_sh
+    monkeypatch.setattr(worker.integrator, "MAX_WAVEFRONT_RAYS", 600)  # 2 rounds of 256 rays a slice
+    wavefronts, trace = [], worker.integrator._trace_rounds
+
+    def recording(ctx, positions, keys, rounds, n, *args, **kwargs):
+        wavefronts.append(len(positions) * len(rounds) * n)
+        return trace(ctx, positions, keys, rounds, n, *args, **kwargs)
+
+    monkeypatch.setattr(worker.integrator, "_trace_rounds", recording)
+    sliced = bake(ground_scene(0.5, 1.0), layout, q).probe_sh
+    assert sliced.tobytes() == whole.tobytes()
+    assert max(wavefronts) <= 600 and sum(wavefronts) == 2 * 4096
+
+
 # --- Rows: bounces 0 and 64; albedo 0 and 0.999 -----------------------------------------------------------
 
 

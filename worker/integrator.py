@@ -294,6 +294,15 @@ def _round_error(rounds_sh: np.ndarray, done: np.ndarray) -> np.ndarray:
 def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality) -> np.ndarray:
     """`_trace_rounds` over slices of the probes, so one wavefront holds at most MAX_WAVEFRONT_RAYS camera
     rays (memory stays bounded whatever the batch; each probe's bits do not depend on its slice)."""
+    if len(rounds) > 1 and len(rounds) * n > MAX_WAVEFRONT_RAYS:
+        # One probe's rounds alone overflow a wavefront (rays_per_probe above 2^19): slices of rounds,
+        # which are independent, so the bits do not change.
+        step = max(1, MAX_WAVEFRONT_RAYS // n)
+        return np.concatenate(
+            [_trace_rounds_chunked(ctx, positions, keys, rounds[j : j + step], n, quality)
+             for j in range(0, len(rounds), step)],
+            axis=1,
+        )
     per_chunk = max(1, MAX_WAVEFRONT_RAYS // (len(rounds) * n))
     parts = [
         _trace_rounds(ctx, positions[i : i + per_chunk], keys[i : i + per_chunk], rounds, n, quality)
