@@ -217,6 +217,10 @@ class QualitySpec(Input):
     depth_resolution: int | None = None
     target_error: Finite | None = Field(default=None, description="adaptive sampling stops below this")
     seed: int | None = None
+    estimator: str | None = Field(default=None, description="path (default) or cache: final gathering on a surface "
+                                                              "irradiance cache, a bake stage of its own (docs/estimators.md)")
+    cache_cell: Finite | None = Field(default=None, description="cache cell edge as a fraction of the probe spacing")
+    cache_points_per_probe: int | None = Field(default=None, description="cache points traced from each valid probe")
 
 
 class BakeCreate(Input):

@@ -43,6 +43,11 @@ CREATE INDEX IF NOT EXISTS events_tenant ON events (tenant, pos);
 STAGE_NAMES = ("prepare", "irradiance", "depth", "assemble")
 
 
+def stage_names(quality: dict[str, Any]) -> tuple[str, ...]:
+    """A bake's stages: the cache estimator adds `cache` after prepare (worker.graph.bake_stages)."""
+    return STAGE_NAMES[:1] + (("cache",) if quality.get("estimator") == "cache" else ()) + STAGE_NAMES[1:]
+
+
 class BakeStatus(StrEnum):
     QUEUED = "queued"
     RUNNING = "running"
@@ -83,7 +88,7 @@ class BakeRow:
         if self.status is BakeStatus.SUCCEEDED:
             return 1.0
         fractions = [min(1.0, s["done"] / s["total"]) if s["total"] else 0.0 for s in self.stages]
-        return sum(fractions) / len(STAGE_NAMES)
+        return sum(fractions) / max(len(self.stages), 1)
 
 
 @dataclass(frozen=True)
@@ -224,7 +229,7 @@ class Store:
             if active >= max_active:
                 raise ConcurrencyLimit(active)
             now = time.time()
-            stages = [{"name": name, "done": 0, "total": 0} for name in STAGE_NAMES]
+            stages = [{"name": name, "done": 0, "total": 0} for name in stage_names(quality)]
             db.execute("INSERT INTO bakes (id, tenant, scene, layout, quality, status, stages, created, "
                        "idempotency_key, request_hash) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                        (bake_id, tenant, scene, layout, json.dumps(quality), BakeStatus.QUEUED.value,

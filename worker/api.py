@@ -43,8 +43,8 @@ def bake(
     quality     : default `production`; validated here
     workers     : processes to bake with: 1 runs here, in this process; more run the job graph
                   (`worker.graph.run_bake`) on a local pool of that many processes
-    on_progress : called as ``on_progress(stage, done, total)`` with stage in prepare, irradiance,
-                  depth, assemble and done/total in probes
+    on_progress : called as ``on_progress(stage, done, total)`` with stage in prepare, (cache, for the
+                  cache estimator,) irradiance, depth, assemble and done/total in probes
     batch_probes: probes per irradiance and depth batch (never changes the result)
     created     : the volume's ``created`` metadata (ISO 8601 UTC); default now. Pin it for byte-identical
                   files.
@@ -74,11 +74,21 @@ def bake(
     setup = prepare_probes(ctx, layout, quality)
     progress("prepare", n, n)
 
+    cache = None
+    if quality.estimator == "cache":  # the graph's cache stage, in one call (worker.cache)
+        from lightprobes.volume import FLAG_VALID
+        from worker.cache import build_cache
+
+        valid = (setup.flags & FLAG_VALID) != 0
+        progress("cache", 0, int(valid.sum()))
+        cache = build_cache(ctx, setup.positions, valid, quality, batch_probes)
+        progress("cache", int(valid.sum()), int(valid.sum()))
+
     sh, error = np.zeros((n, 9, 3)), np.zeros(n)
     progress("irradiance", 0, n)
     for a in range(0, n, batch_probes):
         b = min(n, a + batch_probes)
-        irr = irradiance_batch(ctx, setup.positions[a:b], np.arange(a, b), quality)
+        irr = irradiance_batch(ctx, setup.positions[a:b], np.arange(a, b), quality, cache)
         sh[a:b], error[a:b] = irr.sh, irr.error
         progress("irradiance", b, n)
 

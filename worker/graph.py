@@ -50,6 +50,8 @@ from worker.quality import Quality
 from worker.store import BatchStore, gaps
 
 STAGES = ("prepare", "irradiance", "depth", "assemble")
+#: The stage the `cache` estimator adds between prepare and irradiance (worker.cache).
+CACHE_STAGE = "cache"
 EVENT_KINDS = ("stage_started", "progress", "stage_done", "succeeded", "failed", "cancelled")
 
 #: Bumped when stored batch results change meaning, so older ones are not resumed from.
@@ -83,7 +85,8 @@ class BaseBake:
 
 @dataclass(frozen=True)
 class Event:
-    """kind: one of EVENT_KINDS; stage: one of STAGES (None for a bake-level event); done/total in probes."""
+    """kind: one of EVENT_KINDS; stage: one of `bake_stages(quality)` (None for a bake-level event);
+    done/total in probes."""
 
     kind: str
     stage: str | None
@@ -137,6 +140,7 @@ class BakeTasks:
     irradiance(context, positions, probe_indices, quality) -> obj  .sh (B,9,3) f64, .error (B,) f64, .rays_traced
     depth(context, positions, probe_indices, depth_max, quality)   .depth (B,R,R,2) f32, .rays_traced
     assemble(setup, sh, error, depth, metadata) -> Volume
+    cache(context, positions, probe_indices, quality, grid) -> dict  keys, radiance, rays_traced (estimator "cache")
     """
 
     build_context: Callable[[bytes], Any]
@@ -144,6 +148,7 @@ class BakeTasks:
     irradiance: Callable
     depth: Callable
     assemble: Callable
+    cache: Callable | None = None
 
 
 def default_tasks() -> BakeTasks:
@@ -151,7 +156,13 @@ def default_tasks() -> BakeTasks:
     from worker import tasks
 
     return BakeTasks(_build_bake_context, tasks.prepare_probes, tasks.irradiance_batch, tasks.depth_batch,
-                     tasks.assemble_volume)
+                     tasks.assemble_volume, tasks.cache_batch)
+
+
+def bake_stages(quality: Quality) -> tuple[str, ...]:
+    """The stages a bake of `quality` runs, in order: STAGES, with `cache` after prepare for the cache
+    estimator (an added stage: the others keep their names and meaning)."""
+    return STAGES[:1] + ((CACHE_STAGE,) if quality.estimator == "cache" else ()) + STAGES[1:]
 
 
 def _build_bake_context(payload: bytes):
@@ -212,14 +223,25 @@ def _pieces(n: int, step: int):
         yield slice(a, min(n, a + step))
 
 
-def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, quality) -> dict[str, np.ndarray]:
+def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, quality, cache=None) -> dict[str, np.ndarray]:
     sh, error, rays = [], [], 0
+    extra = () if cache is None else (cache,)  # only the cache estimator passes one
     for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // quality.rays_per_probe)):
-        r = tasks.irradiance(context, positions[piece], probe_indices[piece], quality)
+        r = tasks.irradiance(context, positions[piece], probe_indices[piece], quality, *extra)
         sh.append(np.asarray(r.sh, np.float64))
         error.append(np.asarray(r.error, np.float64))
         rays += int(r.rays_traced)
     return {"sh": np.concatenate(sh), "error": np.concatenate(error), "rays_traced": np.int64(rays)}
+
+
+def _cache_task(context, tasks: BakeTasks, positions, probe_indices, quality, grid) -> dict[str, np.ndarray]:
+    keys, radiance, rays = [], [], 0
+    for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // quality.cache_points_per_probe)):
+        r = tasks.cache(context, positions[piece], probe_indices[piece], quality, grid)
+        keys.append(np.asarray(r["keys"], np.int64))
+        radiance.append(np.asarray(r["radiance"], np.float64).reshape(-1, 3))
+        rays += int(r["rays_traced"])
+    return {"keys": np.concatenate(keys), "radiance": np.concatenate(radiance), "rays_traced": np.int64(rays)}
 
 
 def _depth_task(context, tasks: BakeTasks, positions, probe_indices, depth_max, quality) -> dict[str, np.ndarray]:
@@ -315,6 +337,7 @@ class _Bake:
         self.in_flight: dict[Future, tuple[int, int, int]] = {}
         self.retries = 0
         self.task_seconds = {"irradiance": 0.0, "depth": 0.0}  # this run's, summed over batches
+        self.cache = None  # worker.cache.SurfaceCache of the cache estimator
         self.volume_sha256 = None
         self.report = None
         with open(request.scene_path, "rb") as f:
@@ -356,8 +379,12 @@ class _Bake:
         depth_max = np.asarray(setup.depth_max, np.float64)
         quality = self.request.quality
 
+        if quality.estimator == "cache":
+            self.cache = self.surface_cache(setup, timings)
+
         def irradiance_args(a, b):
-            return (_irradiance_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality)
+            extra = () if self.cache is None else (self.cache,)
+            return (_irradiance_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, *extra)
 
         def depth_args(a, b):
             return (_depth_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), depth_max[a:b],
@@ -425,6 +452,36 @@ class _Bake:
         return {"irradiance": {"sh": np.asarray(volume.probe_sh)[irr[irr >= 0]],
                                "error": np.asarray(volume.probe_error)[irr[irr >= 0]]},
                 "depth": {"depth": np.asarray(volume.probe_depth)[dep[dep >= 0]]}}
+
+    # -- the surface cache (estimator "cache", worker.cache) ----------------------------------------------
+
+    def surface_cache(self, setup, timings: dict):
+        """The cache stage: batches by probe over the valid probes, then one reduction in probe order (the
+        same bits for any split), stored so a resume reads it back."""
+        from worker.cache import cache_grid, reduce_cache
+
+        quality = self.request.quality
+        positions = np.asarray(setup.positions, np.float64)
+        valid = (np.asarray(setup.flags) & FLAG_VALID) != 0
+        grid = cache_grid(positions[valid], quality.cache_cell)
+        self.task_seconds[CACHE_STAGE] = 0.0
+        self.enter(CACHE_STAGE, int(valid.sum()))
+        t0 = time.perf_counter()
+
+        def cache_args(a, b):
+            return (_cache_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, grid)
+
+        if self.batched(CACHE_STAGE, cache_args, ~valid):
+            timings[CACHE_STAGE] = timings.get(CACHE_STAGE, 0.0) + time.perf_counter() - t0
+            self.store.put_object("timings", timings)
+        cache = self.store.get_object("cache")
+        if cache is None:
+            _, batches = self.store.covered(CACHE_STAGE, self.total)
+            parts = [self.store.load_batch(b) for b in sorted(batches, key=lambda b: b.start)]
+            cache = reduce_cache(grid, parts)
+            self.store.put_object("cache", cache)
+        self.finish_stage()
+        return cache
 
     # -- running tasks ---------------------------------------------------------------------------------
 
@@ -576,8 +633,11 @@ class _Bake:
         write_atomic(textures_dir / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True).encode())
 
         timings = {**timings, "assemble": time.perf_counter() - t0}
-        self.report = build_report(volume, setup, timings, irr_rays + dep_rays, self.executor.workers,
+        cache_rays = 0 if self.cache is None else self.cache.rays_traced
+        self.report = build_report(volume, setup, timings, irr_rays + dep_rays + cache_rays, self.executor.workers,
                                    self.retries, self.task_seconds)
+        if self.cache is not None:
+            self.report["cache"] = self.cache.summary()
         if self.request.base is not None:
             self.report["incremental"] = {
                 "base": self.request.base.bake_id,
@@ -612,7 +672,8 @@ def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: i
         },
         "classification": {k: int(v) for k, v in counts.items()},
         "error": stats,
-        "stage_seconds": {s: round(float(stage_seconds.get(s, 0.0)), 6) for s in STAGES},
+        "stage_seconds": {s: round(float(stage_seconds.get(s, 0.0)), 6)
+                          for s in STAGES[:1] + ((CACHE_STAGE,) if CACHE_STAGE in stage_seconds else ()) + STAGES[1:]},
         "task_seconds": {s: round(float(v), 6) for s, v in task_seconds.items()},
         "rays_traced": batch_rays + int(setup.rays_traced),
         "workers": int(workers),

@@ -197,13 +197,15 @@ class BakeContext:
 
 
 def trace_probes(
-    ctx: BakeContext, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality
+    ctx: BakeContext, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality, cache=None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Radiance SH and irradiance error estimate of a batch of probes.
 
     positions     : float (B, 3) world positions
     probe_indices : int (B,) the probes' indices in the layout (they seed each probe's random numbers)
-    quality       : rays, bounces, rounds, target error, seed
+    quality       : rays, bounces, rounds, target error, seed, estimator
+    cache         : the bake's `worker.cache.SurfaceCache`, required by (and only read for) the `cache`
+                    estimator; its own error is added to the estimate (`worker.cache.cache_error_sq`)
     Returns sh float64 (B, 9, 3) (DESIGN §2: c_i = ∫ L Y_i dω, meep order) and error float64 (B,), the
     estimated relative standard error of the probe's irradiance over `ERROR_NORMALS` normals.
     """
@@ -218,6 +220,12 @@ def trace_probes(
     b = positions.shape[0]
     if b == 0:
         return np.zeros((0, 9, 3)), np.zeros(0)
+    if quality.estimator != "cache":
+        cache = None
+    elif cache is None:
+        raise ValueError("cache: the cache estimator needs the bake's surface cache (worker.cache.build_cache)")
+    sens = [] if cache is not None else None
+    probes = np.arange(b)
 
     keys = probe_keys(quality.seed, probe_indices)
     total_rounds = quality.traced_rounds
@@ -226,11 +234,13 @@ def trace_probes(
     done = np.zeros(b, dtype=np.int64)
 
     if quality.target_error is None:
-        rounds_sh[:] = _trace_rounds_chunked(ctx, positions, keys, np.arange(total_rounds), n, quality)
+        rounds_sh[:] = _trace_rounds_chunked(ctx, positions, keys, np.arange(total_rounds), n, quality, cache, sens,
+                                             probes)
         done[:] = total_rounds
     else:
         first = min(MIN_ROUNDS, total_rounds)
-        rounds_sh[:, :first] = _trace_rounds_chunked(ctx, positions, keys, np.arange(first), n, quality)
+        rounds_sh[:, :first] = _trace_rounds_chunked(ctx, positions, keys, np.arange(first), n, quality, cache, sens,
+                                                     probes)
         done[:] = first
         # Every live probe has done the same number of rounds, so the schedule depends on the probe alone.
         for _step in range(total_rounds):
@@ -241,13 +251,18 @@ def trace_probes(
             start = int(done[live[0]])
             stop = min(total_rounds, start + max(1, start // 4))
             rounds_sh[live, start:stop] = _trace_rounds_chunked(
-                ctx, positions[live], keys[live], np.arange(start, stop), n, quality
+                ctx, positions[live], keys[live], np.arange(start, stop), n, quality, cache, sens, probes[live]
             )
             done[live] = stop
 
     mask = np.arange(total_rounds)[None, :] < done[:, None]
     sh = (rounds_sh * mask[:, :, None, None]).sum(axis=1) / done[:, None, None]
-    error = _round_error(rounds_sh, done)
+    extra = None
+    if cache is not None:
+        from worker.cache import cache_error_sq
+
+        extra = cache_error_sq(cache, sens, done, _ERROR_MATRIX)
+    error = _round_error(rounds_sh, done, extra)
     if ctx.exposure_scale != 1.0:
         sh *= ctx.exposure_scale
     if not (np.isfinite(sh).all() and np.isfinite(error).all()):
@@ -273,10 +288,11 @@ def _error_matrix() -> np.ndarray:
 _ERROR_MATRIX = _error_matrix()
 
 
-def _round_error(rounds_sh: np.ndarray, done: np.ndarray) -> np.ndarray:
+def _round_error(rounds_sh: np.ndarray, done: np.ndarray, extra_se2: np.ndarray | None = None) -> np.ndarray:
     """Relative standard error of the mean irradiance (luminance) over the error normals, from the
     spread of the first done[p] rounds of each probe: RMS standard error / RMS irradiance.
-    rounds_sh (B, R, 9, 3) → (B,)."""
+    rounds_sh (B, R, 9, 3) → (B,). `extra_se2` (B,): a squared error the rounds share (the surface
+    cache's), as a mean over the normals, added to theirs."""
     # Two plain contractions: a three-operand einsum takes a slow generic path.
     e = np.einsum("bri,im->brm", np.einsum("bric,c->bri", rounds_sh, LUMINANCE), _ERROR_MATRIX)  # (B, R, M)
     mask = (np.arange(e.shape[1])[None, :] < done[:, None])[:, :, None]
@@ -287,34 +303,39 @@ def _round_error(rounds_sh: np.ndarray, done: np.ndarray) -> np.ndarray:
     # RMS over normals in numerator and denominator: a normal facing away from every light has
     # near-zero irradiance and would make a per-normal ratio meaningless.
     mean_sq = (mean * mean).mean(axis=1)
-    error = np.sqrt(np.where(mean_sq > 0, se2.mean(axis=1) / np.where(mean_sq > 0, mean_sq, 1.0), 0.0))
+    se2 = se2.mean(axis=1) + (0.0 if extra_se2 is None else extra_se2)
+    error = np.sqrt(np.where(mean_sq > 0, se2 / np.where(mean_sq > 0, mean_sq, 1.0), 0.0))
     return np.where(done >= 2, error, UNKNOWN_ERROR)  # one round has no spread (Quality.traced_rounds)
 
 
-def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality) -> np.ndarray:
+def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality, cache=None, sens=None, probes=None) -> np.ndarray:
     """`_trace_rounds` over slices of the probes, so one wavefront holds at most MAX_WAVEFRONT_RAYS camera
-    rays (memory stays bounded whatever the batch; each probe's bits do not depend on its slice)."""
+    rays (memory stays bounded whatever the batch; each probe's bits do not depend on its slice). With a
+    surface cache, each slice's sensitivities to it go to `sens`, by index into `probes` (B,)."""
     if len(rounds) > 1 and len(rounds) * n > MAX_WAVEFRONT_RAYS:
         # One probe's rounds alone overflow a wavefront (rays_per_probe above 2^19): slices of rounds,
         # which are independent, so the bits do not change.
         step = max(1, MAX_WAVEFRONT_RAYS // n)
         return np.concatenate(
-            [_trace_rounds_chunked(ctx, positions, keys, rounds[j : j + step], n, quality)
+            [_trace_rounds_chunked(ctx, positions, keys, rounds[j : j + step], n, quality, cache, sens, probes)
              for j in range(0, len(rounds), step)],
             axis=1,
         )
     per_chunk = max(1, MAX_WAVEFRONT_RAYS // (len(rounds) * n))
-    parts = [
-        _trace_rounds(ctx, positions[i : i + per_chunk], keys[i : i + per_chunk], rounds, n, quality)
-        for i in range(0, len(positions), per_chunk)
-    ]
+    parts = []
+    for i in range(0, len(positions), per_chunk):
+        sl = slice(i, i + per_chunk)
+        parts.append(_trace_rounds(ctx, positions[sl], keys[sl], rounds, n, quality, cache, sens,
+                                   None if probes is None else probes[sl]))
     return np.concatenate(parts, axis=0)
 
 
 def _trace_rounds(
-    ctx: BakeContext, positions: np.ndarray, keys: np.ndarray, rounds: np.ndarray, n: int, quality: Quality
+    ctx: BakeContext, positions: np.ndarray, keys: np.ndarray, rounds: np.ndarray, n: int, quality: Quality,
+    cache=None, sens=None, probes=None,
 ) -> np.ndarray:
-    """SH estimates (B, len(rounds), 9, 3) of the given rounds (each n camera rays) for B probes."""
+    """SH estimates (B, len(rounds), 9, 3) of the given rounds (each n camera rays) for B probes; with a
+    surface cache, (probe, cell, ∂sh/∂C) of the cached hits are appended to `sens` (probe from `probes`)."""
     b, r = positions.shape[0], len(rounds)
     q = b * r  # (probe, round) groups, probe-major
     group_probe = np.repeat(np.arange(b), r)
@@ -346,6 +367,7 @@ def _trace_rounds(
             direct_power = ctx.emitters.power_pmf * ctx.emitters.direct
             probe_pmf = (direct_power / direct_power.sum())[None, :]
 
+    cached = []
     radiance = _trace_paths(
         ctx,
         positions[group_probe][ray_group],
@@ -358,7 +380,13 @@ def _trace_rounds(
         m,
         m_sky,
         quality,
+        cache,
+        cached,
     )  # (q·n, 3)
+    if cache is not None:
+        from worker.cache import cache_sensitivity
+
+        sens.append(cache_sensitivity(dirs, probes[group_probe[ray_group]], cached, n_pdf))
     sh += project_groups(dirs, radiance, q, n) / n_pdf
 
     if m:
@@ -464,11 +492,13 @@ def _vertex_sky_samples(
     radiance[ray[ok]] += value
 
 
-def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n_pdf, m, m_sky, quality):
+def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n_pdf, m, m_sky, quality,
+                 cache=None, cached=None):
     """Radiance (N, 3) arriving along each camera ray, direct emission MIS-weighted against the probe's
     light samples (m per n camera rays; n_pdf = n · p_dir). The per-ray work of each bounce runs in
-    `worker.pathkernels`; this loop owns the wavefront and the embree calls."""
-    tracer, em, pl, dl = ctx.tracer, ctx.emitters, ctx.punctual, ctx.directional
+    `worker.pathkernels`; this loop owns the wavefront and the embree calls. With a surface `cache`,
+    first vertices in its cells end there (`worker.cache.final_gather`, which appends to `cached`)."""
+    tracer = ctx.tracer
     total = origins.shape[0]
     radiance = np.zeros((total, 3))
     tables = ctx.kernel_tables
@@ -482,16 +512,34 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n
     pdf = np.zeros(total)
     state = _gather(ctx, tables, ray, d32, beta, pdf, tracer.intersect_prepared(o32, d32), True,
                     pmf, ray_row, n_pdf, m, m_sky, radiance)  # fmt: skip
+    if cache is not None and quality.max_bounces > 0:
+        from worker.cache import final_gather
 
+        # the cache estimator: first vertices in a usable cell end on the cached value (worker.cache)
+        state = final_gather(ctx, cache, state, radiance, ray_key, ray_counter, quality, cached)
+    _continue_paths(ctx, tables, state, radiance, ray_key, ray_counter, pmf, ray_row, n_pdf, m, m_sky, quality)
+    return radiance
+
+
+def _continue_paths(ctx, tables, state, radiance, ray_key, ray_counter, pmf, ray_row, n_pdf, m, m_sky, quality,
+                    first_albedo=None, first_shade=None):
+    """The bounce loop from the vertices `state` (bounce 1 first): next-event estimation, roulette and
+    continuation, adding into radiance. `first_albedo` (k, 3) and `first_shade` (a `shade` table) replace
+    the first vertices' albedo and light tables (the surface cache's build, `worker.cache`)."""
+    tracer, em, pl, dl = ctx.tracer, ctx.emitters, ctx.punctual, ctx.directional
     n_shadow = pl.count + dl.count + (1 if em.count else 0)
     for bounce in range(1, quality.max_bounces + 1):
         ray, point, shade_n, geo_n, face, beta = state
         k = len(ray)
         if k == 0:
             break
-        albedo = ctx.face_albedo[face]
-        if ctx.surface is not None:  # textured faces: the texel under the hit, not the texture's mean
-            albedo = ctx.surface.modulate(face, point, albedo)
+        if bounce == 1 and first_albedo is not None:
+            albedo = first_albedo
+        else:
+            albedo = ctx.face_albedo[face]
+            if ctx.surface is not None:  # textured faces: the texel under the hit, not the texture's mean
+                albedo = ctx.surface.modulate(face, point, albedo)
+        shade = first_shade if bounce == 1 and first_shade is not None else tables["shade"]
         c_o = np.empty((k, 3), np.float32)
         c_d = np.empty((k, 3), np.float32)
         c_beta = np.empty((k, 3))
@@ -510,7 +558,7 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n
             s_ray = np.empty(kk * n_shadow, np.int64)
             ns, nck = shade_vertices(
                 ray[sl], point[sl], shade_n[sl], geo_n[sl], face[sl], albedo[sl], beta[sl], ray_key, ray_counter,
-                _S_BOUNCE + bounce, bounce >= quality.min_bounces_rr, *tables["shade"], tracer.shift,
+                _S_BOUNCE + bounce, bounce >= quality.min_bounces_rr, *shade, tracer.shift,
                 tracer.epsilon, tracer.shadow_shorten, s_o, s_d, s_t, s_c, s_ray,
                 c_o[nc:], c_d[nc:], c_beta[nc:], c_pdf[nc:], c_ray[nc:],
             )  # fmt: skip
@@ -527,7 +575,6 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n
         c_o, c_d = c_o[:nc], c_d[:nc]
         state = _gather(ctx, tables, c_ray[:nc], c_d, c_beta[:nc], c_pdf[:nc],
                         tracer.intersect_prepared(c_o, c_d), False, pmf, ray_row, n_pdf, m, m_sky, radiance)  # fmt: skip
-    return radiance
 
 
 def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_row, n_pdf, m, m_sky, radiance):

@@ -16,6 +16,11 @@ MAX_RAYS_PER_PROBE = 1 << 22
 MAX_BOUNCES = 256
 MAX_ROUNDS = 4096
 MAX_DEPTH_RESOLUTION = 64
+#: How each probe's light is estimated (docs/estimators.md): the path tracer, or final gathering on a
+#: surface irradiance cache built by the bake's `cache` stage.
+ESTIMATORS = ("path", "cache")
+MAX_CACHE_POINTS_PER_PROBE = 1 << 16
+MAX_CACHE_CELL = 16.0
 #: `probe_error` of a probe traced in a single round (one ray per probe): no spread to estimate from, so
 #: the error is unknown; 1.0 (100%) says so, stays finite, and is never under a target_error (< 1).
 UNKNOWN_ERROR = 1.0
@@ -39,6 +44,10 @@ class Quality:
     spread between rounds is the error estimate. With target_error a probe stops after any round from
     the 8th on once its estimate is under the target. Fewer rays than rounds trace one ray per round
     (`traced_rounds`); a single round has no spread, and its error estimate is `UNKNOWN_ERROR`.
+    estimator: "path" (the path tracer) or "cache" (a first pass caches the non-delta irradiance on the
+    surfaces the probes see; camera rays end on it at their first hit: `worker.cache`).
+    cache_cell: the cache's cell edge as a fraction of the probes' median spacing.
+    cache_points_per_probe: cache points (one path each) traced from every valid probe.
     """
 
     rays_per_probe: int = 4096
@@ -48,6 +57,9 @@ class Quality:
     seed: int = 0
     min_bounces_rr: int = 5
     rounds: int = 16
+    estimator: str = "path"
+    cache_cell: float = 1 / 3
+    cache_points_per_probe: int = 256
 
     @classmethod
     def from_request(cls, preset: str | None = None, **overrides) -> Quality:
@@ -77,6 +89,7 @@ class Quality:
             "min_bounces_rr": (1, MAX_BOUNCES),
             "rounds": (1, MAX_ROUNDS),
             "seed": (0, 2**63 - 1),
+            "cache_points_per_probe": (1, MAX_CACHE_POINTS_PER_PROBE),
         }
         for key, (lo, hi) in ints.items():
             value = getattr(self, key)
@@ -84,6 +97,17 @@ class Quality:
                 raise QualityError(f"quality.{key}", f"must be an integer, got {value!r}")
             if not lo <= value <= hi:
                 raise QualityError(f"quality.{key}", f"must be in [{lo}, {hi}], got {value}")
+        if not isinstance(self.estimator, str) or self.estimator not in ESTIMATORS:
+            raise QualityError(
+                "quality.estimator", f"unknown estimator {self.estimator!r}; choose one of {list(ESTIMATORS)}"
+            )
+        c = self.cache_cell
+        if isinstance(c, bool) or not isinstance(c, int | float):
+            raise QualityError("quality.cache_cell", f"must be a number, got {c!r}")
+        if not math.isfinite(c) or not 0 < c <= MAX_CACHE_CELL:
+            raise QualityError(
+                "quality.cache_cell", f"must be in (0, {MAX_CACHE_CELL:g}] (a fraction of the probe spacing), got {c}"
+            )
         t = self.target_error
         if t is not None:
             if isinstance(t, bool) or not isinstance(t, int | float):

@@ -1,7 +1,8 @@
 """The pure, deterministic functions a bake is made of (DESIGN §6; contracts in docs/architecture.md).
 
     setup  = prepare_probes(ctx, layout, quality)
-    irr    = irradiance_batch(ctx, positions, probe_indices, quality)
+    pts    = cache_batch(ctx, positions, probe_indices, quality, grid)   # estimator "cache" only
+    irr    = irradiance_batch(ctx, positions, probe_indices, quality, cache=None)
     dep    = depth_batch(ctx, positions, probe_indices, depth_max, quality)
     volume = assemble_volume(setup, sh, error, depth, metadata)
 
@@ -125,16 +126,25 @@ def _mesh(layout: Layout, positions: np.ndarray, valid: np.ndarray) -> TetMesh:
 
 
 def irradiance_batch(
-    ctx, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality
+    ctx, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality, cache=None
 ) -> IrradianceBatch:
-    """Path-trace a batch of probes into radiance SH and their error estimates."""
+    """Path-trace a batch of probes into radiance SH and their error estimates (with the bake's surface
+    cache for the `cache` estimator: `worker.cache`)."""
     from worker.integrator import trace_probes
 
     start = ctx.tracer.rays_traced
-    sh, error = trace_probes(ctx, np.asarray(positions, np.float64), np.asarray(probe_indices), quality)
+    sh, error = trace_probes(ctx, np.asarray(positions, np.float64), np.asarray(probe_indices), quality, cache)
     return IrradianceBatch(
         np.asarray(sh, np.float64), np.asarray(error, np.float64), ctx.tracer.rays_traced - start
     )
+
+
+def cache_batch(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality, grid) -> dict:
+    """One batch of the `cache` stage: the surface points these probes see and their irradiance
+    estimates (`worker.cache.cache_points`: keys, radiance, rays_traced)."""
+    from worker.cache import cache_points
+
+    return cache_points(ctx, np.asarray(positions, np.float64), np.asarray(probe_indices), quality, grid)
 
 
 def depth_batch(

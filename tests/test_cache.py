@@ -1,0 +1,147 @@
+"""The surface-cache estimator (`quality.estimator = "cache"`, worker.cache): validation, analytic
+scenes, its error estimate counting the cache's own noise, determinism in and out of the job graph."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from probe_scenes import room_scene
+from test_integrator import closed_box, plane
+
+from lightprobes.layout import grid
+from lightprobes.sh import Y00, irradiance
+from worker.cache import build_cache, cache_grid
+from worker.integrator import ERROR_NORMALS, BakeContext, trace_probes
+from worker.quality import Quality, QualityError
+from worker.sampling import spherical_fibonacci
+from worker.scene import DirectionalLight
+
+CACHE = Quality(rays_per_probe=512, rounds=8, estimator="cache", cache_points_per_probe=64)
+
+
+@pytest.mark.parametrize(
+    "fields, field",
+    [
+        ({"estimator": "photons"}, "quality.estimator"),
+        ({"estimator": 1}, "quality.estimator"),
+        ({"cache_cell": 0}, "quality.cache_cell"),
+        ({"cache_cell": float("nan")}, "quality.cache_cell"),
+        ({"cache_cell": "0.3"}, "quality.cache_cell"),
+        ({"cache_points_per_probe": 0}, "quality.cache_points_per_probe"),
+    ],
+)
+def test_estimator_fields_are_validated_with_the_field_named(fields, field):
+    with pytest.raises(QualityError) as info:
+        Quality.from_request(**fields)
+    assert info.value.field == field
+
+
+def test_the_path_tracer_stays_the_default_and_the_cache_estimator_needs_a_cache():
+    assert Quality().estimator == "path"
+    ctx = BakeContext.from_scene(closed_box(1.0, 0.5, 1.0))
+    with pytest.raises(ValueError, match="cache"):
+        trace_probes(ctx, np.zeros((1, 3)), np.arange(1), CACHE)
+
+
+def _bake(ctx, positions, quality, batch_probes=64):
+    valid = np.ones(len(positions), bool)
+    cache = build_cache(ctx, positions, valid, quality, batch_probes)
+    return trace_probes(ctx, positions, np.arange(len(positions)), quality, cache), cache
+
+
+def test_white_furnace_gives_le_over_one_minus_albedo_and_counts_the_cache_noise():
+    a, le = 0.5, 1.0
+    ctx = BakeContext.from_scene(closed_box(1.0, a, le))
+    positions = np.random.default_rng(4).uniform(-0.7, 0.7, (24, 3))
+    quality = replace(CACHE, max_bounces=200, cache_points_per_probe=48, cache_cell=1.5)
+    (sh, error), cache = _bake(ctx, positions, quality)
+    assert cache.summary()["cells_used"] > 0.5 * cache.summary()["cells"]
+    # the error estimate is of irradiance over normals (worker.integrator.ERROR_NORMALS): compare it with that
+    e = irradiance(sh, spherical_fibonacci(ERROR_NORMALS))[:, :, 0]
+    truth = np.pi * le / (1 - a)
+    true_error = np.sqrt(((e - truth) ** 2).mean(1)) / truth
+    # most hits end on cached cells, whose noise the rounds share: without it the estimate would be far too low
+    ratio = float(np.mean((true_error / error) ** 2))
+    assert 0.4 < ratio < 2.0, (true_error, error)
+
+
+def test_a_sunlit_plane_seen_from_above_takes_the_sun_at_each_hit_never_from_the_cache():
+    # black sky, one sun baked "indirect": the plane's radiance is ρ E cosθ / π everywhere, the lower
+    # hemisphere's c_0 = 2 Y00 ρ E cosθ; the cache holds zeros, and each hit's shadow ray is the path
+    # tracer's own (whose continuation finds nothing more here): the same bits
+    a, e = 0.6, np.array([3.0, 2.0, 1.0])
+    direction = np.array([0.3, -1.0, 0.2])
+    scene = plane(1e4, a)
+    scene.lights = [DirectionalLight(direction=direction, irradiance=e, bake="indirect")]
+    ctx = BakeContext.from_scene(scene)
+    positions = np.array([[0.0, 1.0, 0.0], [2.0, 0.5, -1.0], [-3.0, 2.0, 1.0], [1.0, 1.5, 2.0]])
+    quality = replace(CACHE, rays_per_probe=4096)
+    (sh, _), cache = _bake(ctx, positions, quality)
+    assert cache.summary()["cells_used"] > 0 and np.abs(cache.mean).max() == 0.0
+    path, _ = trace_probes(ctx, positions, np.arange(4), replace(quality, estimator="path"))
+    assert np.array_equal(sh, path)
+    cos = -direction[1] / np.linalg.norm(direction)
+    # tolerance: the Fibonacci set's count of rays below the horizon
+    np.testing.assert_allclose(sh[:, 0], np.broadcast_to(2 * Y00 * a * e * cos, (4, 3)), rtol=1e-2)
+
+
+def test_cache_and_estimates_have_the_same_bits_for_any_split():
+    ctx = BakeContext.from_scene(room_scene(emission_top=[4.0, 4.0, 4.0]))
+    positions = np.random.default_rng(1).uniform(1.0, 9.0, (12, 3))
+    positions = positions[(np.abs(positions - 5) > 1.8).any(axis=1)]  # out of the block
+    valid = np.ones(len(positions), bool)
+    whole = build_cache(ctx, positions, valid, CACHE, batch_probes=64)
+    split = build_cache(ctx, positions, valid, CACHE, batch_probes=3)
+    for name in ("keys", "mean", "cov", "count"):
+        assert np.array_equal(getattr(whole, name), getattr(split, name)), name
+    idx = np.arange(len(positions))
+    sh, err = trace_probes(ctx, positions, idx, CACHE, whole)
+    parts = [trace_probes(ctx, positions[i : i + 2], idx[i : i + 2], CACHE, whole) for i in range(0, len(idx), 2)]
+    assert np.array_equal(sh, np.concatenate([p[0] for p in parts]))
+    assert np.array_equal(err, np.concatenate([p[1] for p in parts]))
+
+
+def test_cells_follow_the_probe_spacing():
+    positions = np.array(grid([0, 0, 0], [4, 2, 4], resolution=(4, 2, 4)).positions)
+    assert cache_grid(positions, 0.25).cell == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="valid_positions"):
+        cache_grid(np.zeros((0, 3)), 0.25)
+
+
+def test_a_cache_bake_lists_its_stage_in_the_service_status(tmp_path):
+    from service.store import Store
+
+    store = Store(tmp_path / "store.sqlite3")
+    bake, _ = store.create_bake("b1", "t", "s", "l", Quality(estimator="cache").to_dict(), None, "h", 10)
+    path, _ = store.create_bake("b2", "t", "s", "l", Quality().to_dict(), None, "h2", 10)
+    assert [s["name"] for s in bake.stages] == ["prepare", "cache", "irradiance", "depth", "assemble"]
+    assert [s["name"] for s in path.stages] == ["prepare", "irradiance", "depth", "assemble"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_a_cache_bake_is_bit_identical_for_one_or_two_workers_and_any_batch_size(tmp_path):
+    from worker.executors.local import LocalExecutor
+    from worker.graph import BakeRequest, BatchSizing, run_bake
+
+    scene_path = Path(tmp_path / "scene.bin")
+    scene_path.write_bytes(room_scene(sky_radiance=[0.2, 0.3, 0.4], emission_top=[4.0, 4.0, 4.0]).to_bytes())
+    layout = grid([1, 1, 1], [9, 9, 9], resolution=(3, 3, 3))
+    request = BakeRequest(scene_path, layout, replace(CACHE, seed=3), {"created": "2026-01-01T00:00:00Z"})
+    results = {}
+    for workers, sizing in ((1, BatchSizing(fixed=64)), (2, BatchSizing(fixed=3)), (2, BatchSizing())):
+        events = []
+        with LocalExecutor(workers=workers) as pool:
+            result = run_bake(request, tmp_path / f"bake-{workers}-{sizing.fixed}", pool, events.append,
+                              threading.Event(), sizing=sizing)
+        assert result.status == "succeeded", result.error
+        started = [e.stage for e in events if e.kind == "stage_started"]
+        assert started == ["prepare", "cache", "irradiance", "depth", "assemble"]
+        assert result.report["cache"]["points"] > 0
+        assert result.report["stage_seconds"]["cache"] > 0
+        results[(workers, sizing.fixed)] = result.volume_path.read_bytes()
+    assert len(set(results.values())) == 1

@@ -1,0 +1,280 @@
+"""The surface irradiance cache of the `cache` estimator (docs/estimators.md): a first pass that
+estimates the non-delta irradiance arriving on the surfaces the probes see, and its use at each camera
+ray's first hit (final gathering).
+
+Build (the graph's `cache` stage, in batches by probe). From every valid probe,
+`quality.cache_points_per_probe` rays (a spherical Fibonacci set under a random rotation keyed by
+(bake seed, probe index)) find surface points x, each on the side facing the probe. From each x one path
+of the bake's own path tracer estimates L = E(x)/π, where E is the irradiance at x from everything but
+the delta lights' direct arrival (emitters by next-event estimation, the sky, every bounce): the first
+vertex is shaded with albedo 1 and without point, spot and directional lights. Points are binned into
+world cells of edge `cache_cell` × the probes' median spacing (`CacheGrid`) × the dominant signed axis
+of the side's normal; a cell's value C is the mean of its points' L, and the covariance of that mean is
+kept for the error estimate.
+
+Determinism: a batch's points depend only on its probes (randomness keyed per probe), and the
+reduction concatenates every batch in probe order before binning, so the cache has the same bits for
+any batch split or worker count.
+
+Use (`final_gather`, called by `worker.integrator` for the `cache` estimator). At a camera ray's first
+hit x in a cell with at least `MIN_CELL_POINTS` points, the radiance toward the probe is
+Le(x) (as the path tracer finds it) + ρ(x)/π·E_delta(x) (one shadow ray per delta light, as the path
+tracer's first vertex casts them) + ρ(x)·C[cell(x)]; the path ends there. A hit in a thinner cell goes
+on as the path tracer's path (unbiased). The bias is the cell's mean standing for the value at x.
+
+Error: the rounds share the cache, so their spread misses its noise; `cache_error_sq` adds the linear
+propagation Σ_cells (∂E/∂C_cell)ᵀ Cov(C_cell) (∂E/∂C_cell) to each probe's squared error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lightprobes.sh import sh_basis
+from worker.lighting import LUMINANCE
+from worker.pathkernels import add_unoccluded, shade_vertices
+from worker.sampling import hash_uniforms, probe_keys, random_rotation, spherical_fibonacci
+
+#: A cell with fewer points than this is not used: its hits go on as traced paths.
+MIN_CELL_POINTS = 4
+#: Cache rays count from here in each probe's counter space: camera rays stay far below it
+#: (MAX_RAYS_PER_PROBE = 2^22), so the cache's random numbers never repeat a camera ray's.
+CACHE_COUNTER_BASE = 1 << 40
+#: Hash stream of the cache rays' rotation (the integrator's streams are 1-3, 16+, 2^19+, 2^20+).
+_S_CACHE_ROTATION = 7
+#: Cell indices per axis are kept in 21 bits around the grid's origin.
+_AXIS_BITS = 21
+
+
+@dataclass(frozen=True)
+class CacheGrid:
+    """World cells of edge `cell` from `origin` (3,); with the normal's dominant signed axis, a cell key."""
+
+    origin: tuple[float, float, float]
+    cell: float
+
+    def keys(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """int64 (k,) key of (cell, dominant signed axis of the normal) for points (k, 3), normals (k, 3).
+        Cells beyond 2^20 of them from the origin on an axis share the outermost one."""
+        half = 1 << (_AXIS_BITS - 1)
+        c = np.floor((points - np.asarray(self.origin)) / self.cell)
+        c = np.clip(c, -half, half - 1).astype(np.int64) + half
+        axis = np.argmax(np.abs(normals), axis=1)
+        sign = (normals[np.arange(len(normals)), axis] > 0).astype(np.int64)
+        return ((c[:, 0] << (2 * _AXIS_BITS)) | (c[:, 1] << _AXIS_BITS) | c[:, 2]) * 6 + axis * 2 + sign
+
+
+def cache_grid(valid_positions: np.ndarray, fraction: float) -> CacheGrid:
+    """The grid of a bake: cells of `fraction` × the median nearest-neighbour spacing of the valid
+    probes (scene units; 1 for a single probe), from their bounds' lower corner."""
+    from worker.classify import local_spacing
+
+    p = np.asarray(valid_positions, np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        raise ValueError("valid_positions: the cache needs at least one valid probe")
+    spacing = float(np.median(local_spacing(p, fallback=1.0))) if len(p) > 1 else 1.0
+    return CacheGrid(tuple(float(v) for v in p.min(axis=0)), float(fraction) * spacing)
+
+
+@dataclass
+class SurfaceCache:
+    """The reduced cache: sorted keys (K,) int64, mean L (K, 3), covariance of the mean (K, 3, 3),
+    points per cell (K,), and the points and rays it was built from."""
+
+    grid: CacheGrid
+    keys: np.ndarray
+    mean: np.ndarray
+    cov: np.ndarray
+    count: np.ndarray
+    points: int
+    rays_traced: int
+
+    def find(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Cell index (k,) of each point, −1 where its cell is missing or thinner than MIN_CELL_POINTS."""
+        if len(self.keys) == 0:
+            return np.full(len(points), -1, np.int64)
+        k = self.grid.keys(points, normals)
+        j = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
+        ok = (self.keys[j] == k) & (self.count[j] >= MIN_CELL_POINTS)
+        return np.where(ok, j, -1)
+
+    def summary(self) -> dict:
+        """For the bake report: cell size, points, cells used (≥ MIN_CELL_POINTS) and all cells."""
+        return {"cell": self.grid.cell, "points": int(self.points), "rays_traced": int(self.rays_traced),
+                "cells": int(len(self.keys)), "cells_used": int((self.count >= MIN_CELL_POINTS).sum())}
+
+
+def reduce_cache(grid: CacheGrid, parts: list[dict[str, np.ndarray]]) -> SurfaceCache:
+    """One cache from the batches' points (`cache_points` as dicts with keys, radiance, rays_traced), in
+    probe order: concatenated first, then binned, so the sums never depend on the split."""
+    keys = np.concatenate([np.asarray(p["keys"], np.int64) for p in parts]) if parts else np.zeros(0, np.int64)
+    values = np.concatenate([np.asarray(p["radiance"], np.float64).reshape(-1, 3) for p in parts]) if parts \
+        else np.zeros((0, 3))
+    rays = int(sum(int(p["rays_traced"]) for p in parts))
+    uniq, inv = np.unique(keys, return_inverse=True)
+    k = len(uniq)
+    count = np.bincount(inv, minlength=k).astype(np.int64)
+    mean = np.stack([np.bincount(inv, values[:, c], minlength=k) for c in range(3)], 1) / np.maximum(count, 1)[:, None]
+    d = values - mean[inv]
+    cov = np.zeros((k, 3, 3))
+    scale = 1.0 / np.maximum(count * (count - 1), 1)  # sample covariance / n: the covariance of the mean
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(inv, d[:, a] * d[:, b], minlength=k) * scale
+    return SurfaceCache(grid, uniq, mean, cov, count, int(len(keys)), rays)
+
+
+def _tables(ctx) -> dict:
+    """`shade` tables without delta lights (the cache's first vertex) and with delta lights alone (the
+    final gather's shadow rays), made once per context."""
+    tables = ctx.kernel_tables
+    if "shade_no_delta" not in tables:
+        shade = tables["shade"]
+        # 0-9 emitters, 10-15 point and spot lights, 16-18 directional lights (pathkernels.shade_vertices)
+        tables["shade_no_delta"] = shade[:10] + tuple(np.ascontiguousarray(a[:0]) for a in shade[10:])
+        tables["shade_delta"] = tuple(np.ascontiguousarray(a[:0]) for a in shade[:10]) + shade[10:]
+    return tables
+
+
+def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality, grid: CacheGrid) -> dict:
+    """One batch's contribution: {keys (k,) int64, radiance (k, 3) f64 = E/π estimates, rays_traced}, for
+    probes (B, 3) with their layout indices (B,). Points come in probe order, then ray order."""
+    from worker.integrator import MAX_WAVEFRONT_RAYS, _continue_paths, _gather
+
+    tracer = ctx.tracer
+    positions = np.ascontiguousarray(positions, np.float64).reshape(-1, 3)
+    probe_indices = np.asarray(probe_indices)
+    start = tracer.rays_traced
+    n = int(quality.cache_points_per_probe)
+    keys_out, values_out = [], []
+    per_chunk = max(1, MAX_WAVEFRONT_RAYS // n)
+    tables = _tables(ctx)
+    fib = spherical_fibonacci(n)
+    for i in range(0, len(positions), per_chunk):
+        pos, idx = positions[i : i + per_chunk], probe_indices[i : i + per_chunk]
+        b = len(pos)
+        pkeys = probe_keys(quality.seed, idx)
+        rot = random_rotation(hash_uniforms(pkeys, np.full(b, CACHE_COUNTER_BASE, np.uint64), _S_CACHE_ROTATION, 3))
+        dirs = np.einsum("bij,nj->bni", rot, fib).reshape(-1, 3)
+        ray_key = np.repeat(pkeys, n)
+        ray_counter = (CACHE_COUNTER_BASE + np.tile(np.arange(n, dtype=np.uint64), b)).astype(np.uint64)
+        total = b * n
+        d32 = np.ascontiguousarray(dirs, dtype=np.float32)
+        o32 = np.ascontiguousarray(np.repeat(pos, n, axis=0) - tracer.shift, dtype=np.float32)
+        pmf, row = np.zeros((1, 1)), np.zeros(total, np.int64)
+        scratch = np.zeros((total, 3))  # what the probe would see straight away: not part of the cache
+        state = _gather(ctx, tables, np.arange(total, dtype=np.int64), d32, np.ones((total, 3)), np.zeros(total),
+                        tracer.intersect_prepared(o32, d32), True, pmf, row, 1.0, 0, 0, scratch)
+        ray, point, shade_n = state[0], state[1], state[2]
+        radiance = np.zeros((total, 3))
+        _continue_paths(ctx, tables, state, radiance, ray_key, ray_counter, pmf, row, 1.0, 0, 0, quality,
+                        first_albedo=np.ones((len(ray), 3)), first_shade=tables["shade_no_delta"])
+        keys_out.append(grid.keys(point, shade_n))
+        values_out.append(radiance[ray])
+    return {
+        "keys": np.concatenate(keys_out) if keys_out else np.zeros(0, np.int64),
+        "radiance": np.concatenate(values_out) if values_out else np.zeros((0, 3)),
+        "rays_traced": np.int64(tracer.rays_traced - start),
+    }
+
+
+def build_cache(ctx, positions: np.ndarray, valid: np.ndarray, quality, batch_probes: int = 64) -> SurfaceCache:
+    """The whole cache in this process (what the graph's cache stage and reduction do, in one call)."""
+    positions = np.asarray(positions, np.float64)
+    idx = np.flatnonzero(valid)
+    grid = cache_grid(positions[idx], quality.cache_cell)
+    parts = [cache_points(ctx, positions[idx[a : a + batch_probes]], idx[a : a + batch_probes], quality, grid)
+             for a in range(0, len(idx), batch_probes)]
+    return reduce_cache(grid, parts)
+
+
+def final_gather(ctx, cache: SurfaceCache, state, radiance, ray_key, ray_counter, quality, cached: list):
+    """Ends the paths whose first vertex lies in a usable cell: radiance[ray] += β ρ C[cell] plus the
+    delta lights' direct light at the vertex. Appends (ray, cell, β ρ) of those to `cached` and returns
+    the state of the others, which go on as traced paths."""
+    ray, point, shade_n, geo_n, face, beta = state
+    cell = cache.find(point, shade_n)
+    use = np.flatnonzero(cell >= 0)
+    if len(use):
+        f, x = face[use], point[use]
+        albedo = ctx.face_albedo[f]
+        if ctx.surface is not None:
+            albedo = ctx.surface.modulate(f, x, albedo)
+        weight = beta[use] * albedo
+        radiance[ray[use]] += weight * cache.mean[cell[use]]  # one vertex per ray: no repeated index
+        _delta_lights(ctx, radiance, ray[use], x, shade_n[use], geo_n[use], f, albedo, beta[use], ray_key,
+                      ray_counter)
+        cached.append((ray[use], cell[use], weight))
+    rest = cell < 0
+    return tuple(a[rest] for a in state)
+
+
+def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta, ray_key, ray_counter):
+    """The path tracer's first-vertex shadow rays to point, spot and directional lights (same hash
+    stream), without its emitter sample and continuation."""
+    from worker.integrator import _S_BOUNCE, MAX_SHADOW_RAYS
+
+    tracer = ctx.tracer
+    n_shadow = ctx.punctual.count + ctx.directional.count
+    if n_shadow == 0:
+        return
+    shade = _tables(ctx)["shade_delta"]
+    step = max(1, MAX_SHADOW_RAYS // n_shadow)
+    for i0 in range(0, len(ray), step):
+        sl = slice(i0, min(len(ray), i0 + step))
+        kk = sl.stop - sl.start
+        s_o, s_d = np.empty((kk * n_shadow, 3), np.float32), np.empty((kk * n_shadow, 3), np.float32)
+        s_t, s_c, s_ray = np.empty(kk * n_shadow, np.float32), np.empty((kk * n_shadow, 3)), np.empty(kk * n_shadow, np.int64)
+        c_o, c_d = np.empty((kk, 3), np.float32), np.empty((kk, 3), np.float32)
+        c_beta, c_pdf, c_ray = np.empty((kk, 3)), np.empty(kk), np.empty(kk, np.int64)
+        ns, _ = shade_vertices(
+            ray[sl], point[sl], shade_n[sl], geo_n[sl], face[sl], albedo[sl], beta[sl], ray_key, ray_counter,
+            _S_BOUNCE + 1, False, *shade, tracer.shift, tracer.epsilon, tracer.shadow_shorten,
+            s_o, s_d, s_t, s_c, s_ray, c_o, c_d, c_beta, c_pdf, c_ray,
+        )  # fmt: skip
+        if ns:
+            add_unoccluded(radiance, s_ray[:ns], s_c[:ns], tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns]))
+
+
+def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_pdf: float):
+    """∂sh/∂C summed per (probe, cell) over the cached hits of one trace: (probe (k,), cell (k,),
+    g (k, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir). `ray_probe` maps each camera ray to its probe."""
+    if not cached:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 9, 3))
+    ray = np.concatenate([c[0] for c in cached])
+    cell = np.concatenate([c[1] for c in cached])
+    weight = np.concatenate([c[2] for c in cached]) / n_pdf
+    return _group(ray_probe[ray], cell, sh_basis(dirs[ray])[:, :, None] * weight[:, None, :])
+
+
+def _group(probe: np.ndarray, cell: np.ndarray, g: np.ndarray):
+    """Sums of g (k, 9, 3) per distinct (probe, cell) pair."""
+    pair = probe.astype(np.int64) * (1 << 40) + cell
+    uniq, inv = np.unique(pair, return_inverse=True)
+    flat = g.reshape(len(g), 27)
+    out = np.stack([np.bincount(inv, flat[:, j], minlength=len(uniq)) for j in range(27)], 1)
+    return uniq >> 40, uniq & ((1 << 40) - 1), out.reshape(-1, 9, 3)
+
+
+def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_matrix: np.ndarray) -> np.ndarray:
+    """Each probe's squared cache error, as the integrator's round error measures it: the mean over the
+    error normals of Var E_lum(n) = Σ_cells dᵀ Cov(C) d, d_c = LUM_c Σ_i M[i, n] ∂sh_ic/∂C_c, with the
+    sensitivities of every round (`cache_sensitivity`) summed and divided by the rounds done. → (B,)"""
+    b = len(done)
+    out = np.zeros(b)
+    if not parts:
+        return out
+    probe = np.concatenate([p[0] for p in parts])
+    cell = np.concatenate([p[1] for p in parts])
+    g = np.concatenate([p[2] for p in parts])
+    if len(probe) == 0:
+        return out
+    probe, cell, g = _group(probe, cell, g)  # rounds traced in separate calls meet here
+    g = g / done[probe][:, None, None]
+    s = error_matrix @ error_matrix.T / error_matrix.shape[1]  # (9, 9): mean over the normals
+    h = np.einsum("kia,ij,kjb->kab", g, s, g)  # (k, 3, 3)
+    lum = np.asarray(LUMINANCE, np.float64)
+    var = np.einsum("kab,kab,a,b->k", h, cache.cov[cell], lum, lum)
+    return np.bincount(probe, var, minlength=b)
