@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import math
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from probe_scenes import box, merge
 
-from lightprobes.layout import grid, layout_from_spec, points
+from lightprobes.layout import combine, grid, layout_from_spec, points
 from lightprobes.sampler import sample
 from lightprobes.sh import sh_basis
 from lightprobes.volume import FLAG_INSIDE, FLAG_VALID, Volume, read_volume, write_volume
@@ -115,6 +116,26 @@ def test_one_ray_per_probe_bakes_unbiased_sh_with_an_unknown_error(tmp_path):
     assert np.all(m["errors"] == UNKNOWN_ERROR)
 
 
+@pytest.mark.slow  # a service and its worker process: several seconds
+def test_one_ray_per_probe_through_the_http_api_reports_the_error_as_unknown(client):
+    """The user's path: POST /v1/bakes with rays_per_probe 1; the volume reads back finite and the report's
+    error statistics hold the marker, not NaN."""
+    from conftest import FLOOR_OBJ, SMALL_GRID, UNIFORM_SKY, wait_for_terminal
+
+    scene = client.post("/v1/scenes", files={"file": ("floor.obj", FLOOR_OBJ)}, data={"settings": UNIFORM_SKY})
+    assert scene.status_code == 201, scene.text
+    quality = {"preset": "preview", "rays_per_probe": 1, "depth_resolution": DEPTH_R}
+    bake_id = client.post("/v1/bakes", json={"scene": scene.json()["id"], "layout": SMALL_GRID,
+                                             "quality": quality}).json()["id"]
+    assert wait_for_terminal(client, bake_id, timeout=120.0)["status"] == "succeeded"
+    volume = read_volume(client.get(f"/v1/bakes/{bake_id}/volume").content)
+    for name in ("probe_positions", "probe_sh", "probe_depth", "probe_error"):
+        assert np.isfinite(getattr(volume, name)).all(), name
+    assert np.all(volume.probe_error == UNKNOWN_ERROR)
+    report = client.get(f"/v1/bakes/{bake_id}/report").json()
+    assert report["error"]["max"] == UNKNOWN_ERROR == report["error"]["min"]
+
+
 # --- Row: 10^6 rays per probe ------------------------------------------------------------------------------
 
 GROUND_HALF = 1e4  # the ground square's half side; the closed form integrates over its exact extent
@@ -151,11 +172,14 @@ def million_rays(folder, rays: int = 10**6) -> dict:
     """Two probes 1 and 2 units above a 2·10⁴-wide ground (a = 0.5) under a uniform sky, one bounce."""
     heights = [1.0, 2.0]
     q = Quality(rays_per_probe=rays, max_bounces=1, depth_resolution=DEPTH_R)
+    start = time.perf_counter()
     volume = bake_to_file(ground_scene(0.5, 1.0), points([[0, h, 0] for h in heights]), q, folder)
+    seconds = time.perf_counter() - start
     truth = np.array([ground_truth_sh(h, 0.5, 1.0) for h in heights])
     # error relative to c_0 (the largest coefficient), over all nine coefficients
     err = np.abs(volume.probe_sh[:, :, 0].astype(np.float64) - truth).max(axis=1) / truth[:, 0]
-    return {"error": err, "estimate": volume.probe_error.astype(np.float64), "flags": volume.probe_flags}
+    return {"error": err, "estimate": volume.probe_error.astype(np.float64), "flags": volume.probe_flags,
+            "seconds": seconds}
 
 
 @pytest.mark.slow  # 2·10⁶ camera rays: a few seconds
@@ -253,9 +277,9 @@ def room_scene() -> Scene:
 def transformed(scale: float, offset: float) -> tuple[Scene, object]:
     scene = room_scene()
     scene.vertices = scene.vertices * scale + offset
-    # (5, 1, 5) lies inside the block: classification must move it out at every scale
-    layout = grid(np.full(3, 1.0 * scale + offset), np.full(3, 9.0 * scale + offset), resolution=2)
-    return scene, layout
+    # the extra probe lies 0.1 inside the block's top: classification must move it out at every scale
+    lattice = grid(np.full(3, 1.0 * scale + offset), np.full(3, 9.0 * scale + offset), resolution=2)
+    return scene, combine(lattice, points(np.array([[5.0, 3.4, 4.0]]) * scale + offset))
 
 
 SCALE_CASES = [(1e-3, 0.0), (1e5, 0.0), (1.0, 1e6)]
@@ -487,27 +511,28 @@ def test_degenerate_triangles_neither_scatter_nor_emit_nor_poison_the_file(tmp_p
 # --- The table's measured column --------------------------------------------------------------------------
 
 
-def _print_table() -> None:
-    def fmt(x):
-        x = np.atleast_1d(np.asarray(x, np.float64))
-        return "/".join(f"{v:.2g}" for v in x)
+def fmt_list(x) -> str:
+    return "/".join(f"{v:.2g}" for v in np.atleast_1d(x))
 
+
+def _print_table() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         m = one_ray(tmp)
         print(f"1 ray: furnace mean over 343 probes off by {m['furnace_mean_error']:.2g} "
               f"(standard error {m['furnace_standard_error']:.2g}, one probe's spread {m['furnace_probe_spread']:.2g}); "
-              f"sky c0 {m['sky_c0_error']:.2g}; probe_error {fmt(np.unique(m['errors']))}")
+              f"sky c0 {m['sky_c0_error']:.2g}; probe_error {fmt_list(np.unique(m['errors']))}")
         m = million_rays(tmp)
-        print(f"1e6 rays: error {fmt(m['error'])} of c0, estimate {fmt(m['estimate'])}")
+        print(f"1e6 rays: error {fmt_list(m['error'])} of c0, estimate {fmt_list(m['estimate'])}, "
+              f"{m['seconds']:.1f} s for both probes")
         for b in (0, 64):
             m = furnace_row(tmp, 0.9, b)
-            print(f"bounces {b}: truth {m['truth']:.6g}, error {fmt(m['error'])}, estimate {fmt(m['estimate'])}")
+            print(f"bounces {b}: truth {m['truth']:.6g}, error {fmt_list(m['error'])}, estimate {fmt_list(m['estimate'])}")
         for a, b in ((0.0, 64), (0.999, 64), (0.999, 256)):
             m = furnace_row(tmp, a, b, rays=1024)
-            print(f"albedo {a} bounces {b}: truth {m['truth']:.6g}, error {fmt(m['error'])}, "
-                  f"estimate {fmt(m['estimate'])}")
+            print(f"albedo {a} bounces {b}: truth {m['truth']:.6g}, error {fmt_list(m['error'])}, "
+                  f"estimate {fmt_list(m['estimate'])}")
         m = emission_range(tmp)
-        print(f"emission 1e6 | 1e-6: error {fmt(m['error'])}, estimate {fmt(m['estimate'])}")
+        print(f"emission 1e6 | 1e-6: error {fmt_list(m['error'])}, estimate {fmt_list(m['estimate'])}")
         for s, o in SCALE_CASES:
             m = scale_row(tmp, s, o)
             print(f"scale {s:g} offset {o:g}: flags equal {m['flags_equal']}, max SH diff {m['diff'].max():.2g} "
@@ -520,12 +545,28 @@ def _print_table() -> None:
                   f"sample {m['sample_error']:.2g}, warnings {len(m['warnings'])}")
         for d in (0.0, 0.53):
             m = sun_and_sky(tmp, d)
-            print(f"sun {d}°: error {fmt(m['error'])}, sky c0 {fmt(m['sky_c0_error'])}, estimate {fmt(m['estimate'])}")
+            print(f"sun {d}°: error {fmt_list(m['error'])}, sky c0 {fmt_list(m['sky_c0_error'])}, estimate {fmt_list(m['estimate'])}")
         for via in (False, True):
             m = degenerate_triangles(tmp, via)
-            print(f"degenerate triangles ({'obj' if via else 'scene'}): error {fmt(m['error'])}, "
-                  f"estimate {fmt(m['estimate'])}, warnings {m['warnings']}")
+            print(f"degenerate triangles ({'obj' if via else 'scene'}): {len(m['error'])} probes, error max "
+                  f"{m['error'].max():.2g} (estimate max {m['estimate'].max():.2g}), warnings {m['warnings']}")
+
+
+def _print_rays(rays: int) -> None:
+    """`rays N`: seconds and this process's peak memory for the two ground probes at N rays each."""
+    import resource
+
+    with tempfile.TemporaryDirectory() as tmp:
+        m = million_rays(tmp, rays)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"{rays} rays per probe: {m['seconds']:.1f} s for 2 probes, peak {peak:.0f} MB, "
+          f"error {fmt_list(m['error'])} of c0")
 
 
 if __name__ == "__main__":
-    _print_table()
+    import sys
+
+    if sys.argv[1:2] == ["rays"]:
+        _print_rays(int(sys.argv[2]))
+    else:
+        _print_table()
