@@ -456,8 +456,9 @@ def validation_points(tracer, scene, viewpoints: np.ndarray, count: int, lo: np.
                       lift: float, rng: np.random.Generator):
     """Points on and just off the visible sides of the non-emissive faces within [lo, hi], by area.
 
-    A side is visible when one of its VIEWPOINTS nearest `viewpoints` (probes, in free air) sees it
-    unoccluded. LIFTED_SHARE of the points move off their side by up to `lift` (half the free distance at
+    A side is visible when one of its VIEWPOINTS nearest `viewpoints` (probes, in free air) inside the
+    bounds sees it unoccluded: a probe moved out through a wall on the bounds (the outside of a building)
+    sees surfaces no one inside does. LIFTED_SHARE of the points move off their side by up to `lift` (half the free distance at
     most). Returns points float64 (M, 3), that side's unit normals (M, 3) and faces int64 (M,), M ≤ count.
     """
     from scipy.spatial import cKDTree
@@ -469,6 +470,7 @@ def validation_points(tracer, scene, viewpoints: np.ndarray, count: int, lo: np.
     tri = tracer.vertices[tracer.faces]
     in_bounds = np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
     area = np.where(emissive | ~in_bounds, 0.0, tracer.face_areas)
+    viewpoints = viewpoints[np.all((viewpoints > lo) & (viewpoints < hi), axis=1)]
     if area.sum() <= 0 or not len(viewpoints) or count < 1:
         return empty
     tree = cKDTree(viewpoints)
