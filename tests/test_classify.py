@@ -84,6 +84,36 @@ def test_probe_outside_a_room_sees_the_back_of_its_walls():
     assert result.counts["inside"] == 1
 
 
+def _slab_column(slab_bottom, probe_y):
+    """A ground slab (a closed box, top at y = 0) and a column of probes 1 apart, the lowest in it."""
+    tracer = Tracer(*box([-5.0, slab_bottom, -5.0], [5.0, 0.0, 5.0]))
+    column = np.array([[0.0, probe_y + k, 0.0] for k in range(3)])
+    return tracer, column
+
+
+def test_probe_in_a_slab_leaves_through_the_face_towards_its_free_neighbours():
+    # the slab's bottom is nearer (0.2) than its top (0.3), but the free probes are above it
+    tracer, column = _slab_column(-0.5, -0.3)
+    result = classify_probes(tracer, column, spacing=np.ones(3))
+    assert result.flags[0] == FLAG_VALID | FLAG_RELOCATED
+    assert result.positions[0, 1] == pytest.approx(0.1, abs=1e-6)  # twice the clearance above the top
+    assert list(result.flags[1:]) == [FLAG_VALID, FLAG_VALID]
+
+
+def test_lone_probe_in_a_slab_leaves_through_the_nearest_face():
+    tracer, column = _slab_column(-0.5, -0.3)
+    result = classify_probes(tracer, column[:1], spacing=np.ones(1))
+    assert result.positions[0, 1] == pytest.approx(-0.6, abs=1e-6)  # below the slab
+
+
+def test_probe_whose_exit_towards_its_free_neighbours_is_out_of_reach_is_invalid():
+    # the bottom face (0.3 away) is within reach, the top (0.7, and 0.1 of clearance) is not
+    tracer, column = _slab_column(-1.0, -0.7)
+    result = classify_probes(tracer, column, spacing=np.ones(3))
+    assert result.flags[0] == FLAG_INSIDE
+    assert np.array_equal(result.positions[0], column[0])
+
+
 def test_no_geometry_leaves_every_probe_valid():
     tracer = Tracer(np.zeros((0, 3)), np.zeros((0, 3), int))
     result = classify_probes(tracer, np.array([[0.0, 0, 0], [1, 0, 0]]))

@@ -12,7 +12,12 @@ layout), so the result does not depend on the scene's units. A probe is *too clo
 hit is nearer than `clearance` × spacing.
 
 Relocation, for inside and too-close probes, in at most `RELOCATION_ROUNDS` rounds:
-- inside: move through the nearest back face to its front side;
+- inside: move through the nearest back face to its front side; where the probe's free neighbours
+  (layout probes within `NEIGHBOUR_REACH` × spacing that are not inside) lie to one side of it, only
+  through a back face within `EXIT_CONE` of their direction: a grid's boundary layer in a floor slab,
+  a roof or an outer wall has its free neighbours in the room, and the nearest face would often take
+  it out of the building instead (below the ground, onto the sunlit roof); with no such exit within
+  reach it stays inside and is invalid;
 - too close: move away from the nearest surface seen from its front, along its normal;
 in both cases to twice the clearance from that surface (so a re-check does not sit on the threshold),
 and only while the total move stays within `max_move` × spacing. A probe that ends outside is flagged
@@ -49,6 +54,14 @@ RELOCATION_ROUNDS = 3
 MAX_RAYS_PER_CALL = 1 << 18
 #: Classification rays start this fraction of the tracer's ray offset behind the probe (see `_trace`).
 BACK_OFF = 0.1
+#: An inside probe's neighbours are the layout probes within this × its spacing (a grid's 26, the
+#: cube diagonal being 1.73).
+NEIGHBOUR_REACH = 1.8
+#: Its free neighbours lie to one side when their mean offset is at least this × its spacing (a probe
+#: in a block amid free air has them all round, a mean near 0, and keeps the nearest exit).
+SIDED = 0.25
+#: The exit towards that side: a back face hit by a ray within this angle of it (cosine).
+EXIT_CONE = 0.5
 
 
 @dataclass
@@ -138,6 +151,12 @@ def classify_probes(
 
     first = _trace(tracer, pos, directions, inside_share)
     inside0 = first.inside
+    toward = _free_side(positions, spacing, inside0)
+    sided = np.flatnonzero(np.any(toward != 0.0, axis=1))
+    if len(sided):  # their exits again, restricted to the side of their free neighbours
+        again = _trace(tracer, pos[sided], directions, inside_share, toward[sided])
+        for f in ("back_t", "back_dir", "back_normal"):
+            getattr(first, f)[sided] = getattr(again, f)
     too_close0 = ~inside0 & (first.nearest_t < clear)
     state_inside = inside0.copy()
     state_close = too_close0.copy()
@@ -150,7 +169,7 @@ def classify_probes(
         fits = np.linalg.norm(target - positions[work], axis=1) <= max_dist[work]
         work, target = work[fits], target[fits]
         pos[work] = target
-        work_state = _trace(tracer, pos[work], directions, inside_share)
+        work_state = _trace(tracer, pos[work], directions, inside_share, toward[work])
         state_inside[work] = work_state.inside
         state_close[work] = ~work_state.inside & (work_state.nearest_t < clear[work])
         keep = state_inside[work] | state_close[work]
@@ -176,18 +195,42 @@ def classify_probes(
     return Classification(pos, flags, spacing, counts, tracer.rays_traced - start_rays)
 
 
-def _trace(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float) -> _Probe:
-    """Cast the classification rays of every probe, `MAX_RAYS_PER_CALL` rays at a time."""
+def _free_side(positions: np.ndarray, spacing: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """float64 (N, 3): for each inside probe whose free neighbours lie to one side (module docstring),
+    the unit direction of their mean offset; 0 elsewhere."""
+    toward = np.zeros_like(positions)
+    rows = np.flatnonzero(inside)
+    if not len(rows) or inside.all():
+        return toward
+    tree = cKDTree(positions[~inside])
+    free = positions[~inside]
+    for i, near in zip(rows, tree.query_ball_point(positions[rows], NEIGHBOUR_REACH * spacing[rows]), strict=True):
+        if near:
+            offset = free[near].mean(axis=0) - positions[i]
+            length = np.linalg.norm(offset)
+            if length >= SIDED * spacing[i]:
+                toward[i] = offset / length
+    return toward
+
+
+def _trace(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float,
+           toward: np.ndarray | None = None) -> _Probe:
+    """Cast the classification rays of every probe, `MAX_RAYS_PER_CALL` rays at a time. With `toward`
+    (n, 3), a probe's back-face exit is looked for only within `EXIT_CONE` of its row (where non-zero)."""
     step = max(1, MAX_RAYS_PER_CALL // len(directions))
     starts = range(0, max(len(pos), 1), step)  # an empty set still gives one (empty) part
-    parts = [_trace_chunk(tracer, pos[a : a + step], directions, inside_share) for a in starts]
+    if toward is None:
+        toward = np.zeros_like(pos)
+    parts = [_trace_chunk(tracer, pos[a : a + step], directions, inside_share, toward[a : a + step])
+             for a in starts]
     if len(parts) == 1:
         return parts[0]
     names = _Probe.__dataclass_fields__
     return _Probe(*(np.concatenate([getattr(p, f) for p in parts]) for f in names))
 
 
-def _trace_chunk(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float) -> _Probe:
+def _trace_chunk(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float,
+                 toward: np.ndarray) -> _Probe:
     n, k = len(pos), len(directions)
     d = np.broadcast_to(directions, (n, k, 3)).reshape(-1, 3)
     # start a hair behind the probe so a surface through the probe itself is hit (at t = 0) from both
@@ -207,15 +250,26 @@ def _trace_chunk(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside
     rows = np.arange(n)
     t_front = np.where(facing < 0.0, t, np.inf)
     near_front = np.argmin(t_front, axis=1)
-    t_back = np.where(back, t, np.inf)
+    sided = np.any(toward != 0.0, axis=1)
+    in_cone = ~sided[:, None] | (toward @ directions.T >= EXIT_CONE)
+    t_back = np.where(back & in_cone, t, np.inf)
     near_back = np.argmin(t_back, axis=1)
+    # the exit's distance from its face's plane in float64: embree's float32 t would make where a probe
+    # lands depend on the scene's scale and on which ray of the cone found the face
+    exit_t = t_back[rows, near_back]
+    found = np.flatnonzero(np.isfinite(exit_t))
+    if len(found):
+        prim = hits.prim.reshape(n, k)[found, near_back[found]]
+        normal_f, d_f = tracer.face_normals[prim], directions[near_back[found]]
+        height = np.einsum("ij,ij->i", tracer.vertices[tracer.faces[prim, 0]] - pos[found], normal_f)
+        exit_t[found] = np.maximum(height / np.einsum("ij,ij->i", d_f, normal_f), 0.0)
     return _Probe(
         inside=inside,
         nearest_t=t.min(axis=1),
         front_t=t_front[rows, near_front],
         front_dir=directions[near_front],
         front_normal=normal[rows, near_front],
-        back_t=t_back[rows, near_back],
+        back_t=exit_t,
         back_dir=directions[near_back],
         back_normal=normal[rows, near_back],
     )
