@@ -8,11 +8,15 @@ volume and sampler variant, in luminance over receivers (area-weighted by constr
 
   nrms     sqrt(mean (E − E_ref)²) / sqrt(mean E_ref²)
   bias     mean E / mean E_ref − 1
-  leaks    share of receivers with E > 2 E_ref or E < E_ref / 2
+  leaks    share of receivers with E > 2 E_ref or E < E_ref / 2, over the receivers whose truth is
+           resolved (relative standard error under RESOLVED); `leaks_all` over every receiver
   per part nrms and mean ratio E / E_ref for each material
 
 The floor is a probe 1 cm off each receiver along its normal, baked alone with the same quality: L2
-truncation plus the bake's noise, what no interpolation can beat. Grids: on the Cornell box n probes
+truncation plus the bake's noise, what no interpolation can beat. Receivers where that probe cannot
+stand for the surface are left out (`admissible`): a face nearer than 2 cm along the normal (a
+crevice: the probe would land behind it) or a front side that sees mostly back faces (inside a
+closed mesh). Grids: on the Cornell box n probes
 per axis over the inner 90% of the room (the issue's 10 × 10 × 10 among them); on the atriums a
 spacing over the bounds less 1% a side. Each volume is measured with every sampler variant of
 VARIANTS (the file's mesh or the layout's lattice, with and without each visibility technique).
@@ -50,6 +54,13 @@ OUT = ROOT / "bench" / "out"
 FLOOR_OFFSET = 0.01
 #: Free-air viewpoints per axis of the coarse grid that decides which sides of faces are visible.
 VIEW_GRID = 6
+#: Leaks are counted where the truth's relative standard error is below this: a ratio beyond 2× of a
+#: truth known to ±30% (the unlit corners of Sponza's upper gallery, 1% of the mean) measures noise.
+RESOLVED = 0.1
+#: A receiver with a face this near along its normal (2 × the floor's offset) is in a crevice.
+CREVICE = 2 * FLOOR_OFFSET
+#: Rays of the inside test, and the share of its front-hemisphere rays that may meet back faces.
+INSIDE_RAYS, INSIDE_SHARE = 128, 0.5
 
 
 def load_scene(name: str):
@@ -125,6 +136,27 @@ def sample_receivers(scene, count: int, seed: int = 3):
     return (np.concatenate(points)[:count], np.concatenate(normals)[:count], np.concatenate(faces)[:count])
 
 
+def admissible(scene, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """bool (M,): receivers a probe 1 cm off can stand for. Not in a crevice (no face within CREVICE
+    along the normal: the floor's probe would sit behind it, and Sponza's one such receiver carried
+    92% of the floor's squared error), and not inside a closed mesh (over INSIDE_SHARE of the front
+    hemisphere's rays meet back faces: the truth is 0 there by construction)."""
+    from worker.sampling import spherical_fibonacci
+    from worker.tracer import Tracer
+
+    tracer = Tracer(scene.vertices, scene.faces)
+    origins = points + tracer.epsilon * normals
+    crevice = tracer.intersect(origins, normals).t < CREVICE
+    dirs = spherical_fibonacci(INSIDE_RAYS)
+    m = len(points)
+    hits = tracer.intersect(np.repeat(origins, len(dirs), axis=0), np.tile(dirs, (m, 1)))
+    front = normals @ dirs.T > 0
+    prim = hits.prim.reshape(m, -1)
+    back = (prim >= 0) & (np.einsum("mkj,kj->mk", tracer.face_normals[np.maximum(prim, 0)], dirs) > 0)
+    inside = (back & front).sum(axis=1) > INSIDE_SHARE * front.sum(axis=1)
+    return ~crevice & ~inside
+
+
 def truth(name: str, scene, count: int, fresh: bool = False, indirect_samples: int = 4096):
     from receiver_truth import receiver_irradiance
 
@@ -190,6 +222,10 @@ def figures(e: np.ndarray, ref: np.ndarray, parts: np.ndarray, part_names: list[
         "parts": {},
     }
     if stderr is not None:
+        out["leaks_all"] = out["leaks"]
+        resolved = stderr @ LUMINANCE < RESOLVED * r
+        out["leaks"] = float(np.mean(((y > 2 * r) | (y < 0.5 * r))[resolved]))
+        out["resolved"] = float(resolved.mean())
         noise = np.mean((stderr @ LUMINANCE) ** 2)  # the channels share their paths: errors add linearly
         out["nrms_denoised"] = float(np.sqrt(max(0.0, np.mean((y - r) ** 2) - noise) / (np.mean(r**2) - noise)))
     for k, part in enumerate(part_names):
@@ -269,14 +305,16 @@ def main() -> None:
     scene, grids = load_scene(args.scene)
     quality = PRESETS["production"]
     data = truth(args.scene, scene, args.receivers, args.fresh, args.indirect_samples)
+    floor_e = floor(args.scene, scene, data["points"], data["normals"], quality)
+    keep = admissible(scene, data["points"], data["normals"])
+    data = {k: v[keep] for k, v in data.items()}
     points, normals, ref = data["points"], data["normals"], data["irradiance"]
     parts = np.asarray(scene.face_material)[data["faces"]]
     part_names = [m.name for m in scene.materials]
-    result = {"scene": args.scene, "receivers": len(points), "quality": "production",
+    result = {"scene": args.scene, "receivers": len(points), "rejected": int((~keep).sum()), "quality": "production",
               # the truth's own noise as an nrms: what it adds (in quadrature) to every figure
               "truth_noise_nrms": float(np.sqrt(np.mean((data["stderr"] @ LUMINANCE) ** 2) / np.mean((ref @ LUMINANCE) ** 2))),
-              "floor": figures(floor(args.scene, scene, points, normals, quality), ref, parts, part_names,
-                               data["stderr"]),
+              "floor": figures(floor_e[keep], ref, parts, part_names, data["stderr"]),
               "grids": []}
     print(f"floor: nrms {result['floor']['nrms']:.4f} (denoised {result['floor']['nrms_denoised']:.4f})  "
           f"leaks {result['floor']['leaks']:.4f}")
