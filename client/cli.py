@@ -190,6 +190,9 @@ def _build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--bounces", type=_number(int, "an integer", allow_zero=True), help="maximum bounces")
     bake.add_argument("--target-error", type=_number(float, "a number"), metavar="E")
     bake.add_argument("--seed", type=_number(int, "an integer", allow_zero=True))
+    bake.add_argument("--estimator", choices=("path", "cache"),
+                      help="path (default) or cache: a surface irradiance cache built once for the bake "
+                           "(docs/estimators.md)")
     bake.add_argument("--base", metavar="BK_ID",
                       help="with --url: a finished bake of an earlier version of the scene; probes the edit "
                            "cannot reach keep its results, the rest are traced (docs/incremental.md)")
@@ -305,7 +308,7 @@ def _points_file(path: Path) -> list[list[float]]:
 
 def _quality(args: argparse.Namespace) -> dict[str, Any]:
     quality = {"preset": args.preset, "rays_per_probe": args.rays, "max_bounces": args.bounces,
-               "target_error": args.target_error, "seed": args.seed}
+               "target_error": args.target_error, "seed": args.seed, "estimator": args.estimator}
     return {k: v for k, v in quality.items() if v is not None}
 
 
