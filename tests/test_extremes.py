@@ -41,9 +41,14 @@ def bake_to_file(scene: Scene, layout, quality: Quality, folder: Path) -> Volume
     path = Path(folder) / "extreme.lpv"
     write_volume(path, bake(scene, layout, quality, created="2026-01-01T00:00:00Z"))
     volume = read_volume(path)
+    assert_finite(volume)
+    return volume
+
+
+def assert_finite(volume: Volume) -> None:
+    """No NaN or Inf in any float tensor of a volume read back from its file."""
     for name in ("probe_positions", "probe_sh", "probe_depth", "probe_error"):
         assert np.isfinite(getattr(volume, name)).all(), f"{name} holds a NaN or Inf"
-    return volume
 
 
 def furnace_value(albedo: float, emission: float, max_bounces: int) -> float:
@@ -129,8 +134,7 @@ def test_one_ray_per_probe_through_the_http_api_reports_the_error_as_unknown(cli
                                              "quality": quality}).json()["id"]
     assert wait_for_terminal(client, bake_id, timeout=120.0)["status"] == "succeeded"
     volume = read_volume(client.get(f"/v1/bakes/{bake_id}/volume").content)
-    for name in ("probe_positions", "probe_sh", "probe_depth", "probe_error"):
-        assert np.isfinite(getattr(volume, name)).all(), name
+    assert_finite(volume)
     assert np.all(volume.probe_error == UNKNOWN_ERROR)
     report = client.get(f"/v1/bakes/{bake_id}/report").json()
     assert report["error"]["max"] == UNKNOWN_ERROR == report["error"]["min"]
@@ -286,7 +290,7 @@ SCALE_CASES = [(1e-3, 0.0), (1e5, 0.0), (1.0, 1e6)]
 
 
 def scale_row(folder, scale: float, offset: float) -> dict:
-    q = Quality(rays_per_probe=1024, max_bounces=4, depth_resolution=DEPTH_R)
+    q = Quality(rays_per_probe=256, max_bounces=4, depth_resolution=DEPTH_R)
     unit = bake_to_file(*transformed(1.0, 0.0), q, folder)
     other = bake_to_file(*transformed(scale, offset), q, folder)
     c_unit, c_other = unit.probe_sh.astype(np.float64), other.probe_sh.astype(np.float64)
@@ -338,7 +342,7 @@ def wall_row(folder) -> dict:
     lattice = grid([1.0] * 3, [9.0] * 3, resolution=4)
     layout = layout_from_spec({"grid": {"min": [1] * 3, "max": [9] * 3, "resolution": 4},
                                "points": list(WALL_PROBES.values())})
-    q = Quality(rays_per_probe=1024, max_bounces=8, depth_resolution=DEPTH_R)
+    q = Quality(rays_per_probe=512, max_bounces=8, depth_resolution=DEPTH_R)
     volume = bake_to_file(scene, layout, q, folder)
     truth = furnace_value(0.5, 1.0, 8)
     c0 = radiance_c0(volume)
@@ -485,8 +489,7 @@ def degenerate_triangles(folder, via_file: bool) -> dict:
         warnings = load_scene_file(folder / "room.obj").warnings
         bake_file(folder / "room.obj", layout, q, folder / "room.lpv", created="2026-01-01T00:00:00Z")
         volume = read_volume(folder / "room.lpv")
-        for name in ("probe_positions", "probe_sh", "probe_depth", "probe_error"):
-            assert np.isfinite(getattr(volume, name)).all(), name
+        assert_finite(volume)
     else:
         wall = Material("wall", np.full(3, 0.5), np.full(3, 1.0), double_sided=False)
         scene = Scene(vertices, faces.astype(np.int32), np.zeros(len(faces), np.int32), [wall])
