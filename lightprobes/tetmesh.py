@@ -95,6 +95,11 @@ class TetMesh:
         """int64 (..., 4): the probes that the weights of `locate` apply to."""
         return self.simplices[np.asarray(tet)]
 
+    def __getstate__(self) -> dict:
+        # the search structure is derived and rebuilt on first use, and about six times the mesh's
+        # size: a prepared setup travels from its worker and into the store without it
+        return {**self.__dict__, "_cache": None}
+
 
 # --- building -------------------------------------------------------------------------------------
 

@@ -113,6 +113,18 @@ def depth_tile(probe: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarr
     return resolution * (probe % per_row), resolution * (probe // per_row)
 
 
+def depth_atlas_size(probes: int, resolution: int) -> tuple[int, int]:
+    """(width, height) in texels of ``lpv_t_probe_depth`` for ``probes`` tiles of R×R (`depth_tile`)."""
+    tiles_x, tiles_y = row_layout(probes, MAX_WIDTH // resolution)
+    return tiles_x * resolution, tiles_y * resolution
+
+
+def depth_atlas_max_probes(resolution: int) -> int:
+    """The most probes whose depth atlas stays within MAX_WIDTH texels in height too, (4096 div R)²:
+    116,281 at R = 12, 65,536 at R = 16, 4,096 at R = 64. Every other texture holds far more."""
+    return (MAX_WIDTH // resolution) ** 2
+
+
 def volume_textures(volume: Volume, half_float: bool = True) -> dict[str, Texture]:
     """The six textures of DESIGN §4 (and, with ``half_float``, ``lpv_t_probe_data_half``), by name.
 
@@ -170,13 +182,19 @@ def volume_textures(volume: Volume, half_float: bool = True) -> dict[str, Textur
     r = volume.depth_resolution
     if r > MAX_WIDTH:
         raise ValueError(f"probe_depth: resolution {r} exceeds the texture width limit {MAX_WIDTH}")
-    tiles_x, tiles_y = row_layout(n, MAX_WIDTH // r)
-    tiles = np.zeros((tiles_y * tiles_x, r, r, 2), np.float32)
-    tiles[:n] = volume.probe_depth
-    # (tile row, tile column, v, u) -> (tile row, v, tile column, u): probe_depth[p, v, u] lands on
-    # atlas texel (x0 + u, y0 + v) of depth_tile(p).
-    atlas = tiles.reshape(tiles_y, tiles_x, r, r, 2).transpose(0, 2, 1, 3, 4)
-    textures["lpv_t_probe_depth"] = _texture(
-        "lpv_t_probe_depth", atlas.reshape(-1, 2), tiles_x * r, tiles_y * r, "RGFormat", "FloatType"
+    width, height = depth_atlas_size(n, r)
+    tiles_x, tiles_y = width // r, height // r
+    # atlas (tile row, v, tile column, u), seen as (tile row, tile column, v, u): probe_depth[p, v, u]
+    # lands on atlas texel (x0 + u, y0 + v) of depth_tile(p). Filled in place, one copy and its bytes:
+    # the atlas is the largest texture (115 MiB at 100k probes, R = 12).
+    atlas = np.zeros((tiles_y, r, tiles_x, r, 2), _DTYPES["FloatType"])
+    tiles = atlas.transpose(0, 2, 1, 3, 4)
+    depth = np.asarray(volume.probe_depth)
+    full = n // tiles_x
+    tiles[:full] = depth[: full * tiles_x].reshape(full, tiles_x, r, r, 2)
+    if full < tiles_y:  # the last, partly filled tile row
+        tiles[full, : n - full * tiles_x] = depth[full * tiles_x :]
+    textures["lpv_t_probe_depth"] = Texture(
+        "lpv_t_probe_depth", width, height, 1, "RGFormat", "FloatType", atlas.tobytes()
     )
     return textures

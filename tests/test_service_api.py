@@ -189,6 +189,18 @@ def test_layout_over_the_probe_limit_is_422_naming_the_limit(make_client):
 # ---- bakes --------------------------------------------------------------------------------------------------
 
 
+def test_bake_whose_depth_atlas_would_outgrow_4096_texels_is_422_naming_the_limit(client):
+    # at R = 64 the atlas holds 64 tiles to a row and 64 rows: 4096 probes; this grid has 17 x 17 x 16
+    scene = upload(client).json()["id"]
+    layout = {"grid": {"min": [-0.5, 0.1, -0.5], "max": [0.5, 0.6, 0.5], "resolution": [16, 16, 15]}}
+    response = client.post("/v1/bakes", json={"scene": scene, "layout": layout,
+                                              "quality": {**FAST_QUALITY, "depth_resolution": 64}})
+    body = assert_problem(response, 422, "limit-exceeded", "layout")
+    assert body["limit"] == "depth_atlas_probes" and body["maximum"] == 4096
+    assert "4624 probes" in body["detail"] and "4672 texels tall" in body["detail"]  # 73 tile rows of 64
+    assert client.get("/v1/bakes").json()["items"] == []
+
+
 def test_bake_is_accepted_with_location_and_queued_status(client):
     scene = upload(client).json()["id"]
     response = client.post("/v1/bakes", json={"scene": scene, "layout": SMALL_GRID, "quality": FAST_QUALITY})

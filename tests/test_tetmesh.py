@@ -322,3 +322,20 @@ def test_a_square_floor_of_probes_clamps_points_beyond_its_edges_to_the_nearest_
     tet, w = locate(mesh, q)
     expected = np.array([[1.0, 0.0, 0.3], [0.0, 0.0, 0.0], [0.5, 0.0, 1.0], [0.25, 0.0, 0.75]])
     np.testing.assert_allclose(reconstruct(mesh, tet, w), expected, atol=1e-12)
+
+
+def test_a_pickled_mesh_leaves_its_search_structure_behind_and_locates_the_same():
+    import pickle
+
+    rng = np.random.default_rng(3)
+    mesh = build_mesh(rng.uniform(-1, 1, size=(300, 3)))
+    before = len(pickle.dumps(mesh))
+    q = rng.uniform(-1.2, 1.2, size=(500, 3))
+    tet, weights = locate(mesh, q)  # builds the search structure
+    data = pickle.dumps(mesh)
+    assert len(data) == before
+    copy = pickle.loads(data)
+    again_tet, again_weights = locate(copy, q)
+    np.testing.assert_array_equal(again_tet, tet)
+    np.testing.assert_array_equal(again_weights, weights)
+    assert mesh._cache is not None  # pickling did not drop the original's

@@ -165,3 +165,18 @@ def test_an_invalid_volume_is_refused_before_packing():
     v.probe_positions[0, 0] = np.nan
     with pytest.raises(VolumeFormatError, match="probe_positions"):
         tx.volume_textures(v)
+
+
+def test_depth_atlas_of_whole_tile_rows_and_the_most_probes_4096_rows_hold():
+    r = 64  # 64 tiles to a row: 128 probes fill exactly two rows
+    v = random_volume(n_probes=128, n_tets=10, depth_resolution=r, lookup_shape=(1, 1, 1), seed=5)
+    t = tx.volume_textures(v, half_float=False)["lpv_t_probe_depth"]
+    assert (t.width, t.height) == tx.depth_atlas_size(128, r) == (4096, 2 * r)
+    grid = texels(t, "<f4", 2)
+    for p in (0, 63, 64, 127):
+        x0, y0 = r * (p % 64), r * (p // 64)
+        np.testing.assert_array_equal(grid[y0 : y0 + r, x0 : x0 + r], v.probe_depth[p])
+    for res in (1, 12, 16, 64):
+        most = tx.depth_atlas_max_probes(res)
+        assert tx.depth_atlas_size(most, res)[1] <= 4096 < tx.depth_atlas_size(most + 1, res)[1]
+    assert tx.depth_atlas_max_probes(12) == 341 * 341

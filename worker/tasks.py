@@ -183,7 +183,9 @@ def assemble_volume(
     n = setup.probe_count
     sh = np.asarray(sh, dtype=np.float64)
     error = np.asarray(error, dtype=np.float64)
-    depth = np.asarray(depth, dtype=np.float64)
+    # depth arrives as float32 and is stored so: a float64 copy would be the largest array of assembly
+    # (230 MiB at 100k probes, R = 12, twice over), for the same bits
+    depth = np.asarray(depth)
     for name, arr, shape in (("sh", sh, (n, 9, 3)), ("error", error, (n,)), ("depth", depth, (n,))):
         if arr.shape[: len(shape)] != shape:
             raise ValueError(f"{name}: expected leading shape {shape}, got {arr.shape}")
@@ -191,7 +193,8 @@ def assemble_volume(
     with np.errstate(over="ignore", invalid="ignore"):  # caught just below, with the array named
         sh = np.where(invalid[:, None, None], 0.0, sh).astype(np.float32)
         error = np.where(invalid, 0.0, error).astype(np.float32)
-        depth = np.where(invalid[:, None, None, None], 0.0, depth).astype(np.float32)
+        depth = depth.astype(np.float32)  # a copy, also when it is float32 already
+        depth[invalid] = 0.0
     # checked after rounding to float32, which turns a huge finite value into inf
     for name, arr in (("sh", sh), ("error", error), ("depth", depth)):
         if not np.isfinite(arr).all():

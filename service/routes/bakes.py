@@ -91,6 +91,20 @@ def _check_base(service: Service, tenant: str, base_id: str) -> None:
         raise field_error(422, "validation", "base", f"the scene of bake {base_id} is no longer stored")
 
 
+def _check_depth_atlas(probes: int, resolution: int) -> None:
+    """The depth atlas (lpv_t_probe_depth) must fit 4096 texels in height as in width, the texture size
+    every WebGL2 device takes; it is the first texture to outgrow that (docs/job-graph.md, "Scale")."""
+    from lightprobes.textures import MAX_WIDTH, depth_atlas_max_probes, depth_atlas_size
+
+    maximum = depth_atlas_max_probes(resolution)
+    if probes > maximum:
+        height = depth_atlas_size(probes, resolution)[1]
+        raise limit_error(422, "depth_atlas_probes", maximum,
+                          f"layout: {probes} probes of {resolution}x{resolution} depth maps need a depth atlas "
+                          f"{height} texels tall, over {MAX_WIDTH}; at quality.depth_resolution {resolution} "
+                          f"a bake holds at most {maximum} probes", field="layout")
+
+
 def _request_hash(spec: BakeCreate) -> str:
     canonical = json.dumps(spec.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
@@ -123,6 +137,7 @@ async def create_bake(spec: BakeCreate, response: Response, service: ServiceDep,
         raise limit_error(422, "max_probes", service.settings.max_probes,
                           f"layout: {probes} probes, over the limit of {service.settings.max_probes}",
                           field="layout")
+    _check_depth_atlas(probes, quality["depth_resolution"])
     if spec.base is not None:
         _check_base(service, tenant, spec.base)
     bake_id = "bk_" + secrets.token_hex(8)
