@@ -164,16 +164,22 @@ def rss_kib(pid: int) -> int:
     return 0
 
 
-def memory(make, label: str, tmp: Path) -> None:
+def sphere_scene(subdivisions: int = 8):
+    """A closed icosphere of radius 10 (1,310,720 triangles at 8 subdivisions), grey, lit by a point
+    light at its centre: a large mesh with nothing else to it."""
     import trimesh
 
     from worker.scene import Material, PointLight, Scene
 
-    sphere = trimesh.creation.icosphere(subdivisions=8, radius=10.0)
-    scene = Scene(vertices=np.asarray(sphere.vertices, np.float64), faces=np.asarray(sphere.faces, np.int32),
-                  face_material=np.zeros(len(sphere.faces), np.int32),
-                  materials=[Material("white", np.full(3, 0.5), np.zeros(3))], lights=[PointLight(
-                      np.zeros(3), np.full(3, 10.0))])
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions, radius=10.0)
+    return Scene(vertices=np.asarray(sphere.vertices, np.float64), faces=np.asarray(sphere.faces, np.int32),
+                 face_material=np.zeros(len(sphere.faces), np.int32),
+                 materials=[Material("white", np.full(3, 0.5), np.zeros(3))], lights=[PointLight(
+                     np.zeros(3), np.full(3, 10.0))])
+
+
+def memory(make, label: str, tmp: Path) -> None:
+    scene = sphere_scene()
     path = tmp / "sphere.scene"
     path.write_bytes(scene.to_bytes())
     spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, _build_bake_context)
