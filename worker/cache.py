@@ -31,8 +31,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from lightprobes.sh import sh_basis
+from lightprobes.sh import Y00, Y1, Y2_ABS, Y20, Y22
 from worker.lighting import LUMINANCE
 from worker.pathkernels import add_unoccluded, shade_vertices
 from worker.sampling import hash_uniforms, probe_keys, random_rotation, spherical_fibonacci
@@ -245,17 +246,37 @@ def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_p
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 9, 3))
     ray = np.concatenate([c[0] for c in cached])
     cell = np.concatenate([c[1] for c in cached])
-    weight = np.concatenate([c[2] for c in cached]) / n_pdf
-    return _group(ray_probe[ray], cell, sh_basis(dirs[ray])[:, :, None] * weight[:, None, :])
+    weight = np.ascontiguousarray(np.concatenate([c[2] for c in cached]) / n_pdf)
+    probe, cell, inv, k = _pairs(ray_probe[ray], cell)
+    # Σ Y(ω) w per pair, the basis evaluated inline (pathkernels.project_groups), in ray order
+    out = np.zeros((k, 9, 3))
+    d = np.ascontiguousarray(dirs[ray])
+    _accumulate_projection(inv, d, weight, out)
+    return probe, cell, out
 
 
-def _group(probe: np.ndarray, cell: np.ndarray, g: np.ndarray):
-    """Sums of g (k, 9, 3) per distinct (probe, cell) pair."""
-    pair = probe.astype(np.int64) * (1 << 40) + cell
-    uniq, inv = np.unique(pair, return_inverse=True)
-    flat = g.reshape(len(g), 27)
-    out = np.stack([np.bincount(inv, flat[:, j], minlength=len(uniq)) for j in range(27)], 1)
-    return uniq >> 40, uniq & ((1 << 40) - 1), out.reshape(-1, 9, 3)
+def _pairs(probe: np.ndarray, cell: np.ndarray):
+    """Distinct (probe, cell) pairs: (probe (k,), cell (k,), index of each input's pair, k)."""
+    uniq, inv = np.unique(probe.astype(np.int64) * (1 << 40) + cell, return_inverse=True)
+    return uniq >> 40, uniq & ((1 << 40) - 1), inv.reshape(-1), len(uniq)
+
+
+@njit(cache=True, error_model="numpy")
+def _accumulate_projection(pair, dirs, weight, out):
+    for i in range(pair.shape[0]):
+        x, y, z = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        basis = (Y00, -Y1 * y, Y1 * z, -Y1 * x, Y2_ABS * x * y, -Y2_ABS * y * z, Y20 * (3.0 * z * z - 1.0),
+                 -Y2_ABS * x * z, Y22 * (x * x - y * y))
+        p = pair[i]
+        for j in range(9):
+            for c in range(3):
+                out[p, j, c] += basis[j] * weight[i, c]
+
+
+@njit(cache=True, error_model="numpy")
+def _accumulate_rows(pair, g, out):
+    for i in range(pair.shape[0]):
+        out[pair[i]] += g[i]
 
 
 def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_matrix: np.ndarray) -> np.ndarray:
@@ -271,10 +292,13 @@ def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_mat
     g = np.concatenate([p[2] for p in parts])
     if len(probe) == 0:
         return out
-    probe, cell, g = _group(probe, cell, g)  # rounds traced in separate calls meet here
-    g = g / done[probe][:, None, None]
+    probe, cell, inv, k = _pairs(probe, cell)  # rounds traced in separate calls meet here
+    summed = np.zeros((k, 9, 3))
+    _accumulate_rows(inv, np.ascontiguousarray(g), summed)
+    g = summed / done[probe][:, None, None]
     s = error_matrix @ error_matrix.T / error_matrix.shape[1]  # (9, 9): mean over the normals
-    h = np.einsum("kia,ij,kjb->kab", g, s, g)  # (k, 3, 3)
+    gt = np.ascontiguousarray(g.transpose(0, 2, 1))
+    h = gt @ s @ g  # (k, 3, 3): G_aᵀ S G_b
     lum = np.asarray(LUMINANCE, np.float64)
-    var = np.einsum("kab,kab,a,b->k", h, cache.cov[cell], lum, lum)
+    var = (h * cache.cov[cell]).reshape(k, 9) @ np.outer(lum, lum).reshape(9)
     return np.bincount(probe, var, minlength=b)
