@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from receivers import OUT, RESULTS, VARIANTS, baked, figures, load_scene, truth  # noqa: E402
+from receivers import OUT, RESULTS, VARIANTS, admissible, baked, figures, load_scene, truth  # noqa: E402
 
 from lightprobes.layout import grid, points  # noqa: E402
 from lightprobes.sampler import sample  # noqa: E402
@@ -84,6 +84,8 @@ def main() -> None:
     scene, grids = load_scene(args.scene)
     quality = PRESETS["production"]
     data = truth(args.scene, scene, args.receivers)
+    keep = admissible(scene, data["points"], data["normals"])  # the receivers bench/receivers.py scores
+    data = {k: v[keep] for k, v in data.items()}
     parts = np.asarray(scene.face_material)[data["faces"]]
     part_names = [m.name for m in scene.materials]
     result = {"scene": args.scene, "receivers": len(data["points"]), "quality": "production", "rows": []}

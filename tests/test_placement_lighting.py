@@ -44,14 +44,16 @@ def test_the_same_scene_parameters_and_seed_give_the_same_positions_bit_for_bit(
 
 def test_inserted_probes_lower_the_estimated_error_within_the_budget_and_the_report_adds_up(cornell, lit):
     report = lit.lighting
-    assert 0 < report["inserted"] and len(lit.positions) <= BUDGET
+    assert report["kept"] == "lighting" and 0 < report["inserted"] and len(lit.positions) <= BUDGET
     assert report["geometry_probes"] + report["inserted"] == len(lit.positions) == lit.counts["placed"]
     probes = [p["probes"] for p in report["passes"]]
     assert probes == list(np.cumsum([report["geometry_probes"]] + [p["inserted"] for p in report["passes"][:-1]]))
     assert sum(report["inserted_by_material"].values()) == report["inserted"]
     assert set(report["inserted_by_material"]) <= {m.name for m in cornell.materials}
-    assert report["error_after"] < report["error_before"]
-    assert report["error_before"] == report["passes"][0]["error"] and report["error_after"] == report["passes"][-1]["error"]
+    # the best pass measured is kept, and it is better than geometry alone on the same budget
+    assert report["error_before"] == report["passes"][0]["error"]
+    assert report["error_after"] == min(p["error"] for p in report["passes"]) < report["error_before"]
+    assert report["error_after"] <= report.get("geometry_only_error", report["error_after"])
     assert any("by lighting error" in w for w in lit.warnings)
 
 

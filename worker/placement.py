@@ -48,8 +48,8 @@ GEOMETRY_SHARE = 0.5
 #: Rays per probe and per validation point of the deciding bake (its noise is accounted for).
 DECISION_RAYS = 256
 #: Validation points: this many per probe of the budget, within [MIN, MAX].
-VALIDATION_PER_PROBE = 2
-MIN_VALIDATION_POINTS, MAX_VALIDATION_POINTS = 256, 4096
+VALIDATION_PER_PROBE = 4
+MIN_VALIDATION_POINTS, MAX_VALIDATION_POINTS = 256, 8192
 #: Share of the validation points lifted off their surface (uniformly up to min_spacing): the air a
 #: moving object is lit in, not only the walls.
 LIFTED_SHARE = 0.25
@@ -406,7 +406,8 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     names = [m.name for m in scene.materials]
     material = np.asarray(scene.face_material)
     inserted = np.zeros((0, 3))
-    by_material: dict[str, int] = {}
+    served: list[str] = []  # the material of the point each inserted probe serves, in insertion order
+    best = (math.inf, 0)  # (estimated error, probes inserted before that pass)
     for pass_index in range(MAX_PASSES + 1):
         volume = baker.volume(np.concatenate([known, inserted]))
         d2, noise = _disagreement(volume, points, normals, truth)
@@ -414,6 +415,7 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
         error = _estimate(d2[~guide], noise[~guide], truth[~guide], truth_sigma[~guide])
         step = {"probes": len(geometric.positions) + len(inserted), "error": round(error, 5), "inserted": 0}
         report["passes"].append(step)
+        best = min(best, (error, len(inserted)))
         room = budget - step["probes"]
         if error <= params.target_error or pass_index == MAX_PASSES or room <= 0:
             break
@@ -424,21 +426,34 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
         if not len(chosen):
             break
         step["inserted"] = len(chosen)
-        for f in faces[guide][at]:
-            name = names[material[f]] if names else "default"
-            by_material[name] = by_material.get(name, 0) + 1
+        served += [names[material[f]] if names else "default" for f in faces[guide][at]]
         inserted = np.concatenate([inserted, chosen])
-    before, after = report["passes"][0]["error"], report["passes"][-1]["error"]
-    report.update(error_before=before, error_after=after, inserted=len(inserted),
-                  inserted_by_material=dict(sorted(by_material.items())), met=after <= params.target_error)
+    # a pass can make things worse (a probe that splits tetrahedra badly): keep the best one measured
+    inserted, served = inserted[: best[1]], served[: best[1]]
+    before, after = report["passes"][0]["error"], round(best[0], 5)
+    by_material = {name: served.count(name) for name in sorted(set(served))}
+    report.update(error_before=before, error_after=after, inserted=len(inserted), inserted_by_material=by_material,
+                  met=after <= params.target_error, kept="lighting")
     counts = {**geometric.counts, "inserted": len(inserted), "placed": len(geometric.positions) + len(inserted)}
-    why = "met" if report["met"] else ("budget spent" if counts["placed"] >= budget else "no more places it helps")
-    note = (f"auto: by lighting error, estimated surface error {before:.3g} -> {after:.3g} (target "
-            f"{params.target_error:.3g}, {why}), {len(inserted)} probes inserted in "
+    result = Placement(np.concatenate([geometric.positions, inserted]),
+                       np.concatenate([geometric.cell, np.full(len(inserted), min_spacing)]), counts,
+                       geometric.warnings, report)
+    if not report["met"] and len(inserted) and budget > share.max_probes:
+        # short of the target: geometry alone on the whole budget may do better where the lighting
+        # passes found little to fix (small budgets); the held-out points decide
+        whole = place_by_geometry(scene, replace(params, max_probes=budget), hand_points, ctx.tracer)
+        d2, noise = _disagreement(baker.volume(np.concatenate([hand, whole.positions])), points, normals, truth)
+        error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
+        report["geometry_only_error"] = round(error, 5)
+        if error < after:
+            report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="geometry")
+            result = Placement(whole.positions, whole.cell, {**whole.counts, "inserted": 0}, whole.warnings, report)
+    why = "met" if report["met"] else ("budget spent" if len(result.positions) >= budget else "no more places it helps")
+    kept = "" if report["kept"] == "lighting" else ", kept geometry alone on the whole budget: it estimated lower"
+    note = (f"auto: by lighting error, estimated surface error {before:.3g} -> {report['error_after']:.3g} (target "
+            f"{params.target_error:.3g}, {why}{kept}), {report['inserted']} probes inserted in "
             f"{sum(1 for s in report['passes'] if s['inserted'])} passes over {len(points)} validation points")
-    cell = np.concatenate([geometric.cell, np.full(len(inserted), min_spacing)])
-    return Placement(np.concatenate([geometric.positions, inserted]), cell, counts, [note, *geometric.warnings],
-                     report)
+    return replace(result, warnings=[note, *result.warnings])
 
 
 #: Inserted probes sit at least this × the volume's spacing off their surface (the sampler's normal bias
