@@ -10,6 +10,9 @@ Errors are `LayoutError(field, reason)` with the field path of the HTTP body (DE
 Duplicates: after removals, a probe closer than ``DUPLICATE_EPSILON`` × (the layout's bounding-box
 diagonal) to an earlier probe is dropped (the first is kept) and a warning says which. Exact
 duplicates are always merged, whatever the extent.
+
+Float32: the volume stores positions as float32, so probes that are distinct but round to the same
+float32 point (a small layout far from the origin: 1 mm apart at 1e6) are refused, naming the pair.
 """
 
 from __future__ import annotations
@@ -140,11 +143,15 @@ def grid(min, max, resolution=None, spacing=None, max_probes: int = MAX_PROBES) 
             if not math.isfinite(n) or n > max_probes:
                 raise ProbeLimitError(name, f"spacing {v} gives over {max_probes} cells on axis {axis}", max_probes)
             cells.append(builtins.max(1, math.floor(n + 0.5)))  # halves up, not Python's to-even
-    _check_count(math.prod(c + 1 for c in cells), max_probes, "grid.resolution" if resolution is not None else "grid.spacing")
+    cells_field = "grid.resolution" if resolution is not None else "grid.spacing"
+    _check_count(math.prod(c + 1 for c in cells), max_probes, cells_field)
     axes = [np.linspace(lo[a], hi[a], cells[a] + 1) for a in range(3)]
     # Exact bounds at the ends, whatever linspace rounds to in between.
     for a in range(3):
         axes[a][0], axes[a][-1] = lo[a], hi[a]
+        same = np.flatnonzero(np.diff(axes[a].astype(np.float32)) == 0)
+        if len(same):
+            raise LayoutError(cells_field, _float32_reason(axes[a][same[0] : same[0] + 2], axis=a))
     z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
     positions = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
     return Layout(positions, grid_shape=(cells[0], cells[1], cells[2]), grid_min=lo, grid_max=hi)
@@ -176,7 +183,11 @@ def points(pts, max_probes: int = MAX_PROBES) -> Layout:
     if arr.shape[0] == 0:
         raise LayoutError("points", "a layout needs at least one probe")
     _check_count(arr.shape[0], max_probes, "points")
-    return Layout(arr.reshape(-1, 3))
+    arr = arr.reshape(-1, 3)
+    clash = float32_collision(arr)
+    if clash is not None:
+        raise LayoutError(f"points[{clash[1]}]", _float32_reason(arr[list(clash)], clash))
+    return Layout(arr)
 
 
 def combine(*layouts: Layout, remove: Sequence[int] = (), max_probes: int = MAX_PROBES) -> Layout:
@@ -204,11 +215,47 @@ def combine(*layouts: Layout, remove: Sequence[int] = (), max_probes: int = MAX_
     merged, dropped = _merge_duplicates(positions[kept])
     for j, first in dropped:
         warnings.append(f"probe {kept[j]} duplicates probe {kept[first]} and was merged into it")
+    clash = float32_collision(merged)
+    if clash is not None:  # across parts (a point onto a grid probe); each part was checked alone
+        raise LayoutError("points", _float32_reason(merged[list(clash)], clash))
     pure = len(layouts) == 1 and layouts[0].is_grid and len(kept) == n and not dropped
     if pure:
         only = layouts[0]
         return Layout(positions, only.grid_shape, only.grid_min, only.grid_max, warnings)
     return Layout(merged, warnings=warnings)
+
+
+def float32_collision(positions: np.ndarray) -> tuple[int, int] | None:
+    """A pair (i, j), i < j, of probes that differ in float64 but are one float32 point (the volume's
+    positions), or None. Duplicates (within DUPLICATE_EPSILON × the diagonal, which `combine` merges) are
+    not a collision. positions: float64 (N, 3)."""
+    p64 = np.asarray(positions, np.float64).reshape(-1, 3)
+    if len(p64) < 2:
+        return None
+    p32 = p64.astype(np.float32)
+    # One 64-bit key per float32 point (a lexsort of three keys is several times slower): equal points
+    # share it, so a point holding two float64 positions has two of them next to each other in key order.
+    bits = p32.view(np.uint32).astype(np.uint64)
+    key = ((bits[:, 0] << np.uint64(32)) | bits[:, 1]) ^ (bits[:, 2] * np.uint64(0x9E3779B97F4A7C15))
+    order = np.argsort(key, kind="stable")
+    s32, s64 = p32[order], p64[order]
+    diagonal = float(np.linalg.norm(p64.max(axis=0) - p64.min(axis=0)))
+    gap = np.linalg.norm(s64[1:] - s64[:-1], axis=1)
+    clash = np.flatnonzero(np.all(s32[1:] == s32[:-1], axis=1) & (gap > DUPLICATE_EPSILON * diagonal))
+    if len(clash) == 0:
+        return None
+    i, j = int(order[clash[0]]), int(order[clash[0] + 1])
+    return min(i, j), max(i, j)
+
+
+def _float32_reason(pair: np.ndarray, indices=None, axis=None) -> str:
+    """Why two positions (2, 3) or axis values (2,) that float32 cannot tell apart are refused."""
+    a, b = np.asarray(pair, np.float64)
+    gap, far = float(np.max(np.abs(b - a))), float(np.max(np.abs(np.stack([a, b]))))
+    what = f"grid planes on axis {axis}" if axis is not None else f"probes {indices[0]} and {indices[1]}"
+    return (f"{what} are {gap:.3g} apart at {far:.3g} from the origin, closer than the volume's float32 "
+            f"positions resolve there (step {float(np.spacing(np.float32(far))):.3g}); move the scene "
+            f"nearer the origin or space the probes wider")
 
 
 def _merge_duplicates(positions: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:

@@ -321,6 +321,26 @@ def test_scaled_and_offset_scenes_give_the_unit_scene_sh(tmp_path, scale, offset
     assert m["sample_finite"]
 
 
+def test_a_layout_finer_than_float32_resolves_at_its_offset_is_refused_naming_the_field():
+    """Scale 1e-3 at an offset of 1e6 (a 1 cm room at 1000 km): float32, the volume's positions, steps
+    1/16 there, so the probes would collapse onto one point of the file and the sampler would return one
+    probe everywhere. The layout is refused instead, as a grid, as points and as an HTTP layout body
+    (whose LayoutError the service answers with 422 naming the field)."""
+    from lightprobes.layout import LayoutError
+
+    with pytest.raises(LayoutError) as info:
+        transformed(1e-3, 1e6)
+    assert info.value.field == "grid.resolution" and "float32" in info.value.reason
+    with pytest.raises(LayoutError) as info:
+        points([[1e6, 0, 0], [1e6 + 0.01, 0, 0]])
+    assert info.value.field == "points[1]"
+    body = {"grid": {"min": [1e6, 0, 0], "max": [1e6 + 1, 1, 1], "resolution": 2}, "points": [[1e6 + 0.51, 0, 0]]}
+    with pytest.raises(LayoutError) as info:
+        layout_from_spec(body)  # the point rounds onto a grid probe: caught across the parts
+    assert info.value.field == "points"
+    transformed(1.0, 1e6)  # 4 units apart at 1e6 is fine
+
+
 # --- Row: probes inside walls, on a wall, 1e-6 from one ---------------------------------------------------
 
 WALL_PROBES = {
@@ -386,7 +406,9 @@ DEGENERATE_LAYOUTS = {
     "duplicates kept": lambda: points(DUPLICATES),
     "one probe": lambda: points(np.array([[0.5, 0.5, 0.5]])),
 }
-DUPLICATES = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0], [1, 1e-12, 0], [0.3, 0.3, 0.3]])
+DUPLICATES = np.array(
+    [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 0, 0], [1, 1e-12, 0], [1 + 1e-12, 0, 0], [0.3, 0.3, 0.3]]
+)
 
 
 def degenerate_layout_row(folder, name: str) -> dict:
@@ -414,7 +436,7 @@ def test_flat_collinear_and_duplicate_layouts_bake_and_sample_the_uniform_sky(tm
     assert m["c0_error"] < 4 * F32
     assert m["weights_finite"] and m["sample_error"] < 0.02
     if name == "duplicates merged":
-        assert m["probes"] == 5 and len(m["warnings"]) == 2
+        assert m["probes"] == 5 and len(m["warnings"]) == 3
     if name == "duplicates kept":
         assert m["probes"] == len(DUPLICATES) and m["tets"] >= 1
     if name in ("coplanar", "collinear", "one probe"):

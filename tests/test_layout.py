@@ -145,6 +145,11 @@ def test_any_grid_has_its_corners_on_the_box_and_uniform_spacing(lo, size, cells
     hi = lo + np.array(size)
     if not np.all(hi > lo):  # size lost to rounding at the offset
         return
+    planes = [np.linspace(lo[a], hi[a], cells[a] + 1).astype(np.float32) for a in range(3)]
+    if any(np.any(np.diff(p) == 0) for p in planes):  # planes the volume's float32 cannot tell apart
+        with pytest.raises(LayoutError, match="float32"):
+            grid(lo, hi, resolution=cells)
+        return
     lay = grid(lo, hi, resolution=cells)
     nx, ny, nz = cells
     assert lay.probe_count == (nx + 1) * (ny + 1) * (nz + 1)
