@@ -240,23 +240,25 @@ def figures(e: np.ndarray, ref: np.ndarray, parts: np.ndarray, part_names: list[
 
 
 #: The sampler variants measured on every volume. "before" is what `/sample` did before issue 10,
-#: "default" what it does now (`DEFAULT_BLEND`); each default_* undoes or adds one part of it.
-LATTICE = Blend(normal_bias=0.5, depth_filter="bilinear", lattice=True, extrapolate=0.5)
+#: "default" what it does now (`DEFAULT_BLEND`: on a volume that names its grid, the lattice with two
+#: taps), "mesh_default" what it does on a volume that names none (the file's mesh, one tap: the default
+#: of the first round); each default_* undoes or changes one part of the default.
+MESH_DEFAULT = Blend(normal_bias=0.5, depth_filter="bilinear")
 VARIANTS = {
     "mesh": dict(use_depth=False, blend=Blend.plain()),
     "before": dict(use_depth=True, blend=Blend.plain()),
+    "mesh_default": dict(use_depth=True, blend=MESH_DEFAULT),
+    "mesh_two_taps": dict(use_depth=True, blend=replace(MESH_DEFAULT, normal_extrapolate=0.5)),
     "default": dict(use_depth=True, blend=DEFAULT_BLEND),
+    "default_one_tap": dict(use_depth=True, blend=replace(DEFAULT_BLEND, normal_extrapolate=0.0)),
+    "default_full_extrapolation": dict(use_depth=True, blend=replace(DEFAULT_BLEND, normal_extrapolate=1.0)),
     "default_no_depth": dict(use_depth=False, blend=DEFAULT_BLEND),
     "default_nearest_depth": dict(use_depth=True, blend=replace(DEFAULT_BLEND, depth_filter="nearest")),
     "default_no_normal_bias": dict(use_depth=True, blend=replace(DEFAULT_BLEND, normal_bias=0.0)),
     "default_normal_bias_0.25": dict(use_depth=True, blend=replace(DEFAULT_BLEND, normal_bias=0.25)),
     "default_backface": dict(use_depth=True, blend=replace(DEFAULT_BLEND, backface=True)),
-    "default_crush": dict(use_depth=True, blend=replace(DEFAULT_BLEND, chebyshev_power=3.0, crush=0.2)),
     "ddgi": dict(use_depth=True, blend=replace(DEFAULT_BLEND, backface=True, chebyshev_power=3.0, crush=0.2)),
-    # the layout's Kuhn lattice (where the volume names its grid), with half a cell of extrapolation
-    "lattice": dict(use_depth=True, blend=LATTICE),
-    "lattice_no_depth": dict(use_depth=False, blend=LATTICE),
-    "lattice_relocated_zero": dict(use_depth=True, blend=replace(LATTICE, relocated_weight=0.0)),
+    "default_relocated_zero": dict(use_depth=True, blend=replace(DEFAULT_BLEND, relocated_weight=0.0)),
 }
 
 
@@ -269,18 +271,18 @@ VIEWS = {
 
 
 def write_views(name: str, scene, volume, tag: str) -> list[str]:
-    """Before (the file's mesh, nearest-texel Chebyshev: `/sample` before issue 10) and after (the
-    default blend) views of a volume, side by side, one PNG per view; returns their paths."""
+    """Views of a volume, side by side at one exposure, one PNG per view: before issue 10 (the file's
+    mesh, nearest-texel Chebyshev), the mesh default (the first round's, and what a volume naming no
+    grid gets) and the default; returns their paths."""
     from worker.render import auto_exposure, check_camera, radiance_image, tonemap, write_png
 
     paths = []
     for k, (eye, at, fov) in enumerate(VIEWS.get(name, [])):
         camera = check_camera(eye, at, fov, 480, 320)
-        before, _ = radiance_image(scene, volume, camera, blend=Blend.plain())
-        after, _ = radiance_image(scene, volume, camera, blend=DEFAULT_BLEND)
-        exposure = auto_exposure(after)
+        images = [radiance_image(scene, volume, camera, blend=b)[0] for b in (Blend.plain(), MESH_DEFAULT, DEFAULT_BLEND)]
+        exposure = auto_exposure(images[-1])
         path = RESULTS / f"receivers_{name}_view{k}_{tag}.png"
-        write_png(path, np.concatenate([tonemap(before, exposure), tonemap(after, exposure)], axis=1))
+        write_png(path, np.concatenate([tonemap(image, exposure) for image in images], axis=1))
         paths.append(path.name)
     return paths
 
@@ -360,7 +362,7 @@ def markdown_table(result: dict, variants: tuple[str, ...] | None = None) -> str
 
 
 #: The variants the plot draws (the JSON holds them all).
-PLOTTED = ("before", "default", "default_no_depth", "default_nearest_depth", "ddgi", "lattice")
+PLOTTED = ("before", "mesh_default", "default", "default_one_tap", "default_no_depth", "ddgi")
 
 
 def plot(result: dict, path: Path) -> None:

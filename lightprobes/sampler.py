@@ -23,6 +23,7 @@ why each step is there; `Blend` names the steps, `DEFAULT_BLEND` is what `sample
 
 from __future__ import annotations
 
+import json
 import weakref
 from dataclasses import dataclass
 
@@ -47,8 +48,7 @@ class Blend:
     """How the four probes' weights are shaped before the SH blend (docs/interpolation.md §5).
 
     normal_bias  : the query point moves this × the volume's probe spacing along n before location and
-                   visibility (a fragment on a wall is otherwise at the probes' depth and outside the hull);
-                   with `lattice`, only where the volume names its grid
+                   visibility (a fragment on a wall is otherwise at the probes' depth and outside the hull)
     backface     : DDGI's smooth backface weight ((1 + n·d_k)/2)² + backface_floor, d_k the unit direction
                    from the point to probe k
     backface_floor : DDGI's 0.2: a probe behind the surface keeps a little say
@@ -63,6 +63,11 @@ class Blend:
                    negative, and still sum to 1): a wall a fraction of a cell outside the probes gets the
                    field's trend, not the last layer's value
     relocated_weight : with `lattice`, relocated probes' weights are scaled by this (1: kept as they are)
+    normal_extrapolate : α > 0 blends a second tap at twice the bias, q2 = p + 2 · normal_bias · s · n,
+                   and returns (1 + α) c(q) − α c(q2): the field extrapolated linearly from q back
+                   towards the surface (α = 1 reaches p itself, ½ a quarter spacing off it), as the
+                   light 0.1 m off a wall is not the light on it; needs a normal bias, and with `lattice`
+                   applies only where the volume names its grid (the lattice's taps)
     """
 
     normal_bias: float = 0.0
@@ -74,6 +79,7 @@ class Blend:
     lattice: bool = False
     extrapolate: float = 0.0
     relocated_weight: float = 1.0
+    normal_extrapolate: float = 0.0
 
     @classmethod
     def plain(cls) -> Blend:
@@ -104,12 +110,14 @@ class Sample:
 
 
 #: What `sample` does unless told otherwise, chosen by bench/receivers.py (docs/interpolation.md §7):
-#: the file's mesh, the point biased half the probe spacing along its normal (a quarter was worse in
-#: the atriums, and a denser Sponza grid then worse than a sparser one), and the Chebyshev test on
-#: bilinearly filtered depth moments (the nearest texel draws its edges on walls). The
-#: layout's lattice is better on the Cornell box and worse in walled atriums, whose boundary probes sit
-#: outside the walls; DDGI's backface weight, cubed bound and crush measured no better.
-DEFAULT_BLEND = Blend(normal_bias=0.5, depth_filter="bilinear")
+#: the point biased half the probe spacing along its normal (a quarter was worse in the atriums), the
+#: Chebyshev test on bilinearly filtered depth moments (the nearest texel draws its edges on walls),
+#: and, where the volume names the grid it was laid out on, that grid's lattice with half a cell of
+#: extrapolation and a second tap at twice the bias extrapolated half-way back to the surface (Cornell
+#: 10³: 14.6% → 8.3%; Sponza 1.5 m 18.2% → 14.9%); a volume that names no grid takes the file's mesh,
+#: one tap (the second made the mesh's holes over relocated probes worse). DDGI's backface weight,
+#: cubed bound and crush measured no better.
+DEFAULT_BLEND = Blend(normal_bias=0.5, depth_filter="bilinear", lattice=True, extrapolate=0.5, normal_extrapolate=0.5)
 
 _MESHES: dict[int, tuple[weakref.ref, TetMesh]] = {}
 
@@ -146,14 +154,22 @@ def layout_grid(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray] | N
     text = volume.metadata.get("layout_grid")
     if not text:
         return None
-    import json
-
     spec = json.loads(text)
     lo, hi = np.asarray(spec["min"], np.float64), np.asarray(spec["max"], np.float64)
     res = np.asarray(spec["resolution"], np.int64)
     if res.shape != (3,) or np.any(res < 1) or np.prod(res + 1) > volume.probe_count or np.any(hi <= lo):
         return None
     return lo, hi, res
+
+
+def layout_grid_metadata(layout) -> dict[str, str]:
+    """The ``layout_grid`` metadata key of a volume baked on `layout` (a `lightprobes.layout.Layout`):
+    its grid as JSON where the layout is one whole grid, else nothing (docs/volume-format.md §4)."""
+    if layout.grid_shape is None or layout.grid_min is None or layout.grid_max is None:
+        return {}
+    spec = {"min": [float(x) for x in layout.grid_min], "max": [float(x) for x in layout.grid_max],
+            "resolution": [int(x) for x in layout.grid_shape]}
+    return {"layout_grid": json.dumps(spec)}
 
 
 def lattice_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray, reach: float = 0.0):
@@ -265,11 +281,22 @@ def sample(volume: Volume, points, normals, use_depth: bool = True, intensity: f
     if not np.isfinite(intensity):
         raise ValueError(f"intensity: must be finite, got {intensity}")
     n = n / length[:, None]
-    mesh = volume_mesh(volume)
     grid = layout_grid(volume) if blend.lattice else None
-    # With `lattice`, a volume that names no grid goes through its mesh as the GLSL chunk does: unbiased.
-    bias = blend.normal_bias if grid is not None or not blend.lattice else 0.0
-    q = p + (bias * volume_spacing(volume)) * n if bias else p
+    bias = blend.normal_bias
+    offset = bias * volume_spacing(volume)
+    tet, probes, weights, inside, sh = _blend_at(volume, grid, p, n, p + offset * n if bias else p, use_depth, blend)
+    # With `lattice`, a volume that names no grid goes through its mesh with one tap, as the chunk does.
+    if bias and blend.normal_extrapolate > 0 and (grid is not None or not blend.lattice):
+        alpha = blend.normal_extrapolate
+        sh = (1.0 + alpha) * sh - alpha * _blend_at(volume, grid, p, n, p + 2.0 * offset * n, use_depth, blend)[4]
+    sh = sh * intensity
+    return Sample(irradiance_paired(sh, n), sh, tet, probes, weights, inside)
+
+
+def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray, use_depth: bool, blend: Blend):
+    """tet, probes, weights, inside and blended SH (M, 9, 3) (intensity not applied) of the biased points
+    q (M, 3) of points p with unit normals n: steps 1 and 2 of the module docstring."""
+    mesh = volume_mesh(volume)
     if mesh.dimension == 3:  # the GLSL chunk's location (lightprobes.shader), which a GPU can do exactly
         tet, weights = locate_by_walk(mesh, volume.lookup, volume.lookup_min, volume.lookup_max, q)
     else:
@@ -305,5 +332,5 @@ def sample(volume: Volume, points, normals, use_depth: bool = True, intensity: f
     total = positive.sum(axis=1, keepdims=True)
     scale = (1.0 - negative.sum(axis=1, keepdims=True)) / np.where(total > 0.0, total, 1.0)
     weights = np.where(total > 0.0, negative + positive * scale, weights)
-    sh = np.einsum("mk,mkic->mic", weights, np.asarray(volume.probe_sh, dtype=np.float64)[probes]) * intensity
-    return Sample(irradiance_paired(sh, n), sh, tet, probes, weights, inside)
+    sh = np.einsum("mk,mkic->mic", weights, np.asarray(volume.probe_sh, dtype=np.float64)[probes])
+    return tet, probes, weights, inside, sh

@@ -23,6 +23,7 @@ one must be made to the other (tests/test_shader_browser.py holds them together)
 | lpv_depth_moments       | lightprobes.sampler.depth_moments        |
 | lpv_visibility          | lightprobes.sampler.visibility           |
 | lpv_sh_irradiance       | lightprobes.sh.irradiance_paired         |
+| lpv_blend_sh            | lightprobes.sampler._blend_at            |
 | lpv_irradiance          | lightprobes.sampler.sample               |
 """
 
@@ -85,10 +86,11 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
     pos = np.asarray(volume.probe_positions, dtype=np.float64)
     extent = float(np.ptp(pos, axis=0).max()) if len(pos) > 1 else 1.0  # as sampler.visibility
     r = volume.depth_resolution
-    # as sampler.sample with DEFAULT_BLEND: the lattice where the volume names its grid, and the normal
-    # bias only then (a volume that names no grid goes through its mesh unbiased)
+    # as sampler.sample with DEFAULT_BLEND: the lattice and the second tap where the volume names its
+    # grid (a volume that names none goes through its mesh with one tap)
     grid = layout_grid(volume) if DEFAULT_BLEND.lattice else None
-    bias = DEFAULT_BLEND.normal_bias if grid is not None or not DEFAULT_BLEND.lattice else 0.0
+    bias = DEFAULT_BLEND.normal_bias
+    two_taps = bias > 0 and (grid is not None or not DEFAULT_BLEND.lattice)
     glo, ghi, gres = grid if grid is not None else (np.zeros(3), np.ones(3), np.ones(3, np.int64))
     return {
         "lpv_lookup_min": _vec3(lmin),
@@ -111,6 +113,7 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_grid_size": _vec3(ghi - glo),
         "lpv_grid_res": f"ivec3({int(gres[0])}, {int(gres[1])}, {int(gres[2])})",
         "lpv_grid_reach": _f(DEFAULT_BLEND.extrapolate),
+        "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
     }
 
 
@@ -121,6 +124,7 @@ _CONST_TYPES = {
     "lpv_variance_floor": "float", "lpv_use_depth": "bool", "lpv_walk_steps": "int",
     "lpv_inside_tolerance": "float", "lpv_normal_bias": "float", "lpv_has_grid": "bool",
     "lpv_grid_min": "vec3", "lpv_grid_size": "vec3", "lpv_grid_res": "ivec3", "lpv_grid_reach": "float",
+    "lpv_normal_extrapolate": "float",
 }
 
 
@@ -358,13 +362,9 @@ vec3 lpv_sh_irradiance(const in vec3 c[9], vec3 n) {{
          + {C4} * c[8] * (n.x * n.x - n.y * n.y);
 }}
 
-// Irradiance (linear RGB, W/m^2) at a world position for a world normal (any length), as
-// sampler.sample with its DEFAULT_BLEND: the point biased along the normal (lpv_normal_bias: only for
-// a volume that names its grid), weights from the grid's lattice or the walk, shaped by visibility and
-// renormalised, the four probes' SH blended and evaluated, times lpv_intensity.
-vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
-    vec3 n = normalize(world_normal);
-    vec3 q = world_position + lpv_normal_bias * n;
+// The blended radiance SH at the biased point q: weights from the grid's lattice or the walk, shaped
+// by visibility and renormalised, the four probes' SH blended (sampler._blend_at).
+void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
     ivec4 probes;
     vec4 w;
     vec4 valid = vec4(1.0);
@@ -391,10 +391,24 @@ vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
     if (total > 0.0) {{
         w = negative + positive * ((1.0 - (negative.x + negative.y + negative.z + negative.w)) / total);
     }}
-    vec3 c[9];
     for (int i = 0; i < 9; ++i) {{
         c[i] = w.x * lpv_probe_sh(probes.x, i) + w.y * lpv_probe_sh(probes.y, i)
              + w.z * lpv_probe_sh(probes.z, i) + w.w * lpv_probe_sh(probes.w, i);
+    }}
+}}
+
+// Irradiance (linear RGB, W/m^2) at a world position for a world normal (any length), as
+// sampler.sample with its DEFAULT_BLEND: the point biased along the normal (lpv_normal_bias), the SH
+// blended there and, with lpv_normal_extrapolate = a > 0, also at twice the bias and extrapolated
+// back towards the surface, (1 + a) c(q) - a c(q2); evaluated for n, times lpv_intensity.
+vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
+    vec3 n = normalize(world_normal);
+    vec3 c[9];
+    lpv_blend_sh(world_position + lpv_normal_bias * n, c);
+    if (lpv_normal_extrapolate > 0.0) {{
+        vec3 c2[9];
+        lpv_blend_sh(world_position + 2.0 * lpv_normal_bias * n, c2);
+        for (int i = 0; i < 9; ++i) c[i] = (1.0 + lpv_normal_extrapolate) * c[i] - lpv_normal_extrapolate * c2[i];
     }}
     return lpv_intensity * lpv_sh_irradiance(c, n);
 }}

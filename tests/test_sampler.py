@@ -263,13 +263,27 @@ def test_lattice_gives_an_invalid_probe_zero_weight_and_the_rest_their_ratios():
         np.testing.assert_allclose(got.weights[m][keep], plain[1][m][keep] / plain[1][m][keep].sum())
 
 
-def test_a_volume_without_layout_grid_samples_as_its_mesh_even_with_the_lattice_asked_for():
+def test_a_volume_without_layout_grid_samples_as_its_mesh_with_one_tap_even_with_the_lattice_asked_for():
     pos = GRID.positions
     volume = make_volume(pos, linear_sh(pos), grid_shape=GRID.grid_shape)
     pts = np.random.default_rng(5).random((50, 3)) * [2, 1, 1]
-    a = sample(volume, pts, np.tile(UP, (50, 1)), blend=Blend(normal_bias=0.25, lattice=True))
-    b = sample(volume, pts, np.tile(UP, (50, 1)), blend=Blend.plain())
+    asked = Blend(normal_bias=0.25, lattice=True, extrapolate=0.5, normal_extrapolate=0.5)
+    a = sample(volume, pts, np.tile(UP, (50, 1)), blend=asked)
+    b = sample(volume, pts, np.tile(UP, (50, 1)), blend=Blend(normal_bias=0.25))
     np.testing.assert_array_equal(a.irradiance, b.irradiance)
+
+
+def test_layout_grid_metadata_names_a_whole_grid_and_nothing_else():
+    from lightprobes.sampler import layout_grid_metadata
+
+    volume = make_volume(GRID.positions, linear_sh(GRID.positions), grid_shape=GRID.grid_shape)
+    volume.metadata.update(layout_grid_metadata(GRID))
+    lo, hi, res = layout_grid(volume)
+    np.testing.assert_array_equal(lo, [0, 0, 0])
+    np.testing.assert_array_equal(hi, [2, 1, 1])
+    np.testing.assert_array_equal(res, [4, 2, 2])
+    assert layout_grid_metadata(layout.combine(GRID, layout.points([[0.5, 0.5, 0.7]]))) == {}
+    assert layout_grid_metadata(layout.Layout(GRID.positions)) == {}
 
 
 def test_the_default_normal_bias_samples_the_point_moved_along_its_normal():
@@ -286,3 +300,29 @@ def test_the_default_normal_bias_samples_the_point_moved_along_its_normal():
     moved = sample(volume, pts + DEFAULT_BLEND.normal_bias * 0.5 * normals, normals, blend=UNBIASED)
     np.testing.assert_allclose(biased.sh, moved.sh, rtol=1e-12)
     np.testing.assert_allclose(biased.sh, linear_sh(pts + DEFAULT_BLEND.normal_bias * 0.5 * normals), rtol=1e-5)
+
+
+def test_normal_extrapolation_blends_two_taps_and_reproduces_a_linear_field_at_the_surface():
+    pos = GRID.positions
+    volume = make_volume(pos, linear_sh(pos), grid_shape=GRID.grid_shape)
+    rng = np.random.default_rng(11)
+    pts = rng.random((30, 3)) * [1.0, 0.0, 0.5] + [0.5, 0.0, 0.25]  # on the floor, y = 0
+    normals = np.tile(UP, (30, 1))
+    # taps 0.125 and 0.25 above the floor (spacing 0.5), both in the hull
+    one = Blend(normal_bias=0.25)  # the mesh, where the second tap is not tied to a lattice
+    q1 = sample(volume, pts, normals, use_depth=False, blend=one)
+    q2 = sample(volume, pts, normals, use_depth=False, blend=replace(one, normal_bias=0.5))
+    half = sample(volume, pts, normals, use_depth=False, blend=replace(one, normal_extrapolate=0.5))
+    np.testing.assert_allclose(half.sh, 1.5 * q1.sh - 0.5 * q2.sh, rtol=1e-12)
+    np.testing.assert_array_equal(half.weights, q1.weights)  # the first tap's
+    full = sample(volume, pts, normals, use_depth=False, blend=replace(one, normal_extrapolate=1.0))
+    np.testing.assert_allclose(full.sh, linear_sh(pts), rtol=1e-5)  # extrapolated back to the floor itself
+
+
+def test_the_default_on_a_named_grid_extrapolates_a_linear_field_to_a_quarter_spacing_off_the_surface():
+    volume = _grid_volume_with_layout()
+    rng = np.random.default_rng(12)
+    pts = rng.random((30, 3)) * [1.6, 0.0, 0.6] + [0.2, 0.0, 0.2]  # on the box's floor, y = 0
+    got = sample(volume, pts, np.tile(UP, (30, 1)), use_depth=False)
+    # taps at ½ and 1 spacing (0.5) above, extrapolated half-way back: the field 0.125 above the floor
+    np.testing.assert_allclose(got.sh, linear_sh(pts + [0.0, 0.125, 0.0]), rtol=1e-5)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lightprobes.layout import Layout
+from lightprobes.sampler import layout_grid_metadata
 from lightprobes.volume import Volume, write_volume
 from worker.quality import Quality
 from worker.scene import Scene
@@ -103,7 +104,8 @@ def bake(
         progress("depth", b, n)
 
     progress("assemble", 0, n)
-    volume = assemble_volume(setup, sh, error, depth, bake_metadata(scene.sha256, quality, created))
+    metadata = {**bake_metadata(scene.sha256, quality, created), **layout_grid_metadata(layout)}
+    volume = assemble_volume(setup, sh, error, depth, metadata)
     progress("assemble", n, n)
     return volume
 
@@ -124,7 +126,8 @@ def _bake_on_graph(scene, layout, quality, workers, executor, progress, created)
     with tempfile.TemporaryDirectory(prefix="probebake-") as tmp:
         scene_path = Path(tmp) / "scene.bin"
         scene_path.write_bytes(scene.to_bytes())
-        request = BakeRequest(scene_path, layout, quality, {"created": created} if created else {})
+        metadata = {**({"created": created} if created else {}), **layout_grid_metadata(layout)}
+        request = BakeRequest(scene_path, layout, quality, metadata)
         pool = executor or make_executor("local", workers=workers)
         try:
             result = run_bake(request, Path(tmp) / "bake", pool, on_event, threading.Event())
