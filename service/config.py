@@ -16,6 +16,9 @@ class Settings(BaseSettings):
 
     tokens: comma-separated bearer tokens, each `tenant:token` or a bare token (its tenant is then a
     hash of it); empty means no authentication and one tenant, `public`.
+    warm_workers: start the local worker pool with the service, each worker loading the bake's compiled
+    kernels before the first bake (on by default for `probebake serve` and `InProcessServer`; off for a
+    bare `create_app`, so short-lived apps start no processes).
     """
 
     model_config = SettingsConfigDict(env_prefix="PROBEBAKE_", extra="ignore")
@@ -24,6 +27,7 @@ class Settings(BaseSettings):
     executor: Literal["local", "ray"] = "local"
     ray_address: str | None = None
     workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=1)
+    warm_workers: bool = False
     tokens: Annotated[dict[str, str], NoDecode] = Field(default_factory=dict)
     max_upload_bytes: int = Field(default=256 * 1024 * 1024, ge=1)
     max_triangles: int = Field(default=5_000_000, ge=1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -19,6 +20,8 @@ GRACEFUL_SHUTDOWN_S = 2.0
 
 def _settings(data_dir: str | Path | None, workers: int | None, **overrides) -> Settings:
     values = dict(overrides)
+    if "PROBEBAKE_WARM_WORKERS" not in os.environ:
+        values.setdefault("warm_workers", True)  # a service people bake on: workers ready at start
     if data_dir is not None:
         values["data_dir"] = Path(data_dir)
     if workers is not None:

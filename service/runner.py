@@ -42,6 +42,8 @@ class BakeRunner:
         self._cancelled: set[str] = set()
         self._shutting_down = False
         self._executor: Any = None
+        if settings.warm_workers and settings.executor == "local":
+            self.executor()  # the pool starts now and loads its kernels before the first bake comes
 
     def workdir(self, bake_id: str) -> Path:
         return self.bakes_dir / bake_id
@@ -64,7 +66,7 @@ class BakeRunner:
                 from worker.executors import make_executor
 
                 self._executor = make_executor(self.settings.executor, self.settings.workers,
-                                               self.settings.ray_address)
+                                               self.settings.ray_address, warm=self.settings.warm_workers)
             return self._executor
 
     def submit(self, bake_id: str) -> None:

@@ -207,6 +207,10 @@ def _prepare_task(context, tasks: BakeTasks, layout, quality):
     return tasks.prepare(context, layout, quality)
 
 
+def _load_context_task(context) -> None:
+    """Nothing but the context: a worker that runs it has the scene loaded for the batches to come."""
+
+
 #: A batch is traced in pieces of about this many camera rays, with a stop check between them: a
 #: cancelled bake's workers stop within a fraction of a second without being killed. The integrator is
 #: as fast on a few probes as on many (measured: 4 probes per call cost no more per probe than 48), and
@@ -337,6 +341,7 @@ class _Bake:
         self.in_flight: dict[Future, tuple[int, int, int]] = {}
         self.retries = 0
         self.task_seconds = {"irradiance": 0.0, "depth": 0.0}  # this run's, summed over batches
+        self.flows: dict[str, StageFlow | dict] = {}  # where each stage's time went, this run
         self.cache = None  # worker.cache.SurfaceCache of the cache estimator
         self.volume_sha256 = None
         self.report = None
@@ -498,8 +503,12 @@ class _Bake:
             raise _Interrupted() from exc
 
     def prepare(self):
-        """The prepare task's value, retried like a batch when its worker dies, watching the cancel flag."""
+        """The prepare task's value, retried like a batch when its worker dies, watching the cancel flag.
+        The other workers meanwhile load the scene, so the first batches do not wait for it."""
+        for _ in range(int(self.executor.workers) - 1):
+            self.submit(_load_context_task)
         for attempt in range(1, self.retry.max_attempts + 1):
+            t0 = time.perf_counter()
             future = self.submit(_prepare_task, self.tasks, self.request.layout, self.request.quality)
             self.in_flight[future] = (0, self.total, attempt)
             while not future.done():
@@ -507,7 +516,15 @@ class _Bake:
                 wait([future], timeout=_POLL_S)
             del self.in_flight[future]
             try:
-                return future.result().value
+                outcome = future.result()
+                self.flows["prepare"] = {
+                    "task_seconds": round(outcome.seconds, 6),
+                    "context_seconds": round(outcome.context_seconds, 6),
+                    # the worker was not free or not started yet, the pipe, the result's way back
+                    "waiting_seconds": round(max(0.0, time.perf_counter() - t0 - outcome.seconds
+                                                 - outcome.context_seconds), 6),
+                }
+                return outcome.value
             except WorkerLost as exc:
                 if attempt == self.retry.max_attempts:
                     raise BakeFailed(self.stage, None, f"worker lost {attempt} times; last: {exc}") from exc
@@ -541,8 +558,10 @@ class _Bake:
         size = self.sizing.fixed or self.sizing.first_batch
         rate = None  # probes per second of task time, smoothed
         workers = max(1, int(self.executor.workers))
-        while todo or retry_queue or self.in_flight:
-            self.check_cancel()
+        flow = self.flows[stage] = StageFlow(workers)
+
+        def dispatch() -> None:
+            nonlocal undispatched
             while len(self.in_flight) < workers and (retry_queue or todo):
                 if retry_queue:
                     a, b, attempt = retry_queue.popleft()
@@ -557,7 +576,12 @@ class _Bake:
                     attempt = 0
                 fn, *args = make_args(a, b)
                 self.in_flight[self.submit(fn, *args)] = (a, b, attempt)
+
+        while todo or retry_queue or self.in_flight:
+            self.check_cancel()
+            dispatch()
             finished, _ = wait(list(self.in_flight), timeout=_POLL_S, return_when=FIRST_COMPLETED)
+            results = []
             for future in finished:
                 a, b, attempt = self.in_flight.pop(future)
                 try:
@@ -573,15 +597,21 @@ class _Bake:
                     raise _Interrupted() from exc
                 except TaskFailed as exc:
                     raise BakeFailed(stage, (a, b), str(exc)) from exc
-                self.store.put_batch(stage, a, b, outcome.value)
-                self.task_seconds[stage] += outcome.seconds
-                self.done += b - a
+                results.append((a, b, outcome))
                 measured = (b - a) / max(outcome.seconds, 1e-6)
                 rate = measured if rate is None else 0.5 * rate + 0.5 * measured
                 if not self.sizing.fixed:
                     wanted = int(self.sizing.target_seconds * rate)
                     size = max(1, min(wanted, int(size * self.sizing.max_growth), self.sizing.max_batch))
+            if results and not (self.cancel.is_set() or self.interrupt.is_set()):
+                dispatch()  # the freed workers start their next batch before these results are stored
+            for a, b, outcome in results:
+                self.store.put_batch(stage, a, b, outcome.value)
+                self.task_seconds[stage] += outcome.seconds
+                flow.record(b - a, outcome)
+                self.done += b - a
                 self.emit("progress")
+        flow.finish()
         return True
 
     # -- assemble ----------------------------------------------------------------------------------------
@@ -636,6 +666,8 @@ class _Bake:
         cache_rays = 0 if self.cache is None else self.cache.rays_traced
         self.report = build_report(volume, setup, timings, irr_rays + dep_rays + cache_rays, self.executor.workers,
                                    self.retries, self.task_seconds)
+        self.report["time_breakdown"] = {s: f.summary() if isinstance(f, StageFlow) else f
+                                         for s, f in self.flows.items()}
         if self.cache is not None:
             self.report["cache"] = self.cache.summary()
         if self.request.base is not None:
@@ -647,6 +679,55 @@ class _Bake:
                 **self.reuse.counts,
             }
         write_atomic(self.workdir / "report.json", json.dumps(self.report, indent=2).encode())
+
+
+class StageFlow:
+    """Where a batched stage's worker time went, from each batch's `Outcome` (worker clocks: on Ray
+    nodes of other machines the idle split is as good as their clocks agree).
+
+    Per worker, the stage's wall time is: idle before its first batch (dispatch, a worker still
+    starting) + building contexts + running batches + idle between batches (result round trips) +
+    idle after its last batch until the stage ended (the tail). Summed over the `workers` slots.
+    `task_cpu_seconds` over `task_seconds` is the share of a core the batches got (other work on the
+    machine takes the rest).
+    """
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self.t0 = time.time()
+        self.t1 = self.t0
+        self.batches: list[tuple[int, Any]] = []  # (probes, Outcome)
+
+    def record(self, probes: int, outcome) -> None:
+        self.batches.append((probes, outcome))
+
+    def finish(self) -> None:
+        self.t1 = time.time()
+
+    def summary(self) -> dict[str, float | int]:
+        wall = self.t1 - self.t0
+        by_worker: dict[int, list] = {}
+        for probes, o in sorted(self.batches, key=lambda b: b[1].started):
+            by_worker.setdefault(o.worker, []).append((probes, o))
+        start = tail = context = busy = cpu = first_extra = 0.0
+        per_probe = [o.seconds / p for ws in by_worker.values() for p, o in ws[1:] if p]
+        typical = float(np.median(per_probe)) if per_probe else None
+        for ws in by_worker.values():
+            first, last = ws[0][1], ws[-1][1]
+            start += max(0.0, first.started - first.context_seconds - self.t0)
+            tail += max(0.0, self.t1 - (last.started + last.seconds))
+            context += sum(o.context_seconds for _, o in ws)
+            busy += sum(o.seconds for _, o in ws)
+            cpu += sum(o.cpu_seconds for _, o in ws)
+            if typical is not None:  # first batches that ran slower than the rest: compiling, caches
+                first_extra += max(0.0, first.seconds - ws[0][0] * typical)
+        start += wall * max(0, self.workers - len(by_worker))  # slots that got no batch at all
+        between = max(0.0, wall * self.workers - start - tail - context - busy)
+        return {"batches": len(self.batches), "wall_seconds": round(wall, 6), "task_seconds": round(busy, 6),
+                "task_cpu_seconds": round(cpu, 6),
+                "context_seconds": round(context, 6), "first_batches_extra_seconds": round(first_extra, 6),
+                "idle_start_seconds": round(start, 6), "idle_between_seconds": round(between, 6),
+                "idle_tail_seconds": round(tail, 6)}
 
 
 def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: int, retries: int,

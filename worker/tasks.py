@@ -158,6 +158,37 @@ def depth_batch(
     return DepthBatch(depth, ctx.tracer.rays_traced - start)
 
 
+def warm_up() -> float:
+    """Load every compiled kernel a bake uses (numba's on-disk cache, or a compile the first time), by
+    baking four probes of a small lit box: run once in each worker process when it starts, so no bake
+    pays it. Returns the seconds it took."""
+    import time
+
+    from worker.integrator import BakeContext
+    from worker.scene import Material, Scene
+
+    t0 = time.perf_counter()
+    corners = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 1.0) for z in (0.0, 1.0)])
+    box = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                    [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    lamp = np.array([[0.4, 0.99, 0.4], [0.6, 0.99, 0.4], [0.5, 0.99, 0.6]])
+    scene = Scene(
+        vertices=np.concatenate([corners, lamp]),
+        faces=np.concatenate([box[:, ::-1], [[8, 9, 10]]]).astype(np.int32),  # walls face inwards
+        face_material=np.array([0] * 12 + [1], np.int32),
+        materials=[Material("wall", np.full(3, 0.5), np.zeros(3)),
+                   Material("lamp", np.zeros(3), np.full(3, 10.0), double_sided=False)],
+    )
+    ctx = BakeContext.from_scene(scene)
+    layout = Layout(positions=np.array([[0.3, 0.3, 0.3], [0.7, 0.3, 0.3], [0.3, 0.7, 0.3], [0.3, 0.3, 0.7]]))
+    quality = Quality(rays_per_probe=64, rounds=8, depth_resolution=4)
+    setup = prepare_probes(ctx, layout, quality)
+    indices = np.arange(4, dtype=np.int64)
+    irradiance_batch(ctx, setup.positions, indices, quality)
+    depth_batch(ctx, setup.positions, indices, setup.depth_max, quality)
+    return time.perf_counter() - t0
+
+
 def bake_metadata(scene_sha256: str, quality: Quality, created: str | None = None) -> dict[str, str]:
     """The bake's part of the volume metadata: scene hash, quality as JSON, seed, creation time (UTC)."""
     if created is None:

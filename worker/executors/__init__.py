@@ -102,22 +102,40 @@ class ContextSpec:
 
 @dataclass(frozen=True)
 class Outcome:
-    """A task's return value and the seconds `fn` itself ran (context building excluded)."""
+    """A task's return value and the seconds `fn` itself ran (context building excluded).
+
+    context_seconds: what building the context cost this task (0 when the worker had it); started:
+    wall-clock time (``time.time()``) at which `fn` began; worker: the process id that ran it;
+    cpu_seconds: the worker's CPU time in `fn` (below `seconds` when other work shares the cores). The
+    graph uses these to say where a stage's time went (docs/job-graph.md, "Throughput").
+    """
 
     value: Any
     seconds: float
+    context_seconds: float = 0.0
+    started: float = 0.0
+    worker: int = 0
+    cpu_seconds: float = 0.0
 
 
-def make_executor(kind: str = "local", workers: int | None = None, address: str | None = None):
+def make_executor(kind: str = "local", workers: int | None = None, address: str | None = None,
+                  warm: bool = False):
     """The executor named by configuration: ``"local"`` (process pool, `workers` processes, default one
     per core) or ``"ray"`` (actors on the cluster at `address`: ``"auto"``, ``"ray://host:10001"``, or
-    None to start a local Ray; `workers` defaults to the cluster's CPUs)."""
+    None to start a local Ray; `workers` defaults to the cluster's CPUs). With `warm`, local workers start
+    now and each loads the bake's compiled kernels (`worker.tasks.warm_up`) before its first task."""
     if workers is not None and (not isinstance(workers, int) or workers < 1):
         raise ValueError(f"workers: must be a positive integer, got {workers!r}")
     if kind == "local":
         from worker.executors.local import LocalExecutor
 
-        return LocalExecutor(workers=workers)
+        if not warm:
+            return LocalExecutor(workers=workers)
+        from worker.executors.local import warm_bake_worker
+
+        executor = LocalExecutor(workers=workers, warm_up=warm_bake_worker)
+        executor.start()
+        return executor
     if kind == "ray":
         from worker.executors.ray_executor import RayExecutor
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -37,7 +38,8 @@ class ContextCache:
 
 
 def run_task(cache: ContextCache, spec: ContextSpec, read_payload: Callable[[], bytes], fn, args) -> Outcome:
-    context = cache.get(spec, read_payload)
     t0 = time.perf_counter()
+    context = cache.get(spec, read_payload)
+    t1, started, c1 = time.perf_counter(), time.time(), time.process_time()
     value = fn(context, *args)
-    return Outcome(value, time.perf_counter() - t0)
+    return Outcome(value, time.perf_counter() - t1, t1 - t0, started, os.getpid(), time.process_time() - c1)

@@ -43,11 +43,17 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)  # the parent died while this process started, before the signal was armed
 
 
-def _worker_main(conn: Connection, parent_pid: int, stop_flag) -> None:
+def _worker_main(conn: Connection, parent_pid: int, stop_flag, warm_up=None) -> None:
     """A worker process: run tasks from `conn` until it closes or sends None. `stop_flag` is a shared
-    byte the pool sets to ask the running task to stop (`worker.executors.stop_requested`)."""
+    byte the pool sets to ask the running task to stop (`worker.executors.stop_requested`). `warm_up`
+    runs first; a task sent meanwhile waits in the pipe."""
     _die_with_parent(parent_pid)
     executors._stop_check = lambda: stop_flag.value != 0
+    if warm_up is not None:
+        try:
+            warm_up()
+        except Exception:  # not fatal: a task that needs what failed raises it again, to the graph
+            traceback.print_exc()
     cache = ContextCache()
     while True:
         try:
@@ -69,6 +75,14 @@ def _worker_main(conn: Connection, parent_pid: int, stop_flag) -> None:
                 return
 
 
+def warm_bake_worker() -> None:
+    """The bake engine's warm-up (`worker.tasks.warm_up`), imported in the worker, not in the pool's
+    process (the service need not load numba and embree itself)."""
+    from worker.tasks import warm_up
+
+    warm_up()
+
+
 @dataclass(eq=False)
 class _Task:
     task_id: int
@@ -88,10 +102,12 @@ class _Slot:
 
 
 class LocalExecutor:
-    """`workers` processes (default: one per core) started with `start_method`."""
+    """`workers` processes (default: one per core) started with `start_method`, at the first `submit`
+    or at `start()`. Each runs `warm_up()` (a module-level function) once, before its first task."""
 
-    def __init__(self, workers: int | None = None, start_method: str = "spawn"):
+    def __init__(self, workers: int | None = None, start_method: str = "spawn", warm_up=None):
         self.workers = workers or os.cpu_count() or 1
+        self._warm_up = warm_up
         self._mp = multiprocessing.get_context(start_method)
         self._lock = threading.Lock()
         self._pending: deque[_Task] = deque()
@@ -103,17 +119,27 @@ class LocalExecutor:
 
     # -- the graph's side --------------------------------------------------------------------------
 
+    def start(self) -> None:
+        """Start the worker processes now, so that they are warm when the first task comes."""
+        with self._lock:
+            if self._closed:
+                raise ExecutorClosed("the executor is closed")
+            self._start_dispatcher()
+
     def submit(self, spec: ContextSpec, fn, *args) -> Future:
         task = _Task(next(self._ids), spec, fn, args)
         with self._lock:
             if self._closed:
                 raise ExecutorClosed("the executor is closed")
             self._pending.append(task)
-            if self._thread is None:
-                self._thread = threading.Thread(target=self._dispatch, name="probebake-local-pool", daemon=True)
-                self._thread.start()
+            self._start_dispatcher()
         self._wake()
         return task.future
+
+    def _start_dispatcher(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._dispatch, name="probebake-local-pool", daemon=True)
+            self._thread.start()
 
     def abort(self, futures, grace_s: float = 0.0) -> None:
         """Fail `futures` with `TaskAborted` now. Queued ones are dropped; running ones are asked to stop
@@ -196,7 +222,7 @@ class LocalExecutor:
     def _spawn(self) -> _Slot:
         parent, child = self._mp.Pipe(duplex=True)
         stop_flag = self._mp.Value("b", 0, lock=False)
-        process = self._mp.Process(target=_worker_main, args=(child, os.getpid(), stop_flag),
+        process = self._mp.Process(target=_worker_main, args=(child, os.getpid(), stop_flag, self._warm_up),
                                    name="probebake-worker", daemon=True)
         process.start()
         child.close()

@@ -1,0 +1,260 @@
+"""Whole-bake throughput through the service, against embree alone and the single-core bench rate.
+
+    OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 .venv/bin/python bench/service_throughput.py
+        [--probes-per-axis 10] [--workers 2] [--skip-lazy]
+
+What a user waits for: a real service (`InProcessServer`, as the CLI starts it) with `--workers` local
+workers, the Cornell box uploaded through the SDK, a 10³ grid, a production bake followed to the end
+(`Bake.wait`), its report read back. Bakes, in order:
+
+  lazy    (skipped by --skip-lazy) a service whose pool starts at the first bake (`warm_workers`
+          off, as the service ran before): process start and kernel loading land inside the bake
+  cold    a fresh service with warm workers (the default for `probebake serve`), baking at once
+  warm    a second bake on that same service: workers, their kernels and the scene already loaded
+
+Then, in this process with the workers idle, on one core: embree closest-hit alone on rays prepared in
+advance (`bench/ray_rate.py`'s figure) and the bench rate of the tracer (`trace_probes` on every 8th
+probe of the bake, in batches of 64), each by CPU time and by the wall clock (on a shared machine the
+wall-clock ratios compare like with like; on a quiet one the two agree). Printed per bake:
+
+  rays/s   every ray of the bake (report `rays_traced`) / the wall time the client waited, and its
+           ratio to raw embree (target ≥ 0.6)
+  stage    the irradiance stage's wall time against probes × rays per probe / (workers × the
+           single-core rate in camera rays/s) (target ≤ 1.2)
+  where    the client's wait split into stages, and each batched stage's worker time into batches,
+           scene loading, slow first batches (compiling), idle before the first batch, between
+           batches and at the end (the report's `time_breakdown`)
+
+Writes bench/results/service_throughput.json and .png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from cornell import cornell_obj_path, cornell_scene  # noqa: E402
+from ray_rate import raw_closest_hit_rate  # noqa: E402
+
+from worker.sampling import sample_uniform_sphere  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def load_average() -> float:
+    return os.getloadavg()[0]
+
+
+def bake_once(pb, scene, layout: dict, label: str, volume_dir: Path) -> dict:
+    """One production bake through the SDK: the client's wall time, the report, the volume's SH."""
+    from client import Volume
+
+    load = load_average()
+    t0 = time.perf_counter()
+    bake = pb.bake(scene, layout, "production")
+    bake.wait(progress=False)
+    wall = time.perf_counter() - t0
+    report = bake.report()
+    path = bake.download_volume(volume_dir / f"{label}.lpv")
+    volume = Volume.load(path)
+    return {"label": label, "wall_seconds": wall, "load_before": load, "load_after": load_average(),
+            "report": report, "positions": np.asarray(volume.positions, np.float64),
+            "sh": np.asarray(volume.sh)}
+
+
+def run_service(workers: int, warm_workers: bool, labels: list[str], tmp: Path, layout: dict) -> list[dict]:
+    from client import Client
+    from service.config import Settings
+    from service.main import InProcessServer
+
+    settings = Settings(data_dir=tmp / f"data-{labels[0]}", workers=workers, warm_workers=warm_workers)
+    t0 = time.perf_counter()
+    with InProcessServer(settings=settings) as url, Client(url) as pb:
+        started = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        scene = pb.upload_scene(cornell_obj_path())
+        upload = time.perf_counter() - t1
+        bakes = [bake_once(pb, scene, layout, label, tmp) for label in labels]
+    bakes[0]["service_start_seconds"], bakes[0]["upload_seconds"] = started, upload
+    return bakes
+
+
+def raw_wall_rate(ctx, positions: np.ndarray, rays: int, repeats: int = 5) -> float:
+    """`raw_closest_hit_rate` by the wall clock (median of `repeats`): what embree alone gets of a core
+    under the machine's present load, as the bake does."""
+    o = np.repeat(positions, rays // len(positions), axis=0) - ctx.tracer.shift
+    d = sample_uniform_sphere(np.random.default_rng(0).random((len(o), 2)))
+    o32, d32 = np.ascontiguousarray(o, np.float32), np.ascontiguousarray(d, np.float32)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ctx.tracer._scene.run(o32, d32, output=1)
+        times.append(time.perf_counter() - t0)
+    return len(o) / float(np.median(times))
+
+
+def single_core_rates(positions: np.ndarray, batch: int = 64) -> dict:
+    """Raw embree closest-hit rays/s and the tracer's probes/s on one core (this process): by CPU time
+    (what a core gives) and by the wall clock (what it gives under the present load)."""
+    from worker.integrator import BakeContext, trace_probes
+    from worker.quality import PRESETS
+
+    quality = PRESETS["production"]
+    ctx = BakeContext.from_scene(cornell_scene())
+    raw = raw_closest_hit_rate(ctx, positions[:batch], batch * quality.rays_per_probe)
+    raw_wall = raw_wall_rate(ctx, positions[:batch], batch * quality.rays_per_probe)
+    trace_probes(ctx, positions[:2], np.arange(2), quality)  # kernels loaded, allocators warm
+    sample = np.arange(0, len(positions), 8)
+    t0, c0 = time.perf_counter(), time.process_time()
+    for start in range(0, len(sample), batch):
+        idx = sample[start:start + batch]
+        trace_probes(ctx, positions[idx], idx, quality)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    rpp = quality.rays_per_probe
+    return {"raw_closest_hit_rays_per_s": raw, "raw_closest_hit_rays_per_s_wall": raw_wall,
+            "probes_per_s": len(sample) / cpu, "probes_per_s_wall": len(sample) / wall,
+            "camera_rays_per_s": len(sample) * rpp / cpu, "camera_rays_per_s_wall": len(sample) * rpp / wall,
+            "sampled_probes": len(sample), "rays_per_probe": rpp}
+
+
+def figures(bake: dict, rates: dict, workers: int) -> dict:
+    report = bake["report"]
+    stages = report["stage_seconds"]
+    probes = report["probes"]["total"]
+    ideal = probes * rates["rays_per_probe"] / (workers * rates["camera_rays_per_s"])
+    ideal_wall = probes * rates["rays_per_probe"] / (workers * rates["camera_rays_per_s_wall"])
+    rays_per_s = report["rays_traced"] / bake["wall_seconds"]
+    irr = report.get("time_breakdown", {}).get("irradiance", {})
+    return {
+        "wall_seconds": bake["wall_seconds"],
+        "stage_seconds": stages,
+        "outside_stages_seconds": bake["wall_seconds"] - sum(stages.values()),
+        "rays_traced": report["rays_traced"],
+        "rays_per_s": rays_per_s,
+        "ratio_to_raw": rays_per_s / rates["raw_closest_hit_rays_per_s"],
+        "ratio_to_raw_wall": rays_per_s / rates["raw_closest_hit_rays_per_s_wall"],
+        "irradiance_ideal_seconds": ideal,
+        "irradiance_over_ideal": stages["irradiance"] / ideal,
+        "irradiance_ideal_seconds_wall": ideal_wall,
+        "irradiance_over_ideal_wall": stages["irradiance"] / ideal_wall,
+        "worker_cpu_share": irr["task_cpu_seconds"] / irr["task_seconds"] if irr.get("task_seconds") else None,
+        "time_breakdown": report.get("time_breakdown", {}),
+        "load": [round(bake["load_before"], 2), round(bake["load_after"], 2)],
+        **{k: bake[k] for k in ("service_start_seconds", "upload_seconds") if k in bake},
+    }
+
+
+def print_bake(label: str, f: dict, workers: int) -> None:
+    s = f["stage_seconds"]
+    print(f"\n{label}: {f['wall_seconds']:.2f} s waited (load {f['load'][0]:.1f} → {f['load'][1]:.1f})")
+    if "service_start_seconds" in f:
+        print(f"  service start {f['service_start_seconds']:.2f} s, scene upload {f['upload_seconds']:.2f} s "
+              "(before the bake)")
+    print(f"  rays/s {f['rays_per_s'] / 1e6:.2f} M  = {f['ratio_to_raw']:.2f} × raw embree (CPU time), "
+          f"{f['ratio_to_raw_wall']:.2f} × raw embree by the wall clock   (target ≥ 0.6)")
+    print(f"  irradiance {s['irradiance']:.2f} s = {f['irradiance_over_ideal']:.2f} × ideal "
+          f"{f['irradiance_ideal_seconds']:.2f} s (CPU), {f['irradiance_over_ideal_wall']:.2f} × ideal "
+          f"{f['irradiance_ideal_seconds_wall']:.2f} s (wall)   (target ≤ 1.2)")
+    if f["worker_cpu_share"] is not None:
+        print(f"  the workers' batches got {f['worker_cpu_share']:.0%} of a core each (the rest went to other work)")
+    parts = ", ".join(f"{k} {v:.2f}" for k, v in s.items())
+    print(f"  stages (s): {parts}; outside the stages (queue, events) {f['outside_stages_seconds']:.2f}")
+    breakdown = f["time_breakdown"]
+    if "prepare" in breakdown:
+        p = breakdown["prepare"]
+        print(f"  prepare: classification + mesh {p['task_seconds']:.2f} s, scene load {p['context_seconds']:.2f} s,"
+              f" waiting for a worker (start, kernels, dispatch) {p['waiting_seconds']:.2f} s")
+    for stage in ("irradiance", "depth"):
+        if stage not in breakdown:
+            continue
+        b = breakdown[stage]
+        print(f"  {stage} ({b['batches']} batches), worker-seconds of {workers} × {b['wall_seconds']:.2f}: "
+              f"tracing {b['task_seconds']:.2f} (slow first batches {b['first_batches_extra_seconds']:.2f}), "
+              f"scene load {b['context_seconds']:.2f}, idle: before first {b['idle_start_seconds']:.2f}, "
+              f"between {b['idle_between_seconds']:.2f}, tail {b['idle_tail_seconds']:.2f}")
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = list(results["bakes"])
+    workers = results["workers"]
+    parts = {"prepare": [], "irradiance tracing": [], "irradiance idle + load": [], "depth": [], "assemble": [],
+             "outside stages": []}
+    for label in labels:
+        f = results["bakes"][label]
+        s, b = f["stage_seconds"], f["time_breakdown"].get("irradiance", {})
+        tracing = b.get("task_seconds", s["irradiance"] * workers) / workers
+        parts["prepare"].append(s["prepare"])
+        parts["irradiance tracing"].append(min(tracing, s["irradiance"]))
+        parts["irradiance idle + load"].append(max(0.0, s["irradiance"] - tracing))
+        parts["depth"].append(s["depth"])
+        parts["assemble"].append(s["assemble"])
+        parts["outside stages"].append(max(0.0, f["outside_stages_seconds"]))
+    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    left = np.zeros(len(labels))
+    for name, values in parts.items():
+        ax.barh(labels, values, left=left, label=name)
+        left += np.array(values)
+    ideal = results["bakes"][labels[-1]]["irradiance_ideal_seconds"]
+    ax.axvline(ideal, color="k", ls=":", lw=1)
+    ax.text(ideal, len(labels) - 0.5, " ideal irradiance", fontsize=8, va="bottom")
+    ax.set_xlabel("seconds the client waited")
+    ax.set_title(f"1000-probe Cornell production bake through the service, {workers} workers")
+    ax.invert_yaxis()
+    ax.legend(fontsize=7, loc="lower right")
+    fig.savefig(path, dpi=80)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--probes-per-axis", type=int, default=10)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--skip-lazy", action="store_true", help="leave out the bake on a lazily started pool")
+    args = parser.parse_args()
+    n = args.probes_per_axis - 1
+    layout = {"grid": {"min": [-0.9, 0.1, -0.9], "max": [0.9, 1.9, 0.9], "resolution": [n, n, n]}}
+
+    bakes = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        if not args.skip_lazy:
+            bakes += run_service(args.workers, False, ["lazy"], tmp, layout)
+        bakes += run_service(args.workers, True, ["cold", "warm"], tmp, layout)
+    rates = single_core_rates(bakes[-1]["positions"])
+    same = all(np.array_equal(b["sh"], bakes[0]["sh"]) for b in bakes)
+
+    print(f"Cornell box, {args.probes_per_axis ** 3} probes, production ({rates['rays_per_probe']} rays), "
+          f"{args.workers} workers")
+    print(f"raw embree closest-hit, one core : {rates['raw_closest_hit_rays_per_s'] / 1e6:.2f} M rays/s CPU "
+          f"({rates['raw_closest_hit_rays_per_s_wall'] / 1e6:.2f} wall)")
+    print(f"tracer bench rate, one core      : {rates['probes_per_s']:.1f} probes/s CPU "
+          f"({rates['probes_per_s_wall']:.1f} wall), {rates['camera_rays_per_s'] / 1e6:.2f} M camera rays/s")
+    print(f"load average {load_average():.1f} on {os.cpu_count()} cores")
+    results = {"probes": args.probes_per_axis ** 3, "workers": args.workers, "single_core": rates,
+               "same_sh_in_every_bake": bool(same), "bakes": {}}
+    for bake in bakes:
+        f = figures(bake, rates, args.workers)
+        results["bakes"][bake["label"]] = f
+        print_bake(bake["label"], f, args.workers)
+    print(f"\nevery bake's SH bit-identical: {same}")
+
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "service_throughput.json").write_text(json.dumps(results, indent=2) + "\n")
+    plot(results, RESULTS / "service_throughput.png")
+    print(f"wrote {RESULTS / 'service_throughput.json'} and .png")
+
+
+if __name__ == "__main__":
+    main()

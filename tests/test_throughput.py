@@ -1,0 +1,126 @@
+"""Throughput machinery: workers warmed before their first task, the pool started with the service, and
+the report's account of where each stage's worker time went (docs/job-graph.md, "Throughput")."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import graph_tasks
+import pytest
+
+from worker.executors import ContextSpec
+from worker.executors.local import LocalExecutor
+
+pytestmark = pytest.mark.timeout(120)
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _mark_warm() -> None:
+    """A warm-up that leaves a file named after its process, holding the time it ran."""
+    (Path(os.environ["PROBEBAKE_TEST_WARM_DIR"]) / str(os.getpid())).write_text(repr(time.time()))
+
+
+@pytest.fixture(scope="module")
+def warm_pool(tmp_path_factory):
+    """A started two-worker pool whose warm-up marks each worker; (pool, marks folder)."""
+    marks = tmp_path_factory.mktemp("marks")
+    previous = os.environ.get("PROBEBAKE_TEST_WARM_DIR")
+    os.environ["PROBEBAKE_TEST_WARM_DIR"] = str(marks)  # spawned workers inherit it
+    try:
+        with LocalExecutor(workers=2, warm_up=_mark_warm) as pool:
+            pool.start()
+            yield pool, marks
+    finally:
+        if previous is None:
+            os.environ.pop("PROBEBAKE_TEST_WARM_DIR", None)
+        else:
+            os.environ["PROBEBAKE_TEST_WARM_DIR"] = previous
+
+
+def test_a_started_pool_warms_every_worker_once_before_its_first_task(warm_pool, tmp_path):
+    pool, marks = warm_pool
+    deadline = time.monotonic() + 60
+    while len(list(marks.iterdir())) < 2:  # both warm without any task submitted
+        assert time.monotonic() < deadline, "the workers did not warm up"
+        time.sleep(0.02)
+    path = graph_tasks.write_scene(tmp_path / "scene.json")
+    spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
+    outcomes = [f.result() for f in [pool.submit(spec, graph_tasks.sleep_then_echo, 0.05, i) for i in range(6)]]
+    warmed = {int(p.name): float(p.read_text()) for p in marks.iterdir()}
+    assert set(warmed) == set(pool.worker_pids())
+    for outcome in outcomes:
+        assert outcome.worker == outcome.value["pid"]
+        assert warmed[outcome.worker] <= outcome.started
+        assert 0 <= outcome.cpu_seconds < 0.5 * outcome.seconds  # a sleeping task uses little CPU
+
+
+def test_the_time_breakdown_accounts_for_every_worker_second_of_a_stage(warm_pool, tmp_path):
+    pool, _ = warm_pool
+    result, _ = graph_tasks.bake(tmp_path, pool, seconds_per_probe=0.004)
+    assert result.status == "succeeded"
+    report = result.report
+    breakdown = report["time_breakdown"]
+    assert set(breakdown["prepare"]) == {"task_seconds", "context_seconds", "waiting_seconds"}
+    for stage in ("irradiance", "depth"):
+        b = breakdown[stage]
+        assert b["batches"] >= 2
+        assert b["task_seconds"] == pytest.approx(report["task_seconds"][stage], abs=1e-5)
+        parts = [b[k] for k in ("task_seconds", "context_seconds", "idle_start_seconds", "idle_between_seconds",
+                                "idle_tail_seconds", "first_batches_extra_seconds", "task_cpu_seconds")]
+        assert all(p >= 0 for p in parts)
+        # the parts but the first-batch extra (which is inside task_seconds) add up to workers × wall
+        assert sum(parts[:5]) == pytest.approx(2 * b["wall_seconds"], abs=0.01)
+        assert b["wall_seconds"] <= report["stage_seconds"][stage] + 1e-3
+    # 64 probes at 4 ms in irradiance: at least that much tracing is accounted for
+    assert breakdown["irradiance"]["task_seconds"] >= 64 * 0.004
+
+
+@pytest.mark.slow
+def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
+    """After `warm_up`, a real bake's tasks add no compiled signature to any kernel: nothing is compiled
+    (or loaded from numba's cache) while a bake waits."""
+    script = textwrap.dedent("""
+        import sys
+        import numpy as np
+        sys.path.insert(0, "bench")
+        from numba.core.registry import CPUDispatcher
+        import worker.pathkernels, worker.sampling, worker.classify, worker.depth, worker.integrator
+        from worker import tasks
+        from worker.integrator import BakeContext
+        from worker.quality import Quality
+        from lightprobes.layout import grid
+        from cornell import cornell_scene
+
+        def signatures():
+            out = {}
+            for module in (worker.pathkernels, worker.sampling, worker.classify, worker.depth, worker.integrator):
+                for name, obj in vars(module).items():
+                    if isinstance(obj, CPUDispatcher):
+                        out[f"{module.__name__}.{name}"] = len(obj.signatures)
+            return out
+
+        tasks.warm_up()
+        before = signatures()
+        ctx = BakeContext.from_scene(cornell_scene())
+        layout = grid([-0.9, 0.1, -0.9], [0.9, 1.9, 0.9], resolution=(2, 2, 2))
+        quality = Quality(rays_per_probe=64, rounds=8, depth_resolution=8)
+        setup = tasks.prepare_probes(ctx, layout, quality)
+        idx = np.arange(len(setup.positions))
+        tasks.irradiance_batch(ctx, setup.positions, idx, quality)
+        tasks.depth_batch(ctx, setup.positions, idx, setup.depth_max, quality)
+        after = signatures()
+        grown = {k: (before.get(k, 0), v) for k, v in after.items() if v != before.get(k, 0)}
+        assert sum(before.values()) > 0, before
+        print("grown", grown)
+        sys.exit(1 if grown else 0)
+    """)
+    run = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=110,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert run.returncode == 0, run.stdout + run.stderr
