@@ -14,7 +14,7 @@ from pathlib import Path
 import graph_tasks
 import pytest
 
-from worker.executors import ContextSpec
+from worker.executors import ContextSpec, TaskFailed
 from worker.executors.local import LocalExecutor
 
 pytestmark = pytest.mark.timeout(120)
@@ -124,3 +124,22 @@ def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
     run = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=110,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert run.returncode == 0, run.stdout + run.stderr
+
+
+def test_a_pool_whose_processes_cannot_start_fails_its_tasks_instead_of_hanging(tmp_path, monkeypatch):
+    path = graph_tasks.write_scene(tmp_path / "scene.json")
+    spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
+    pool = LocalExecutor(workers=2)
+
+    def no_process():
+        raise OSError("fork: resource temporarily unavailable")
+
+    monkeypatch.setattr(pool, "_spawn", no_process)  # what the OS answers when it has no processes left
+    try:
+        for future in (pool.submit(spec, graph_tasks.echo, 1), pool.submit(spec, graph_tasks.echo, 2)):
+            with pytest.raises(TaskFailed, match="could not start: fork: resource"):
+                future.result(timeout=10)
+        with pytest.raises(TaskFailed, match="could not start"):  # later tasks fail at once too
+            pool.submit(spec, graph_tasks.echo, 3).result(timeout=1)
+    finally:
+        pool.close()

@@ -639,12 +639,14 @@ class _Bake:
         return out, rays
 
     def assemble(self, setup, timings: dict, started: str, t0: float) -> None:
+        from lightprobes.sampler import layout_grid_metadata
         from lightprobes.textures import volume_textures
         from worker.tasks import bake_metadata
 
         irr, irr_rays = self.load_stage("irradiance")
         dep, dep_rays = self.load_stage("depth")
-        metadata = {**bake_metadata(self.scene_sha256, self.request.quality, started), **self.request.metadata}
+        metadata = {**bake_metadata(self.scene_sha256, self.request.quality, started),
+                    **layout_grid_metadata(self.request.layout), **self.request.metadata}
         volume = self.tasks.assemble(setup, irr["sh"], irr["error"], dep["depth"], metadata)
 
         self.workdir.mkdir(parents=True, exist_ok=True)

@@ -116,6 +116,7 @@ class LocalExecutor:
         self._closed = False
         self._wake_r, self._wake_w = os.pipe()
         self._thread: threading.Thread | None = None
+        self._broken: TaskFailed | None = None  # why the processes could not be started
 
     # -- the graph's side --------------------------------------------------------------------------
 
@@ -131,6 +132,9 @@ class LocalExecutor:
         with self._lock:
             if self._closed:
                 raise ExecutorClosed("the executor is closed")
+            if self._broken is not None:
+                _fail(task.future, self._broken)
+                return task.future
             self._pending.append(task)
             self._start_dispatcher()
         self._wake()
@@ -244,7 +248,20 @@ class LocalExecutor:
         # Workers are started from this thread only: Linux's parent-death signal fires when the
         # *thread* that started a process ends, and this one lives as long as the pool.
         with self._lock:
-            self._slots = [self._spawn() for _ in range(self.workers)]
+            try:
+                for _ in range(self.workers):
+                    self._slots.append(self._spawn())
+            except Exception as exc:  # e.g. a script without a __main__ guard: fail its tasks, not hang them
+                self._broken = TaskFailed(type(exc).__name__, f"the worker pool could not start: {exc}",
+                                          traceback.format_exc())
+                started, self._slots = self._slots, []
+                failed, self._pending = list(self._pending), deque()
+        if self._broken is not None:
+            for slot in started:
+                self._kill(slot)
+            for task in failed:
+                _fail(task.future, self._broken)
+            return
         while True:
             with self._lock:
                 if self._closed:
