@@ -648,6 +648,7 @@ class _Bake:
         metadata = {**bake_metadata(self.scene_sha256, self.request.quality, started),
                     **layout_grid_metadata(self.request.layout), **self.request.metadata}
         volume = self.tasks.assemble(setup, irr["sh"], irr["error"], dep["depth"], metadata)
+        del irr, dep  # the volume holds their float32 copies; the file and textures are made next
 
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.volume_sha256 = write_volume(self.workdir / "volume.lpv", volume)
