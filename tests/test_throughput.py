@@ -22,19 +22,26 @@ pytestmark = pytest.mark.timeout(120)
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _mark_warm() -> None:
-    """A warm-up that leaves a file named after its process, holding the time it ran."""
-    (Path(os.environ["PROBEBAKE_TEST_WARM_DIR"]) / str(os.getpid())).write_text(repr(time.time()))
+WARM_STEPS, WARM_STEP_S = 3, 0.5
+
+
+def _marking_warm_up_steps():
+    """A warm-up of `WARM_STEPS` slow steps, each leaving a file ``<pid>.<step>`` holding when it ended."""
+    marks = Path(os.environ["PROBEBAKE_TEST_WARM_DIR"])
+    for step in range(WARM_STEPS):
+        time.sleep(WARM_STEP_S)
+        (marks / f"{os.getpid()}.{step}").write_text(repr(time.time()))
+        yield step
 
 
 @pytest.fixture(scope="module")
 def warm_pool(tmp_path_factory):
-    """A started two-worker pool whose warm-up marks each worker; (pool, marks folder)."""
+    """A started two-worker pool with the marking warm-up; (pool, marks folder)."""
     marks = tmp_path_factory.mktemp("marks")
     previous = os.environ.get("PROBEBAKE_TEST_WARM_DIR")
     os.environ["PROBEBAKE_TEST_WARM_DIR"] = str(marks)  # spawned workers inherit it
     try:
-        with LocalExecutor(workers=2, warm_up=_mark_warm) as pool:
+        with LocalExecutor(workers=2, warm_up=_marking_warm_up_steps) as pool:
             pool.start()
             yield pool, marks
     finally:
@@ -44,20 +51,24 @@ def warm_pool(tmp_path_factory):
             os.environ["PROBEBAKE_TEST_WARM_DIR"] = previous
 
 
-def test_a_started_pool_warms_every_worker_once_before_its_first_task(warm_pool, tmp_path):
+def test_a_task_sent_while_a_worker_warms_up_runs_between_steps_and_the_warm_up_then_finishes(warm_pool, tmp_path):
     pool, marks = warm_pool
-    deadline = time.monotonic() + 60
-    while len(list(marks.iterdir())) < 2:  # both warm without any task submitted
-        assert time.monotonic() < deadline, "the workers did not warm up"
-        time.sleep(0.02)
     path = graph_tasks.write_scene(tmp_path / "scene.json")
     spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
-    outcomes = [f.result() for f in [pool.submit(spec, graph_tasks.sleep_then_echo, 0.05, i) for i in range(6)]]
-    warmed = {int(p.name): float(p.read_text()) for p in marks.iterdir()}
-    assert set(warmed) == set(pool.worker_pids())
+    outcomes = [f.result() for f in [pool.submit(spec, graph_tasks.sleep_then_echo, 0.05, i) for i in range(4)]]
+    deadline = time.monotonic() + 60
+    while len(list(marks.iterdir())) < 2 * WARM_STEPS:  # every step of both workers, once
+        assert time.monotonic() < deadline, f"the warm-ups did not finish: {sorted(p.name for p in marks.iterdir())}"
+        time.sleep(0.05)
+    steps: dict[int, list[float]] = {}
+    for mark in marks.iterdir():
+        pid, _ = mark.name.split(".")
+        steps.setdefault(int(pid), []).append(float(mark.read_text()))
+    assert set(steps) == set(pool.worker_pids()) and all(len(v) == WARM_STEPS for v in steps.values())
     for outcome in outcomes:
         assert outcome.worker == outcome.value["pid"]
-        assert warmed[outcome.worker] <= outcome.started
+        # sent at once, the tasks did not wait for the whole warm-up (WARM_STEPS × 0.5 s) of their worker
+        assert outcome.started < max(steps[outcome.worker])
         assert 0 <= outcome.cpu_seconds < 0.5 * outcome.seconds  # a sleeping task uses little CPU
 
 
@@ -106,7 +117,7 @@ def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
                         out[f"{module.__name__}.{name}"] = len(obj.signatures)
             return out
 
-        tasks.warm_up()
+        tasks.warm_up()  # every step
         before = signatures()
         ctx = BakeContext.from_scene(cornell_scene())
         layout = grid([-0.9, 0.1, -0.9], [0.9, 1.9, 0.9], resolution=(2, 2, 2))

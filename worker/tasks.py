@@ -158,16 +158,14 @@ def depth_batch(
     return DepthBatch(depth, ctx.tracer.rays_traced - start)
 
 
-def warm_up() -> float:
-    """Load every compiled kernel a bake uses (numba's on-disk cache, or a compile the first time), by
-    baking four probes of a small lit box: run once in each worker process when it starts, so no bake
-    pays it. Returns the seconds it took."""
-    import time
-
+def warm_up_steps():
+    """Load every compiled kernel a bake uses (numba's on-disk cache, or a compile the first time) by
+    baking four probes of a small lit box, one stage per step (a generator): a worker runs it when it
+    starts and serves a task that arrives between two steps first, so prepare does not wait for the
+    path tracer's kernels. `warm_up()` runs every step."""
     from worker.integrator import BakeContext
     from worker.scene import Material, Scene
 
-    t0 = time.perf_counter()
     corners = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 1.0) for z in (0.0, 1.0)])
     box = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
                     [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
@@ -182,10 +180,23 @@ def warm_up() -> float:
     ctx = BakeContext.from_scene(scene)
     layout = Layout(positions=np.array([[0.3, 0.3, 0.3], [0.7, 0.3, 0.3], [0.3, 0.7, 0.3], [0.3, 0.3, 0.7]]))
     quality = Quality(rays_per_probe=64, rounds=8, depth_resolution=4)
+    yield "imports"
     setup = prepare_probes(ctx, layout, quality)
+    yield "prepare"
     indices = np.arange(4, dtype=np.int64)
     irradiance_batch(ctx, setup.positions, indices, quality)
+    yield "irradiance"
     depth_batch(ctx, setup.positions, indices, setup.depth_max, quality)
+    yield "depth"
+
+
+def warm_up() -> float:
+    """Every step of `warm_up_steps`; the seconds they took."""
+    import time
+
+    t0 = time.perf_counter()
+    for _ in warm_up_steps():
+        pass
     return time.perf_counter() - t0
 
 

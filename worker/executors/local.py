@@ -43,19 +43,38 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)  # the parent died while this process started, before the signal was armed
 
 
+def _warm_step(steps):
+    """Advance the warm-up by one step; None once it is done (or failed: not fatal, a task that needs
+    what failed raises it again, to the graph)."""
+    try:
+        next(steps)
+        return steps
+    except StopIteration:
+        return None
+    except Exception:
+        traceback.print_exc()
+        return None
+
+
 def _worker_main(conn: Connection, parent_pid: int, stop_flag, warm_up=None) -> None:
     """A worker process: run tasks from `conn` until it closes or sends None. `stop_flag` is a shared
     byte the pool sets to ask the running task to stop (`worker.executors.stop_requested`). `warm_up`
-    runs first; a task sent meanwhile waits in the pipe."""
+    runs first: a plain function whole, a generator step by step, with any task that arrived between
+    two steps served before the next."""
     _die_with_parent(parent_pid)
     executors._stop_check = lambda: stop_flag.value != 0
+    steps = None
     if warm_up is not None:
         try:
-            warm_up()
-        except Exception:  # not fatal: a task that needs what failed raises it again, to the graph
+            result = warm_up()
+            steps = result if hasattr(result, "__next__") else None
+        except Exception:
             traceback.print_exc()
     cache = ContextCache()
     while True:
+        if steps is not None and not conn.poll():
+            steps = _warm_step(steps)
+            continue
         try:
             message = conn.recv()
         except (EOFError, OSError):
@@ -75,12 +94,12 @@ def _worker_main(conn: Connection, parent_pid: int, stop_flag, warm_up=None) -> 
                 return
 
 
-def warm_bake_worker() -> None:
-    """The bake engine's warm-up (`worker.tasks.warm_up`), imported in the worker, not in the pool's
-    process (the service need not load numba and embree itself)."""
-    from worker.tasks import warm_up
+def warm_bake_worker():
+    """The bake engine's warm-up steps (`worker.tasks.warm_up_steps`), imported in the worker, not in
+    the pool's process (the service need not load numba and embree itself)."""
+    from worker.tasks import warm_up_steps
 
-    warm_up()
+    return warm_up_steps()
 
 
 @dataclass(eq=False)
