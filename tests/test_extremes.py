@@ -415,7 +415,7 @@ def degenerate_layout_row(folder, name: str) -> dict:
     """The layout under a uniform sky (no geometry: no probe moves), sampled at 64 points around it."""
     sky_l = np.array([1.0, 2.0, 0.5])
     layout = DEGENERATE_LAYOUTS[name]()
-    q = Quality(rays_per_probe=256, max_bounces=1, depth_resolution=DEPTH_R)
+    q = Quality(rays_per_probe=1024, max_bounces=1, depth_resolution=DEPTH_R)
     volume = bake_to_file(empty_scene(Sky("uniform", radiance=sky_l)), layout, q, folder)
     rng = np.random.default_rng(0)
     at = volume.probe_positions.astype(np.float64).mean(axis=0) + rng.normal(size=(64, 3))
@@ -434,7 +434,7 @@ def degenerate_layout_row(folder, name: str) -> dict:
 def test_flat_collinear_and_duplicate_layouts_bake_and_sample_the_uniform_sky(tmp_path, name):
     m = degenerate_layout_row(tmp_path, name)
     assert m["c0_error"] < 4 * F32
-    assert m["weights_finite"] and m["sample_error"] < 0.02
+    assert m["weights_finite"] and m["sample_error"] < 0.01
     if name == "duplicates merged":
         assert m["probes"] == 5 and len(m["warnings"]) == 3
     if name == "duplicates kept":
