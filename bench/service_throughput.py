@@ -146,6 +146,10 @@ def figures(bake: dict, rates: dict, workers: int) -> dict:
         "irradiance_ideal_seconds_wall": ideal_wall,
         "irradiance_over_ideal_wall": stages["irradiance"] / ideal_wall,
         "worker_cpu_share": irr["task_cpu_seconds"] / irr["task_seconds"] if irr.get("task_seconds") else None,
+        # load-independent: the CPU the workers' batches took against the bench's for as many probes,
+        # and the share of the stage the workers were running batches
+        "tracing_cpu_over_bench": irr["task_cpu_seconds"] / (probes / rates["probes_per_s"]) if irr else None,
+        "busy_share": irr["task_seconds"] / (workers * irr["wall_seconds"]) if irr else None,
         "time_breakdown": report.get("time_breakdown", {}),
         "load": [round(bake["load_before"], 2), round(bake["load_after"], 2)],
         **{k: bake[k] for k in ("service_start_seconds", "upload_seconds") if k in bake},
@@ -164,7 +168,9 @@ def print_bake(label: str, f: dict, workers: int) -> None:
           f"{f['irradiance_ideal_seconds']:.2f} s (CPU), {f['irradiance_over_ideal_wall']:.2f} × ideal "
           f"{f['irradiance_ideal_seconds_wall']:.2f} s (wall)   (target ≤ 1.2)")
     if f["worker_cpu_share"] is not None:
-        print(f"  the workers' batches got {f['worker_cpu_share']:.0%} of a core each (the rest went to other work)")
+        print(f"  the workers' batches got {f['worker_cpu_share']:.0%} of a core each (the rest went to other work);"
+              f" load-independent: their CPU time {f['tracing_cpu_over_bench']:.2f} × the bench's for as many"
+              f" probes, busy {f['busy_share']:.1%} of the stage")
     parts = ", ".join(f"{k} {v:.2f}" for k, v in s.items())
     print(f"  stages (s): {parts}; outside the stages (queue, events) {f['outside_stages_seconds']:.2f}")
     breakdown = f["time_breakdown"]

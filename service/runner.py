@@ -28,6 +28,13 @@ log = logging.getLogger("probebake.service")
 STAGE_EVENTS = ("stage_started", "progress", "stage_done")
 
 
+def _import_bake_modules() -> None:
+    """What the first bake's thread would import (the graph, the tasks' metadata and assembly): done
+    while the service waits for it instead."""
+    import worker.graph  # noqa: F401
+    import worker.tasks  # noqa: F401
+
+
 class BakeRunner:
     def __init__(self, settings: Settings, store: Store, artifacts: Artifacts, hub: EventHub):
         self.settings = settings
@@ -42,8 +49,10 @@ class BakeRunner:
         self._cancelled: set[str] = set()
         self._shutting_down = False
         self._executor: Any = None
-        if settings.warm_workers and settings.executor == "local":
-            self.executor()  # the pool starts now and loads its kernels before the first bake comes
+        if settings.warm_workers:
+            if settings.executor == "local":
+                self.executor()  # the pool starts now and loads its kernels before the first bake comes
+            threading.Thread(target=_import_bake_modules, name="probebake-preload", daemon=True).start()
 
     def workdir(self, bake_id: str) -> Path:
         return self.bakes_dir / bake_id
