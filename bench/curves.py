@@ -4,7 +4,8 @@ For each scene, a sweep of quality points (one curve per knob, `sweep()`): rays 
 powers of 4, the path tracer with Russian roulette from bounce 5: meep's estimator), the same with
 roulette from the first bounce (`min_bounces_rr` 1), max_bounces (0, 1, 2, 4, 8, 64 at 4096 rays),
 target_error (adaptive rounds of 64 rays, cap 65536), and — where `Quality` has an `estimator` field — the surface
-cache (`estimator: "cache"`, through the job graph). Per point:
+cache (`estimator: "cache"`: its cache built from all the bake's valid probes, as the graph's cache
+stage does, and counted in the cost). Per point:
 
   probes   error against the scene's reference at its probes: per probe RMS_n |E − E_ref| / RMS_n E_ref
            (luminance irradiance from the SH at 64 normals, `reference_scene.probe_errors`), then the
@@ -102,7 +103,7 @@ def sweep() -> list[tuple[str, str, Quality]]:
         ("target_error", f"{t:g}", _quality(rays_per_probe=65536, rounds=1024, target_error=t))
         for t in TARGETS
     ]
-    if has_estimator_option():  # the surface-cache stage, where it exists (measured on request: --curves)
+    if has_estimator_option():  # the surface-cache estimator, where this checkout has it
         points += [("cache", f"{r}", _quality(rays_per_probe=r, estimator="cache")) for r in RAYS[2:6]]
     points += [("preset", name, q) for name, q in PRESETS.items()]
     return points
@@ -198,7 +199,8 @@ def reference(name: str, scene, positions: np.ndarray, ctx) -> dict:
 
 
 def surface_bench(name: str):
-    """(scene, volume, truth dict) of the receiver benchmark, or None where its truth is absent."""
+    """(scene, volume, truth dict: points, normals, irradiance, stderr and the production floor's
+    irradiance at its admissible receivers) of the receiver benchmark, or None without its truth."""
     base = "cornell" if name == "mcguire" else name
     if not (RESULTS / f"receivers_{base}_truth.npz").exists():
         return None
@@ -219,29 +221,33 @@ def surface_bench(name: str):
     else:
         raise SystemExit(f"receiver grid {tag!r} not in bench/receivers.py")
     data = dict(np.load(RESULTS / f"receivers_{base}_truth.npz"))
-    return scene, volume, data
+    # the receiver bench's own admissible set (no crevices, nothing inside a closed mesh)
+    keep = receivers.admissible(scene, data["points"], data["normals"])
+    floor_e = receivers.floor(base, scene, data["points"], data["normals"], PRESETS["production"])[keep]
+    return scene, volume, {**{k: v[keep] for k, v in data.items()}, "floor": floor_e}
 
 
 # --- measurement ------------------------------------------------------------------------------------
 
 
-def estimate(ctx, scene, positions: np.ndarray, quality: Quality):
+def bake_sh(ctx, positions: np.ndarray, valid: np.ndarray, quality: Quality):
+    """(sh (V, 9, 3), error (V,)) of the valid probes as a bake traces them: probe i keeps its layout
+    index (its random numbers), and the cache estimator first builds its cache from every valid probe
+    (what the graph's cache stage does)."""
+    idx = np.flatnonzero(valid)
+    cache = None
+    if getattr(quality, "estimator", "path") == "cache":
+        from worker.cache import build_cache
+
+        cache = build_cache(ctx, positions, valid, quality)
+    return trace_probes(ctx, positions[idx], idx, quality, cache)
+
+
+def estimate(ctx, positions: np.ndarray, quality: Quality):
     """(sh (P, 9, 3), error (P,), rays cast, cpu s, wall s) of one bake of these probes at `quality`."""
     r0, c0, w0 = ctx.tracer.rays_traced, time.process_time(), time.perf_counter()
-    if getattr(quality, "estimator", "path") == "path":
-        sh, err = trace_probes(ctx, positions, np.arange(len(positions)), quality)
-        rays = ctx.tracer.rays_traced - r0
-    else:
-        # an estimator with a stage of its own runs through the job graph; its report counts the rays
-        from lightprobes.layout import points
-        from worker.api import bake
-
-        volume = bake(scene, points(positions), quality, created="2026-01-01T00:00:00Z")
-        if not np.allclose(volume.probe_positions, positions, atol=1e-6):
-            raise SystemExit("the bake moved probes: this benchmark's probes must lie in free air")
-        sh, err = volume.probe_sh.astype(np.float64), volume.probe_error.astype(np.float64)
-        rays = int(json.loads(volume.metadata.get("report", "{}")).get("rays_traced", 0))
-    return sh, err, rays, time.process_time() - c0, time.perf_counter() - w0
+    sh, err = bake_sh(ctx, positions, np.ones(len(positions), bool), quality)
+    return sh, err, ctx.tracer.rays_traced - r0, time.process_time() - c0, time.perf_counter() - w0
 
 
 def probe_figures(shs, ests, ref: dict) -> dict:
@@ -260,7 +266,9 @@ def surface_figures(ctx_s, surf, quality: Quality) -> tuple[dict, float, float, 
     _, volume, truth = surf
     valid = np.flatnonzero((volume.probe_flags & FLAG_VALID) != 0)
     r0, c0, w0 = ctx_s.tracer.rays_traced, time.process_time(), time.perf_counter()
-    sh, _ = trace_probes(ctx_s, volume.probe_positions[valid].astype(np.float64), valid, quality)
+    sh, _ = bake_sh(
+        ctx_s, volume.probe_positions.astype(np.float64), (volume.probe_flags & FLAG_VALID) != 0, quality
+    )
     cost = (ctx_s.tracer.rays_traced - r0, time.process_time() - c0, time.perf_counter() - w0)
     probe_sh = volume.probe_sh.copy()
     probe_sh[valid] = sh.astype(np.float32)
@@ -374,11 +382,10 @@ def run(name: str, seeds: int, curves: set[str] | None, surfaces: bool) -> dict:
         ctx_s = ctx if surf[0].sha256 == scene.sha256 else BakeContext.from_scene(surf[0])
         trace_probes(ctx_s, positions[:1], np.arange(1), _quality(rays_per_probe=64))
 
-    # the curves measured now (the cache only on request while its option settles); other rows are kept
-    measuring = curves if curves is not None else {c for c, _, _ in sweep()} - {"cache"}
+    # the curves measured now; other rows of the JSON are kept
+    measuring = curves if curves is not None else {c for c, _, _ in sweep()}
     rows = [r for r in old.get("rows", []) if r["curve"] not in measuring]
     done: dict[str, dict] = {}
-    skipped: set[str] = set()
     for curve, label, quality in sweep():
         if curve not in measuring:
             continue
@@ -386,21 +393,12 @@ def run(name: str, seeds: int, curves: set[str] | None, surfaces: bool) -> dict:
         if key in done:  # a preset that is also a sweep point: measured once
             rows.append({**done[key], "curve": curve, "label": label})
             continue
-        if curve in skipped:
-            continue
         shs, ests, rays, cpu, wall = [], [], 0, 0.0, 0.0
-        try:
-            for seed in range(seeds):
-                sh, err, r, c, w = estimate(ctx, scene, positions, replace(quality, seed=seed))
-                shs.append(sh)
-                ests.append(err)
-                rays, cpu, wall = rays + r, cpu + c, wall + w
-        except Exception as exc:  # an estimator option still being built: its curve is left out, loudly
-            if curve != "cache":
-                raise
-            print(f"{curve}: not measured ({type(exc).__name__}: {exc})", flush=True)
-            skipped.add(curve)
-            continue
+        for seed in range(seeds):
+            sh, err, r, c, w = estimate(ctx, positions, replace(quality, seed=seed))
+            shs.append(sh)
+            ests.append(err)
+            rays, cpu, wall = rays + r, cpu + c, wall + w
         per = seeds * len(positions)
         row = {
             "curve": curve,
@@ -412,13 +410,7 @@ def run(name: str, seeds: int, curves: set[str] | None, surfaces: bool) -> dict:
             "probes": probe_figures(shs, ests, ref),
             "surfaces": None,
         }
-        traced_here = getattr(quality, "estimator", "path") == "path"
-        if (
-            surf is not None
-            and traced_here
-            and quality.rays_per_probe <= SURFACE_MAX_RAYS
-            and curve != "target_error"
-        ):
+        if surf is not None and quality.rays_per_probe <= SURFACE_MAX_RAYS and curve != "target_error":
             f, s_rays, s_cpu, s_wall = surface_figures(ctx_s, surf, quality)
             n_valid = int(((surf[1].probe_flags & FLAG_VALID) != 0).sum())
             row["surfaces"] = f
@@ -450,11 +442,11 @@ def run(name: str, seeds: int, curves: set[str] | None, surfaces: bool) -> dict:
         "machine": f"{os.cpu_count()} cores shared, one thread (OMP/NUMBA_NUM_THREADS=1), niced",
     }
     if curves is None or "decomposition" in curves or not result["decomposition"]:
-        result["decomposition"] = decompose(ctx, positions, surf, name)
+        result["decomposition"] = decompose(ctx, positions, surf)
     return result
 
 
-def decompose(ctx, positions, surf, name: str) -> dict:
+def decompose(ctx, positions, surf) -> dict:
     """What rays cannot fix: L2 truncation at the probes; on surfaces the floor and the volume."""
     t = l2_truncation(ctx, positions)
     out = {
@@ -467,9 +459,8 @@ def decompose(ctx, positions, surf, name: str) -> dict:
     }
     print(f"L2 truncation at the probes: RMS {out['l2_truncation_at_probes']['rms']:.2%}, max {t.max():.2%}")
     if surf is not None:
-        base = "cornell" if name == "mcguire" else name
         _, volume, truth = surf
-        e = receivers.floor(base, surf[0], truth["points"], truth["normals"], PRESETS["production"])
+        e = truth["floor"]
         f = receivers.figures(e, truth["irradiance"], np.zeros(len(e), int), [], truth["stderr"])
         f.pop("parts")
         v = receivers.sample(volume, truth["points"], truth["normals"], **receivers.VARIANTS["default"])
@@ -641,6 +632,34 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def summary(results: list[dict]) -> str:
+    """One row per scene: what rays fix (the slope, production's noise) and what they cannot."""
+    lines = [
+        "| scene | reference (own error) | slope of error vs rays | production at probes | L2 truncation at probes "
+        "| surface floor (probe 1 cm off) | volume on surfaces (production) | interpolation |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        prod = next(x for x in r["rows"] if x["curve"] == "preset" and x["label"] == "production")
+        dec = r.get("decomposition", {})
+        t = dec.get("l2_truncation_at_probes", {})
+        srf = dec.get("surfaces")
+        s = slope(r["rows"])
+        slope_text = f"{s:.2f}" if s is not None else "—"
+        lines.append(
+            f"| {r['scene']} | {r['reference']['kind']} ({r['reference']['self_error_rms']:.2%}) | "
+            f"{slope_text} | {prod['probes']['rms']:.2%} | "
+            f"{t['rms']:.1%} (max {t['max']:.1%}) | "
+            + (
+                f"{srf['floor_production']['nrms']:.1%} | {srf['volume_production']['nrms']:.1%} | "
+                f"{srf['interpolation_nrms']:.1%} |"
+                if srf
+                else "— | — | — |"
+            )
+        )
+    return "\n".join(lines)
+
+
 def report(result: dict) -> None:
     for r in result["rows"]:
         print_row(r)
@@ -672,6 +691,7 @@ def main() -> None:
         plot_all(results, RESULTS / "curves_all.png")
         for result in results:
             print(markdown(result) + "\n")
+        print(summary(results))
         print(f"wrote {RESULTS / 'curves_all.png'}")
         return
     if args.plot_only:
