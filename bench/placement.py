@@ -7,7 +7,8 @@ target is small enough that the budget is spent), baked at the receiver benchmar
 at its receivers against its Mitsuba truth (independent of the placement's own validation points, which
 the engine traces); the uniform grids are the benchmark's own (cached volumes in bench/out/ are
 reused). Figures: nrms of luminance (bench/receivers.py `figures`) with the sampler variants that apply
-to any layout ("mesh": plain barycentric; "default": what `/sample` does), the probes placed, placement
+to any layout ("mesh_default": the mesh with its depth test, what a layout without a lattice gets;
+"default": what `/sample` does, a whole grid's lattice), the probes placed, placement
 and bake seconds, the placement's own error estimate, and for each kind of layout the probes it needs
 for the best grid's error (log-log interpolation along its measured curve).
 
@@ -36,7 +37,9 @@ from lightprobes.volume import FLAG_VALID, read_volume, write_volume  # noqa: E4
 from worker.placement import AutoParams, place_by_geometry, place_by_lighting  # noqa: E402
 from worker.quality import PRESETS  # noqa: E402
 
-MEASURED = ("mesh", "default")
+#: "mesh_default": the mesh with its depth test, what every layout without a lattice gets (auto layouts
+#: always); "default": what `/sample` does, which for a whole grid is its lattice (docs/interpolation.md).
+MEASURED = ("mesh_default", "default")
 
 
 def score(volume, data, parts, part_names) -> dict:
@@ -111,7 +114,7 @@ def main() -> None:
                 row["lighting"] = placement.lighting
             result["rows"].append(row)
             print(_line(row), flush=True)
-    result["probes_for_best_grid_error"] = probes_for_best_grid(result)
+    result["probes_for_best_grid_error"] = {v: probes_for_best_grid(result, v) for v in MEASURED}
     print(json.dumps(result["probes_for_best_grid_error"]))
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"placement_{args.scene}.json").write_text(json.dumps(result, indent=1) + "\n")
@@ -122,7 +125,7 @@ def main() -> None:
 KINDS = (("grid", "o-"), ("auto", "s-"), ("lighting", "^-"))
 
 
-def probes_for_best_grid(result: dict, variant: str = "default") -> dict:
+def probes_for_best_grid(result: dict, variant: str) -> dict:
     """The best grid's error and, for each kind of layout, the probes its measured curve needs for that
     error (log-log interpolation between the two budgets around it; None where the curve never gets
     there), beside the best grid's own count."""

@@ -172,13 +172,44 @@ def triangles_overlap_boxes(tri: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> 
 
 def place_by_geometry(scene, params: AutoParams, hand_points: np.ndarray | None = None,
                       tracer=None) -> Placement:
-    """Generated probe positions for `scene` (worker.scene.Scene); see the module docstring."""
+    """Generated probe positions for `scene` (worker.scene.Scene); see the module docstring.
+
+    The budget counts placed probes: where refinement stopped at the budget and the classification
+    then dropped corners inside solids (or near hand points), refinement runs again on a budget larger
+    by what they left, up to FILL_TRIES times, and the fullest placement within the budget is kept.
+    """
+    if tracer is None:
+        from worker.tracer import Tracer
+
+        tracer = Tracer(np.asarray(scene.vertices, np.float64), np.asarray(scene.faces))
+    budget = params.max_probes or DEFAULT_MAX_PROBES
+    best, trial = None, budget
+    for _try in range(FILL_TRIES):
+        placement = _place_once(scene, params, trial, budget, hand_points, tracer)
+        placed = len(placement.positions)
+        if placed <= budget and (best is None or placed > len(best.positions)):
+            best = placement
+        if not placement.counts["budget_limited"] or budget - FILL_SLACK * budget <= placed <= budget:
+            break
+        trial = max(1, trial + budget - placed)  # more where corners were dropped, less where over
+    if best is None:  # every larger trial overshot: the budget as given, which never does
+        best = _place_once(scene, params, budget, budget, hand_points, tracer)
+    return best
+
+
+#: Refinement runs at most this many times to fill the budget that dropped corners left, and stops
+#: once the placed probes are within FILL_SLACK of the budget.
+FILL_TRIES = 4
+FILL_SLACK = 0.05
+
+
+def _place_once(scene, params: AutoParams, budget: int, stated: int, hand_points, tracer) -> Placement:
+    """One refinement on `budget` corners (`stated`: the caller's budget, for the warnings)."""
     tri = np.asarray(scene.vertices, np.float64)[np.asarray(scene.faces)]
     if not len(tri):
         raise LayoutError("auto", "the scene has no triangles to place probes around")
     lo, hi, max_spacing, min_spacing = _extent(scene, params)
     extent = hi - lo
-    budget = params.max_probes or DEFAULT_MAX_PROBES
     warnings = []
 
     # triangles whose box meets the bounds; cells at level L are integer triples at scale 2**L
@@ -196,7 +227,7 @@ def place_by_geometry(scene, params: AutoParams, hand_points: np.ndarray | None 
         # the coarse grid alone is over budget: coarser cells, whatever max_spacing asked for
         coarse = np.maximum(1, np.floor(coarse * 0.8)).astype(np.int64)
     if float(size0.max()) > max_spacing * (1 + 1e-9):
-        warnings.append(f"auto.max_probes: a budget of {budget} probes needs cells of {float(size0.max()):.4g}, "
+        warnings.append(f"auto.max_probes: a budget of {stated} probes needs cells of {float(size0.max()):.4g}, "
                         f"over max_spacing {max_spacing:.4g}")
     levels = max(0, int(math.floor(math.log2(float(size0.max()) / min_spacing) + 1e-9)))
     leaves = [(0, near)]  # (level, cells (k, 3)): leaf cells holding geometry, and empty ones near it
@@ -231,15 +262,10 @@ def place_by_geometry(scene, params: AutoParams, hand_points: np.ndarray | None 
             leaves.append((level, cells[np.unique(pairs_cell)]))
             break
     positions, cell = _corners(leaves, lo, size0)
-    counts = {"generated": len(positions), "levels": level}
+    counts = {"generated": len(positions), "levels": level, "budget_limited": stopped_by_budget}
     if stopped_by_budget:
-        warnings.append(f"auto.max_probes: the budget of {budget} probes stopped refinement at level {level}")
+        warnings.append(f"auto.max_probes: the budget of {stated} probes stopped refinement at level {level}")
 
-    # drop probes inside geometry (back-face share, as the bake's classification decides it)
-    if tracer is None:
-        from worker.tracer import Tracer
-
-        tracer = Tracer(np.asarray(scene.vertices, np.float64), np.asarray(scene.faces))
     if len(positions):
         # the bake's own classification: a corner just behind a wall moves through it to the front side
         # (so the wall stays inside the hull); one deep inside a solid cannot move and is dropped
