@@ -208,18 +208,20 @@ def plot(results: dict, path: Path) -> None:
         parts["depth"].append(s["depth"])
         parts["assemble"].append(s["assemble"])
         parts["outside stages"].append(max(0.0, f["outside_stages_seconds"]))
-    fig, ax = plt.subplots(figsize=(7, 3.6), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(8.5, 3.4), constrained_layout=True)
     left = np.zeros(len(labels))
     for name, values in parts.items():
         ax.barh(labels, values, left=left, label=name)
         left += np.array(values)
-    ideal = results["bakes"][labels[-1]]["irradiance_ideal_seconds"]
-    ax.axvline(ideal, color="k", ls=":", lw=1)
-    ax.text(ideal, len(labels) - 0.5, " ideal irradiance", fontsize=8, va="bottom")
+    last = results["bakes"][labels[-1]]
+    for x, ls, text in ((last["irradiance_ideal_seconds"], ":", "ideal irradiance (CPU rate)"),
+                        (last["irradiance_ideal_seconds_wall"], "--", "ideal at this load (wall rate)")):
+        ax.axvline(x, color="k", ls=ls, lw=1, label=text)
     ax.set_xlabel("seconds the client waited")
-    ax.set_title(f"1000-probe Cornell production bake through the service, {workers} workers")
+    ax.set_title(f"{results['probes']}-probe Cornell production bake through the service, {workers} workers"
+                 f" (load {results['load']:.1f})", fontsize=9)
     ax.invert_yaxis()
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.savefig(path, dpi=80)
 
 
@@ -248,7 +250,8 @@ def main() -> None:
     print(f"tracer bench rate, one core      : {rates['probes_per_s']:.1f} probes/s CPU "
           f"({rates['probes_per_s_wall']:.1f} wall), {rates['camera_rays_per_s'] / 1e6:.2f} M camera rays/s")
     print(f"load average {load_average():.1f} on {os.cpu_count()} cores")
-    results = {"probes": args.probes_per_axis ** 3, "workers": args.workers, "single_core": rates,
+    results = {"probes": args.probes_per_axis ** 3, "workers": args.workers, "load": load_average(),
+               "cores": os.cpu_count(), "single_core": rates,
                "same_sh_in_every_bake": bool(same), "bakes": {}}
     for bake in bakes:
         f = figures(bake, rates, args.workers)
