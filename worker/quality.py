@@ -59,7 +59,7 @@ class Quality:
     rounds: int = 16
     estimator: str = "path"
     cache_cell: float = 1 / 3
-    cache_points_per_probe: int = 256
+    cache_points_per_probe: int = 1024
 
     @classmethod
     def from_request(cls, preset: str | None = None, **overrides) -> Quality:
