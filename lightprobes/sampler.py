@@ -18,7 +18,10 @@ why each step is there; `Blend` names the steps, `DEFAULT_BLEND` is what `sample
    σ² / (σ² + (r − μ)²). Optional DDGI shaping: a backface weight, a power, a crush. The positive
    weights are scaled and renormalised to what the negative ones leave (w_k·v_k / Σ w_j·v_j without
    extrapolation), or kept plain where every probe is hidden or the probe is at q.
-3. SH: c(p) = Σ_k w_k c_k (radiance SH, (9, 3)); E(p, n) = intensity · Σ_i Â_i c_i(p) Y_i(n).
+3. SH: c(p) = Σ_k w_k c_k (radiance SH, (9, 3)); E(p, n) = max(0, intensity · Σ_i Â_i c_i(p) Y_i(n)).
+4. With `Blend.normal_extrapolate` α (the default's ½, on a volume that names its grid), steps 1–3
+   run again at q2 = p + 2 · normal_bias · s · n and c = (1 + α) c(q) − α c(q2): the field carried
+   back from q towards the surface. `Sample.weights` and `probes` are those of the first tap.
 """
 
 from __future__ import annotations
@@ -290,7 +293,8 @@ def sample(volume: Volume, points, normals, use_depth: bool = True, intensity: f
         alpha = blend.normal_extrapolate
         sh = (1.0 + alpha) * sh - alpha * _blend_at(volume, grid, p, n, p + 2.0 * offset * n, use_depth, blend)[4]
     sh = sh * intensity
-    return Sample(irradiance_paired(sh, n), sh, tet, probes, weights, inside)
+    # L2 rings, and the second tap extrapolates: irradiance below 0 is no light, not negative light
+    return Sample(np.maximum(irradiance_paired(sh, n), 0.0), sh, tet, probes, weights, inside)
 
 
 def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray, use_depth: bool, blend: Blend):

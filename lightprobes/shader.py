@@ -400,7 +400,7 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
 // Irradiance (linear RGB, W/m^2) at a world position for a world normal (any length), as
 // sampler.sample with its DEFAULT_BLEND: the point biased along the normal (lpv_normal_bias), the SH
 // blended there and, with lpv_normal_extrapolate = a > 0, also at twice the bias and extrapolated
-// back towards the surface, (1 + a) c(q) - a c(q2); evaluated for n, times lpv_intensity.
+// back towards the surface, (1 + a) c(q) - a c(q2); evaluated for n, times lpv_intensity, at least 0.
 vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
     vec3 n = normalize(world_normal);
     vec3 c[9];
@@ -410,7 +410,7 @@ vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
         lpv_blend_sh(world_position + 2.0 * lpv_normal_bias * n, c2);
         for (int i = 0; i < 9; ++i) c[i] = (1.0 + lpv_normal_extrapolate) * c[i] - lpv_normal_extrapolate * c2[i];
     }}
-    return lpv_intensity * lpv_sh_irradiance(c, n);
+    return max(lpv_intensity * lpv_sh_irradiance(c, n), vec3(0.0));  // L2 rings: no negative light
 }}
 """
 

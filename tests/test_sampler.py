@@ -105,7 +105,9 @@ def test_irradiance_is_the_convolved_sh_at_the_normal():
     x, y, z = n.T
     basis = np.stack([np.full_like(x, Y00), -Y1 * y, Y1 * z, -Y1 * x, Y2_ABS * x * y, -Y2_ABS * y * z,
                       Y20 * (3 * z * z - 1), -Y2_ABS * x * z, Y22 * (x * x - y * y)], axis=1)
-    np.testing.assert_allclose(s.irradiance, np.einsum("mi,i,mic->mc", basis, A_HAT, s.sh), rtol=1e-5)
+    expected = np.einsum("mi,i,mic->mc", basis, A_HAT, s.sh)
+    assert np.any(expected < 0)  # this linear field rings below 0 for some normals: no negative light
+    np.testing.assert_allclose(s.irradiance, np.maximum(expected, 0.0), rtol=1e-5)
 
 
 def test_an_occluded_probe_loses_its_weight_and_the_others_are_renormalised():
