@@ -126,8 +126,7 @@ def _bake_on_graph(scene, layout, quality, workers, executor, progress, created)
     with tempfile.TemporaryDirectory(prefix="probebake-") as tmp:
         scene_path = Path(tmp) / "scene.bin"
         scene_path.write_bytes(scene.to_bytes())
-        metadata = {**({"created": created} if created else {}), **layout_grid_metadata(layout)}
-        request = BakeRequest(scene_path, layout, quality, metadata)
+        request = BakeRequest(scene_path, layout, quality, {"created": created} if created else {})
         pool = executor or make_executor("local", workers=workers)
         try:
             result = run_bake(request, Path(tmp) / "bake", pool, on_event, threading.Event())
