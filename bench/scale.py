@@ -139,6 +139,32 @@ class WorkerPeaks:
             self.sample()
 
 
+class StagePeaks:
+    """This process's peak resident set per stage: the kernel's high-water mark is read and reset
+    (/proc/self/clear_refs, 5) as each stage starts; empty where the kernel does not allow the reset."""
+
+    def __init__(self):
+        self.peaks: dict[str, float] = {}
+        self.stage = None
+        self._reset()
+
+    def _reset(self) -> None:
+        try:
+            Path("/proc/self/clear_refs").write_text("5")
+        except OSError:
+            self.stage = False
+
+    def on_event(self, event) -> None:
+        if event.kind == "stage_started" and self.stage is not False:
+            self.close()
+            self.stage = event.stage
+            self._reset()
+
+    def close(self) -> None:
+        if self.stage:
+            self.peaks[self.stage] = round(peak_kib("self") / 1024, 1)
+
+
 def bake_one(scene_path: Path, bounds: np.ndarray, probes: int, rays: int, workdir: Path) -> dict:
     """One bake through the job graph on 2 local workers, measured (runs in the child process)."""
     from lightprobes.lookup import build_lookup
@@ -154,15 +180,17 @@ def bake_one(scene_path: Path, bounds: np.ndarray, probes: int, rays: int, workd
     request = BakeRequest(scene_path, layout, quality, metadata={"created": "2026-01-01T00:00:00Z"})
     before = peak_kib("self", "VmRSS")
     events, warm = [], None
+    stage_peaks = StagePeaks()
     with LocalExecutor(workers=WORKERS) as executor, WorkerPeaks(executor) as workers:
-        wall, result = timed_bake(request, workdir, executor, events.append)
+        wall, result = timed_bake(request, workdir, executor, lambda e: (events.append(e), stage_peaks.on_event(e)))
+        stage_peaks.close()
         if layout.probe_count <= WARM_REPEAT_PROBES:
             # the same bake again on the pool that now holds the scene: a kept service's time
             warm_wall, again = timed_bake(request, workdir.with_name(workdir.name + "-warm"), executor, None)
             warm = {"wall_seconds": round(warm_wall, 3), "stage_seconds": again.report["stage_seconds"],
                     "probes_per_second": round(layout.probe_count / warm_wall, 1),
                     "same_volume_sha256": again.volume_sha256 == result.volume_sha256}
-    parent_peak = peak_kib("self")
+    parent_peak = max([peak_kib("self") / 1024, *stage_peaks.peaks.values()]) * 1024
     report = result.report
 
     with np.load(workdir / "probes.npz") as z:
@@ -195,6 +223,7 @@ def bake_one(scene_path: Path, bounds: np.ndarray, probes: int, rays: int, workd
         "worker_peak_mib": [round(v / 1024, 1) for v in workers.peaks.values()],
         "parent_before_mib": round(before / 1024, 1),
         "parent_peak_mib": round(parent_peak / 1024, 1),
+        "parent_peak_by_stage_mib": stage_peaks.peaks,
         "mesh_seconds": round(mesh_s, 3),
         "lookup_seconds": round(lookup_s, 3),
         "lookup_shape": list(lookup.shape),
@@ -263,7 +292,8 @@ def print_run(r: dict) -> None:
           f"{r['depth_probes_per_second']:.0f}/s); prepare {s['prepare']:.1f} s (mesh {r['mesh_seconds']:.2f} s, "
           f"lookup {r['lookup_seconds']:.2f} s), assemble {s['assemble']:.2f} s")
     print(f"         peak RSS: workers {', '.join(f'{m:.0f}' for m in r['worker_peak_mib'])} MiB, graph and "
-          f"assembly {r['parent_peak_mib']:.0f} MiB (from {r['parent_before_mib']:.0f}); volume "
+          f"assembly {r['parent_peak_mib']:.0f} MiB (from {r['parent_before_mib']:.0f}; by stage "
+          f"{', '.join(f'{k} {v:.0f}' for k, v in r.get('parent_peak_by_stage_mib', {}).items())}); volume "
           f"{r['volume_bytes'] / MIB:.1f} MiB, textures {r['texture_bytes'] / MIB:.1f} MiB, depth atlas "
           f"{r['depth_atlas'][0]}x{r['depth_atlas'][1]} (4096 rows hold {r['depth_atlas_max_probes']:,} probes)")
     if r.get("warm"):
