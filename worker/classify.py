@@ -14,7 +14,7 @@ hit is nearer than `clearance` × spacing.
 Relocation, for inside and too-close probes, in at most `RELOCATION_ROUNDS` rounds:
 - inside: move through the nearest back face to its front side; where the probe's free neighbours
   (layout probes within `NEIGHBOUR_REACH` × spacing that are not inside) lie to one side of it, only
-  through a back face within `EXIT_CONE` of their direction: a grid's boundary layer in a floor slab,
+  through a back face on their side (a ray in the hemisphere towards them, `EXIT_CONE`): a grid's boundary layer in a floor slab,
   a roof or an outer wall has its free neighbours in the room, and the nearest face would often take
   it out of the building instead (below the ground, onto the sunlit roof); with no such exit within
   reach it stays inside and is invalid;
@@ -60,8 +60,10 @@ NEIGHBOUR_REACH = 1.8
 #: Its free neighbours lie to one side when their mean offset is at least this × its spacing (a probe
 #: in a block amid free air has them all round, a mean near 0, and keeps the nearest exit).
 SIDED = 0.25
-#: The exit towards that side: a back face hit by a ray within this angle of it (cosine).
-EXIT_CONE = 0.5
+#: The exit towards that side: a back face hit by a ray whose cosine with it is at least this: the
+#: hemisphere towards the free neighbours (a 60° cone, 0.5, also denied a probe just inside a block's
+#: face its way out when its few free neighbours lay round a corner).
+EXIT_CONE = 0.0
 
 
 @dataclass
