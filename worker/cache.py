@@ -8,8 +8,8 @@ Build (the graph's `cache` stage, in batches by probe). From every valid probe,
 of the bake's own path tracer estimates L = E(x)/π, where E is the irradiance at x from everything but
 the delta lights' direct arrival (emitters by next-event estimation, the sky, every bounce): the first
 vertex is shaded with albedo 1 and without point, spot and directional lights. Points are binned into
-world cells of edge `cache_cell` × the probes' median spacing (`CacheGrid`) × the dominant signed axis
-of the side's normal; a cell's value C is the mean of its points' L, and the covariance of that mean is
+world cells of edge `cache_cell` × the probes' median spacing (`CacheGrid`) × the octahedral bin of
+the side's normal (`NORMAL_BINS`); a cell's value C is the mean of its points' L, and the covariance of that mean is
 kept for the error estimate.
 
 Determinism: a batch's points depend only on its probes (randomness keyed per probe), and the
@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from lightprobes.octahedral import texel_of
 from lightprobes.sh import Y00, Y1, Y2_ABS, Y20, Y22
 from worker.lighting import LUMINANCE
 from worker.pathkernels import add_unoccluded, shade_vertices
@@ -45,26 +46,33 @@ MIN_CELL_POINTS = 4
 CACHE_COUNTER_BASE = 1 << 40
 #: Hash stream of the cache rays' rotation (the integrator's streams are 1-3, 16+, 2^19+, 2^20+).
 _S_CACHE_ROTATION = 7
-#: Cell indices per axis are kept in 21 bits around the grid's origin.
-_AXIS_BITS = 21
+#: Cell indices per axis are kept in 18 bits around the grid's origin (with the normal bins: 59 bits).
+_AXIS_BITS = 18
+#: Normals are binned on an R×R octahedral tile (about 40° a bin at 6): a cell on a curved surface
+#: (a column, an arch) would otherwise mix sides facing the light with sides facing away, and a probe
+#: sees mostly the sides facing it (measured on Sponza: +0.6% in the aisles with the 6 axis buckets
+#: whatever the cell size).
+NORMAL_BINS = 6
 
 
 @dataclass(frozen=True)
 class CacheGrid:
-    """World cells of edge `cell` from `origin` (3,); with the normal's dominant signed axis, a cell key."""
+    """World cells of edge `cell` from `origin` (3,); with the normal's octahedral bin, a cell key."""
 
     origin: tuple[float, float, float]
     cell: float
 
     def keys(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """int64 (k,) key of (cell, dominant signed axis of the normal) for points (k, 3), normals (k, 3).
-        Cells beyond 2^20 of them from the origin on an axis share the outermost one."""
+        """int64 (k,) key of (cell, octahedral bin of the normal) for points (k, 3), unit normals (k, 3).
+        Cells beyond 2^17 of them from the origin on an axis share the outermost one."""
         half = 1 << (_AXIS_BITS - 1)
         c = np.floor((points - np.asarray(self.origin)) / self.cell)
         c = np.clip(c, -half, half - 1).astype(np.int64) + half
-        axis = np.argmax(np.abs(normals), axis=1)
-        sign = (normals[np.arange(len(normals)), axis] > 0).astype(np.int64)
-        return ((c[:, 0] << (2 * _AXIS_BITS)) | (c[:, 1] << _AXIS_BITS) | c[:, 2]) * 6 + axis * 2 + sign
+        if len(normals) == 0:
+            return np.zeros(0, np.int64)
+        uv = texel_of(normals, NORMAL_BINS)
+        side = uv[:, 1] * NORMAL_BINS + uv[:, 0]
+        return ((c[:, 0] << (2 * _AXIS_BITS)) | (c[:, 1] << _AXIS_BITS) | c[:, 2]) * NORMAL_BINS**2 + side
 
 
 def cache_grid(valid_positions: np.ndarray, fraction: float) -> CacheGrid:
