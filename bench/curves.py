@@ -602,10 +602,21 @@ def plot_all(results: list[dict], path: Path) -> None:
         2, len(results), figsize=(3.6 * len(results), 6.6), constrained_layout=True, squeeze=False
     )
     for k, result in enumerate(results):
-        _axes(axes[0, k], result, "probes", k == 0)
+        _axes(axes[0, k], result, "probes", False)
         axes[0, k].set_title(f"{result['scene']} ({result['triangles']} triangles): at probes", fontsize=8)
-        _axes(axes[1, k], result, "surfaces", k == 0)
+        _axes(axes[1, k], result, "surfaces", False)
         axes[1, k].set_title(f"{result['scene']}: on surfaces", fontsize=8)
+    legend: dict = {}
+    for ax in axes.ravel():
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    fig.legend(
+        legend.values(),
+        legend.keys(),
+        loc="outside lower center",
+        ncol=4 if len(results) > 2 else 2,
+        fontsize=7,
+    )
     fig.savefig(path, dpi=80)
     plt.close(fig)
 

@@ -135,7 +135,7 @@ def test_white_furnace_bakes_to_emission_times_one_plus_albedo_at_one_bounce():
     scene = load_scene_file(ROOT / "examples" / "furnace" / "furnace.glb")
     lo, hi = scene.bounds
     layout = grid(lo, hi, resolution=(2, 2, 2))  # the hull probes sit on the walls and must move in
-    volume = bake(scene, layout, Quality.from_request("preview", rays_per_probe=1024))
+    volume = bake(scene, layout, Quality.from_request("preview", rays_per_probe=1024, max_bounces=1))
     assert np.all(volume.probe_flags & FLAG_VALID)
     assert np.all((volume.probe_positions > lo) & (volume.probe_positions < hi))
     radiance = volume.probe_sh[:, 0, :].astype(float) / (2.0 * np.sqrt(np.pi))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -145,11 +147,18 @@ def test_production_is_unbiased_within_half_a_percent_in_the_white_furnace():
     assert abs(radiance.mean() / (le / (1 - a)) - 1) < 5e-3
 
 
-def test_preview_is_direct_light_only_on_the_same_code_path():
+def test_one_bounce_is_direct_light_only_on_the_same_code_path():
+    # max_bounces 1: meep's direct-only cube-map mode, kept as an option
+    a, le = 0.5, 1.0
+    sh, error = bake(closed_box(1.0, a, le), [[0.0, 0.1, 0.0]], replace(PRESETS["preview"], max_bounces=1))
+    np.testing.assert_allclose(sh[0, 0, 0] / (2 * np.sqrt(np.pi)), le * (1 + a), rtol=4 * error[0] + 2e-3)
+
+
+def test_preview_includes_every_bounce_of_a_white_furnace():
+    # albedo a, emission Le everywhere: Le·Σ_{k=0..64} a^k = Le / (1 − a) to 2^-65
     a, le = 0.5, 1.0
     sh, error = bake(closed_box(1.0, a, le), [[0.0, 0.1, 0.0]], PRESETS["preview"])
-    assert PRESETS["preview"].max_bounces == 1
-    np.testing.assert_allclose(sh[0, 0, 0] / (2 * np.sqrt(np.pi)), le * (1 + a), rtol=4 * error[0] + 2e-3)
+    np.testing.assert_allclose(sh[0, 0, 0] / (2 * np.sqrt(np.pi)), le / (1 - a), rtol=4 * error[0] + 2e-3)
 
 
 @pytest.mark.parametrize("scale", SCALES)

@@ -14,10 +14,12 @@ def test_production_is_the_default_with_meeps_4096_rays():
     assert Quality().rays_per_probe == 4096
 
 
-def test_presets_order_by_cost_and_preview_is_one_bounce():
+def test_presets_order_by_cost_and_every_preset_includes_indirect_light():
     rays = [PRESETS[p].rays_per_probe for p in ("preview", "draft", "production", "reference")]
     assert rays == sorted(rays) and len(set(rays)) == 4
-    assert PRESETS["preview"].max_bounces == 1
+    # the bounce cut is not a knob the presets turn: on every benchmark scene of docs/quality.md fewer
+    # bounces cost about as much and lose light (max_bounces 1 is direct light only)
+    assert all(q.max_bounces == Quality().max_bounces for q in PRESETS.values())
     for quality in PRESETS.values():
         quality.validate()
 

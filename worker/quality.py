@@ -1,7 +1,8 @@
 """Bake quality: presets are measured points on the speed/accuracy curve (DESIGN §5).
 
-`bench/accuracy.py` draws that curve (rays vs RMS irradiance error vs time on the Cornell box against
-an independent Mitsuba reference); the presets below are read off it.
+`bench/curves.py` draws that curve on four benchmark scenes (error at probes against a reference, and on
+surfaces against Mitsuba, vs CPU time, one curve per knob); the presets below are its knees
+(docs/quality.md says what each costs and buys).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ class QualityError(FieldError):
 class Quality:
     """rays_per_probe: camera rays per probe (the cap when target_error is set).
     max_bounces: surface interactions whose scattered light counts; 0 = emitters and sky seen directly,
-    1 = direct lighting of visible surfaces (the `preview` preset), more = indirect bounces. A white
+    1 = direct lighting of visible surfaces (meep's direct-only cube-map mode), more = indirect bounces. A white
     furnace (albedo a, emission Le everywhere) gives radiance Le·Σ_{k=0..max_bounces} a^k.
     depth_resolution: R of the R×R octahedral depth map per probe.
     target_error: relative standard error of irradiance at which adaptive sampling stops, or None.
@@ -124,10 +125,12 @@ class Quality:
         return asdict(self)
 
 
-#: Named points on the measured trade-off curve (see the module docstring). `preview` is meep's GPU cube
-#: alternative: direct light and sky only, on the same code path.
+#: Named points on the measured trade-off curve (see the module docstring). Every preset keeps all bounces:
+#: past 8 the error stops changing and roulette makes them nearly free. `preview` is the fastest point that
+#: includes indirect light (below 256 rays the time stops falling and the surface error rises steeply);
+#: `draft` is where the error on surfaces meets its interpolation floor.
 PRESETS: dict[str, Quality] = {
-    "preview": Quality(rays_per_probe=256, max_bounces=1, rounds=8),
+    "preview": Quality(rays_per_probe=256, rounds=8),
     "draft": Quality(rays_per_probe=1024, rounds=8),
     "production": Quality(),
     "reference": Quality(rays_per_probe=65536, rounds=64),
