@@ -14,7 +14,8 @@ hit is nearer than `clearance` × spacing.
 Relocation, for inside and too-close probes, in at most `RELOCATION_ROUNDS` rounds:
 - inside: move through the nearest back face to its front side; where the probe's free neighbours
   (layout probes within `NEIGHBOUR_REACH` × spacing that are not inside) lie to one side of it, only
-  through a back face on their side (a ray in the hemisphere towards them, `EXIT_CONE`): a grid's boundary layer in a floor slab,
+  through a back face on their side (within `EXIT_CONE` of their direction where one is in reach,
+  else in the hemisphere towards them): a grid's boundary layer in a floor slab,
   a roof or an outer wall has its free neighbours in the room, and the nearest face would often take
   it out of the building instead (below the ground, onto the sunlit roof); with no such exit within
   reach it stays inside and is invalid;
@@ -60,10 +61,10 @@ NEIGHBOUR_REACH = 1.8
 #: Its free neighbours lie to one side when their mean offset is at least this × its spacing (a probe
 #: in a block amid free air has them all round, a mean near 0, and keeps the nearest exit).
 SIDED = 0.25
-#: The exit towards that side: a back face hit by a ray whose cosine with it is at least this: the
-#: hemisphere towards the free neighbours (a 60° cone, 0.5, also denied a probe just inside a block's
-#: face its way out when its few free neighbours lay round a corner).
-EXIT_CONE = 0.0
+#: The exit towards that side: the nearest back face hit by a ray within this cosine of it (a 60°
+#: cone) that is within reach, else the nearest in the hemisphere towards it (a probe just inside a
+#: block's face whose few free neighbours lie round a corner still leaves through that face).
+EXIT_CONE = 0.5
 
 
 @dataclass
@@ -150,13 +151,14 @@ def classify_probes(
     pos = positions.copy()
     clear = clearance * spacing
     max_dist = max_move * spacing
+    reach = max_dist - 2.0 * clear  # a face farther along a ray than this cannot be left through in one move
 
     first = _trace(tracer, pos, directions, inside_share)
     inside0 = first.inside
     toward = _free_side(positions, spacing, inside0)
     sided = np.flatnonzero(np.any(toward != 0.0, axis=1))
     if len(sided):  # their exits again, restricted to the side of their free neighbours
-        again = _trace(tracer, pos[sided], directions, inside_share, toward[sided])
+        again = _trace(tracer, pos[sided], directions, inside_share, toward[sided], reach[sided])
         for f in ("back_t", "back_dir", "back_normal"):
             getattr(first, f)[sided] = getattr(again, f)
     too_close0 = ~inside0 & (first.nearest_t < clear)
@@ -171,7 +173,7 @@ def classify_probes(
         fits = np.linalg.norm(target - positions[work], axis=1) <= max_dist[work]
         work, target = work[fits], target[fits]
         pos[work] = target
-        work_state = _trace(tracer, pos[work], directions, inside_share, toward[work])
+        work_state = _trace(tracer, pos[work], directions, inside_share, toward[work], reach[work])
         state_inside[work] = work_state.inside
         state_close[work] = ~work_state.inside & (work_state.nearest_t < clear[work])
         keep = state_inside[work] | state_close[work]
@@ -216,15 +218,17 @@ def _free_side(positions: np.ndarray, spacing: np.ndarray, inside: np.ndarray) -
 
 
 def _trace(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float,
-           toward: np.ndarray | None = None) -> _Probe:
+           toward: np.ndarray | None = None, reach: np.ndarray | None = None) -> _Probe:
     """Cast the classification rays of every probe, `MAX_RAYS_PER_CALL` rays at a time. With `toward`
     (n, 3), a probe's back-face exit is looked for only within `EXIT_CONE` of its row (where non-zero)."""
     step = max(1, MAX_RAYS_PER_CALL // len(directions))
     starts = range(0, max(len(pos), 1), step)  # an empty set still gives one (empty) part
     if toward is None:
         toward = np.zeros_like(pos)
-    parts = [_trace_chunk(tracer, pos[a : a + step], directions, inside_share, toward[a : a + step])
-             for a in starts]
+    if reach is None:
+        reach = np.full(len(pos), np.inf)
+    parts = [_trace_chunk(tracer, pos[a : a + step], directions, inside_share, toward[a : a + step],
+                          reach[a : a + step]) for a in starts]
     if len(parts) == 1:
         return parts[0]
     names = _Probe.__dataclass_fields__
@@ -232,7 +236,7 @@ def _trace(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share
 
 
 def _trace_chunk(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside_share: float,
-                 toward: np.ndarray) -> _Probe:
+                 toward: np.ndarray, reach: np.ndarray) -> _Probe:
     n, k = len(pos), len(directions)
     d = np.broadcast_to(directions, (n, k, 3)).reshape(-1, 3)
     # start a hair behind the probe so a surface through the probe itself is hit (at t = 0) from both
@@ -253,8 +257,10 @@ def _trace_chunk(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside
     t_front = np.where(facing < 0.0, t, np.inf)
     near_front = np.argmin(t_front, axis=1)
     sided = np.any(toward != 0.0, axis=1)
-    in_cone = ~sided[:, None] | (toward @ directions.T >= EXIT_CONE)
-    t_back = np.where(back & in_cone, t, np.inf)
+    cosine = toward @ directions.T
+    t_cone = np.where(back & (~sided[:, None] | (cosine >= EXIT_CONE)) & (t <= reach[:, None]), t, np.inf)
+    t_half = np.where(back & (~sided[:, None] | (cosine >= 0.0)), t, np.inf)
+    t_back = np.where(np.isfinite(t_cone).any(axis=1, keepdims=True), t_cone, t_half)
     near_back = np.argmin(t_back, axis=1)
     # the exit's distance from its face's plane in float64: embree's float32 t would make where a probe
     # lands depend on the scene's scale and on which ray of the cone found the face
