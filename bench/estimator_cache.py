@@ -19,8 +19,10 @@ Scenes and references:
            (unbiased, kept in bench/out)
 Configurations: `path-*` are the path tracer at the same probes (for the scenes without a presets
 table), `cache-*` the estimator; names list rays per probe, points per probe and the cell fraction.
+--path-truth S also scores each row's bias against our own path tracer at 65536 rays per probe over S
+seeds (unbiased, kept in bench/out): the cache's own bias, apart from how Mitsuba and we differ.
 
-Usage: nice -n 10 .venv/bin/python bench/estimator_cache.py --scene sponza [--seeds 8] [--configs a,b]
+Usage: nice -n 10 .venv/bin/python bench/estimator_cache.py --scene sponza [--seeds 8] [--configs a,b] [--path-truth 16]
        .venv/bin/python bench/estimator_cache.py --scene sponza --evaluate-only
 Writes bench/results/<scene>_cache_bake.json (sponza: and redraws sponza_cache_bake.png).
 The prototype measured before this stage existed (cache per run of 25 probes) is at commit 2ab4083.
@@ -43,6 +45,7 @@ from reference_scene import (  # noqa: E402
     RESULTS,
     ROOT,
     SCENES,
+    irradiance_lum,
     load_reference,
     reference_self_error,
 )
@@ -58,7 +61,9 @@ PRODUCTION = PRESETS["production"]
 
 
 def configs() -> dict[str, Quality]:
-    cache = replace(PRODUCTION, estimator="cache")
+    # spelled out, so a name keeps meaning what it measured when defaults or presets move
+    cache = Quality(rays_per_probe=4096, rounds=16, max_bounces=64, estimator="cache", cache_points_per_probe=256,
+                    cache_cell=1 / 3)
     return {
         "path-production": PRODUCTION,
         "cache-1024-p256-c1/3": replace(cache, rays_per_probe=1024, rounds=8),
@@ -132,6 +137,33 @@ def benchmark(name: str):
     return ctx, layout, positions, indices, list(regions), ref, reference_self_error(groups), described
 
 
+def path_truth(ctx, scene: str, positions: np.ndarray, seeds: int) -> np.ndarray:
+    """The path tracer at 65536 rays per probe, `seeds` independent runs (S, P, 9, 3), kept in bench/out:
+    unbiased, so the cache's own bias is its mean against these (the Mitsuba reference differs from our
+    path tracer by up to 0.3% per region on Sponza, within their joint noise)."""
+    path = OUT / f"{scene}_path_65536.npy"
+    runs = list(np.load(path)) if path.exists() else []
+    quality = replace(PRODUCTION, rays_per_probe=65536, rounds=64)
+    for s in range(len(runs), seeds):
+        runs.append(trace_probes(ctx, positions, np.arange(len(positions)), replace(quality, seed=1000 + s))[0])
+        np.save(path, np.array(runs))
+        print(f"  path truth seed {s}", flush=True)
+    return np.array(runs)
+
+
+def bias_against(sh: np.ndarray, truth: np.ndarray, regions: list[str]) -> dict:
+    """Per region: the mean over probes of mean-irradiance ratio − 1 against `truth` (S', P, 9, 3), and
+    its standard error from both sides' spread over seeds."""
+    m, t = irradiance_lum(sh).mean(-1), irradiance_lum(truth).mean(-1)  # (S, P)
+    out = {}
+    for r in dict.fromkeys(regions):
+        sel = np.array([x == r for x in regions])
+        scale = t[:, sel].mean(0)
+        se2 = (m[:, sel] / scale).var(0, ddof=1) / len(m) + (t[:, sel] / scale).var(0, ddof=1) / len(t)
+        out[r] = {"bias": float((m[:, sel].mean(0) / scale - 1).mean()), "sigma": float(np.sqrt(se2.sum()) / sel.sum())}
+    return out
+
+
 def run(ctx, setup, positions, indices, quality: Quality, seeds: int) -> dict:
     valid = (setup.flags & FLAG_VALID) != 0
     n_valid = int(valid.sum())
@@ -198,6 +230,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--configs", default=None, help="comma-separated names (default: all)")
     parser.add_argument("--evaluate-only", action="store_true", help="re-score the estimates kept in bench/out")
+    parser.add_argument("--path-truth", type=int, default=0, metavar="SEEDS",
+                        help="also measure each row's bias against the path tracer at 65536 rays (this many seeds)")
     args = parser.parse_args()
 
     ctx, layout, positions, indices, regions, ref, ref_self, described = benchmark(args.scene)
@@ -218,6 +252,7 @@ def main() -> None:
             raw = run(ctx, setup, positions, indices, table[name], args.seeds)
             np.savez(kept / f"{name.replace('/', '_')}.npz", sh=raw["sh"], est=raw["est"], rays=raw["rays"],
                      cpu=raw["cpu"], cache=json.dumps(raw["cache"]), valid=raw["valid"], seeds=args.seeds)
+    truth = path_truth(ctx, args.scene, positions, args.path_truth) if args.path_truth else None
     rows = []
     for name in table:
         path = kept / f"{name.replace('/', '_')}.npz"
@@ -226,6 +261,9 @@ def main() -> None:
         d = np.load(path)
         row = summarise(name, d["sh"], d["est"], ref, ref_self, regions, float(d["rays"]), float(d["cpu"]))
         row.update(seeds=int(d["seeds"]), valid_probes=int(d["valid"]), cache=json.loads(str(d["cache"])))
+        if truth is not None:
+            row["bias_vs_path"] = bias_against(d["sh"], truth, regions)
+            row["path_truth_seeds"] = len(truth)
         rows.append(row)
         print_row(row)
     out = RESULTS / f"{args.scene}_cache_bake.json"
