@@ -133,7 +133,7 @@ def figures(bake: dict, rates: dict, workers: int) -> dict:
     ideal_wall = probes * rates["rays_per_probe"] / (workers * rates["camera_rays_per_s_wall"])
     rays_per_s = report["rays_traced"] / bake["wall_seconds"]
     irr = report.get("time_breakdown", {}).get("irradiance", {})
-    return {
+    out = {
         "wall_seconds": bake["wall_seconds"],
         "stage_seconds": stages,
         "outside_stages_seconds": bake["wall_seconds"] - sum(stages.values()),
@@ -154,6 +154,13 @@ def figures(bake: dict, rates: dict, workers: int) -> dict:
         "load": [round(bake["load_before"], 2), round(bake["load_after"], 2)],
         **{k: bake[k] for k in ("service_start_seconds", "upload_seconds") if k in bake},
     }
+    if out["worker_cpu_share"]:
+        # what the wall-clock figures would be with each worker on a core of its own: scaled by the
+        # share of a core the workers' batches measured they got in this very bake
+        share = out["worker_cpu_share"]
+        out["ratio_to_raw_load_corrected"] = rays_per_s / share / rates["raw_closest_hit_rays_per_s"]
+        out["irradiance_over_ideal_load_corrected"] = stages["irradiance"] * share / ideal
+    return out
 
 
 def print_bake(label: str, f: dict, workers: int) -> None:
@@ -171,6 +178,8 @@ def print_bake(label: str, f: dict, workers: int) -> None:
         print(f"  the workers' batches got {f['worker_cpu_share']:.0%} of a core each (the rest went to other work);"
               f" load-independent: their CPU time {f['tracing_cpu_over_bench']:.2f} × the bench's for as many"
               f" probes, busy {f['busy_share']:.1%} of the stage")
+        print(f"  scaled by that share (each worker on a core of its own): {f['ratio_to_raw_load_corrected']:.2f} ×"
+              f" raw embree, irradiance {f['irradiance_over_ideal_load_corrected']:.2f} × ideal")
     parts = ", ".join(f"{k} {v:.2f}" for k, v in s.items())
     print(f"  stages (s): {parts}; outside the stages (queue, events) {f['outside_stages_seconds']:.2f}")
     breakdown = f["time_breakdown"]
