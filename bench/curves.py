@@ -529,33 +529,21 @@ def _axes(ax, result: dict, key: str, legend: bool) -> None:
                 r["label"], (x, y), textcoords="offset points", xytext=(4, -10), fontsize=7, weight="bold"
             )
     dec = result.get("decomposition", {})
+    limits = []  # (fraction, colour, line style, label) of what rays cannot fix
     if key == "probes":
-        ax.axhline(
-            100 * result["reference"]["self_error_rms"],
-            color="grey",
-            ls=":",
-            lw=1,
-            label="reference's own error",
-        )
+        limits.append((result["reference"]["self_error_rms"], "grey", ":", "reference's own error"))
         if "l2_truncation_at_probes" in dec:
-            ax.axhline(
-                100 * dec["l2_truncation_at_probes"]["rms"],
-                color="C5",
-                ls="--",
-                lw=1,
-                label="L2 truncation (not in this error)",
+            limits.append(
+                (dec["l2_truncation_at_probes"]["rms"], "C5", "--", "L2 truncation (not in this error)")
             )
         ax.set_ylabel("RMS error at probes vs reference (%)")
     else:
         if "surfaces" in dec:
-            ax.axhline(
-                100 * dec["surfaces"]["floor_production"]["nrms"],
-                color="k",
-                ls="--",
-                lw=1,
-                label="floor: a probe 1 cm off each receiver",
-            )
+            floor = dec["surfaces"]["floor_production"]["nrms"]
+            limits.append((floor, "k", "--", "floor: a probe 1 cm off each receiver"))
         ax.set_ylabel("surface nrms vs Mitsuba (%)")
+    for value, colour, style, label in limits:
+        ax.axhline(100 * value, color=colour, ls=style, lw=1, label=label)
     ax.set_xlabel("CPU ms per probe (one core)")
     ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
     ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if str(v)[0] in "25" else ""))
