@@ -18,7 +18,7 @@ def test_presets_order_by_cost_and_every_preset_includes_indirect_light():
     rays = [PRESETS[p].rays_per_probe for p in ("preview", "draft", "production", "reference")]
     assert rays == sorted(rays) and len(set(rays)) == 4
     # the bounce cut is not a knob the presets turn: on every benchmark scene of docs/quality.md fewer
-    # bounces cost about as much and lose light (max_bounces 1 is direct light only)
+    # bounces lose light (max_bounces 1 is direct light only, 20-74% off at the probes)
     assert all(q.max_bounces == Quality().max_bounces for q in PRESETS.values())
     for quality in PRESETS.values():
         quality.validate()

@@ -126,8 +126,8 @@ class Quality:
 
 
 #: Named points on the measured trade-off curve (see the module docstring). Every preset keeps all bounces:
-#: past 8 the error stops changing and roulette makes them nearly free. `preview` is the fastest point that
-#: includes indirect light (below 256 rays the time stops falling and the surface error rises steeply);
+#: fewer save time only by losing light (Sponza is still 17% off at 8). `preview` is the fastest point that
+#: includes indirect light (below 256 rays the surface error rises steeply for ~1 ms per probe saved);
 #: `draft` is where the error on surfaces meets its interpolation floor.
 PRESETS: dict[str, Quality] = {
     "preview": Quality(rays_per_probe=256, rounds=8),
