@@ -13,7 +13,7 @@ and bake seconds, the placement's own error estimate, and for each kind of layou
 for the best grid's error (log-log interpolation along its measured curve).
 
 Usage: .venv/bin/python bench/placement.py [--scene cornell|atrium|sponza] [--budgets 125,343,1000]
-  [--target 0.001] [--no-lighting]
+  [--target 0.001] [--no-lighting] [--grids s3,s1.5] [--receivers 1024 (Sponza's truth)]
 Writes bench/results/placement_<scene>.json and placement_<scene>.png; prints a Markdown table.
 """
 
@@ -83,8 +83,11 @@ def main() -> None:
     parser.add_argument("--receivers", type=int, default=2048)
     parser.add_argument("--target", type=float, default=0.001, help="auto.target_error of the lighting rows")
     parser.add_argument("--no-lighting", action="store_true", help="placement by geometry only")
+    parser.add_argument("--grids", help="comma-separated grid tags to measure (default: all of the scene's)")
     args = parser.parse_args()
     scene, grids = load_scene(args.scene)
+    if args.grids:
+        grids = [g for g in grids if g[0] in args.grids.split(",")]
     quality = PRESETS["production"]
     data = truth(args.scene, scene, args.receivers)
     keep = admissible(scene, data["points"], data["normals"])  # the receivers bench/receivers.py scores

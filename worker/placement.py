@@ -423,9 +423,10 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     report = {"target_error": params.target_error, "validation_points": len(points),
               "decision_rays": params.decision_rays, "geometry_probes": len(geometric.positions), "passes": []}
     if not len(points) or not len(known):
-        report.update(error_before=None, error_after=None, inserted=0, met=False)
-        return replace(geometric, lighting=report, counts={**geometric.counts, "inserted": 0}, warnings=[*geometric.warnings, "auto.target_error: no "
-                       "visible surface to validate the lighting on; probes were placed by geometry only"])
+        report.update(error_before=None, error_after=None, inserted=0, met=False, kept="geometry")
+        note = "auto.target_error: no visible surface to validate the lighting on; probes were placed by geometry only"
+        return replace(geometric, lighting=report, counts={**geometric.counts, "inserted": 0},
+                       warnings=[*geometric.warnings, note])
     truth, truth_sigma = _traced_irradiance(ctx, points, normals, quality)
     guide = np.arange(len(points)) % 2 == 0  # choose probes on half the points, estimate on the other half
     baker = _DecisionBake(ctx, quality, scene.sha256)
@@ -464,7 +465,7 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     result = Placement(np.concatenate([geometric.positions, inserted]),
                        np.concatenate([geometric.cell, np.full(len(inserted), min_spacing)]), counts,
                        geometric.warnings, report)
-    if not report["met"] and len(inserted) and budget > share.max_probes:
+    if not report["met"] and budget > share.max_probes:
         # short of the target: geometry alone on the whole budget may do better where the lighting
         # passes found little to fix (small budgets); the held-out points decide
         whole = place_by_geometry(scene, replace(params, max_probes=budget), hand_points, ctx.tracer)
