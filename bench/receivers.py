@@ -372,13 +372,18 @@ def plot(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
-    spacing = [g["spacing"] for g in result["grids"]]
-    for v in PLOTTED:
-        if result["grids"] and v in result["grids"][0]["variants"]:
-            ax.plot(spacing, [g["variants"][v]["nrms"] for g in result["grids"]], "o-", label=v)
+    # one line per layout family (the Cornell box's "i0.9" and "i0.99" grids), solid, dashed, ...
+    families = list(dict.fromkeys(g["grid"].partition("_")[2] for g in result["grids"]))
+    for k, v in enumerate(PLOTTED):
+        if not (result["grids"] and v in result["grids"][0]["variants"]):
+            continue
+        for j, family in enumerate(families):
+            rows = [g for g in result["grids"] if g["grid"].partition("_")[2] == family]
+            ax.plot([g["spacing"] for g in rows], [g["variants"][v]["nrms"] for g in rows], "o" + ("-", "--", ":")[j % 3],
+                    color=f"C{k}", label=v if j == 0 else None)
     ax.axhline(result["floor"]["nrms"], color="k", ls="--", label="floor (a probe at each receiver)")
     ax.axhline(1.5 * result["floor"]["nrms"], color="grey", ls=":", label="1.5 × floor")
-    ax.set_xlabel("probe spacing (scene units)")
+    ax.set_xlabel("probe spacing (scene units)" + (f"; dashed: {families[1]}" if len(families) > 1 else ""))
     ax.set_ylabel("normalised RMS luminance error")
     ax.set_title(f"{result['scene']}: {result['receivers']} receivers against Mitsuba")
     ax.set_ylim(bottom=0)

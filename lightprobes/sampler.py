@@ -117,7 +117,7 @@ class Sample:
 #: Chebyshev test on bilinearly filtered depth moments (the nearest texel draws its edges on walls),
 #: and, where the volume names the grid it was laid out on, that grid's lattice with half a cell of
 #: extrapolation and a second tap at twice the bias extrapolated half-way back to the surface (Cornell
-#: 10³: 14.6% → 8.3%; Sponza 1.5 m 18.2% → 14.9%); a volume that names no grid takes the file's mesh,
+#: 10³: 14.6% → 8.1%; Sponza 1.5 m 16.5% → 15.0%); a volume that names no grid takes the file's mesh,
 #: one tap (the second made the mesh's holes over relocated probes worse). DDGI's backface weight,
 #: cubed bound and crush measured no better.
 DEFAULT_BLEND = Blend(normal_bias=0.5, depth_filter="bilinear", lattice=True, extrapolate=0.5, normal_extrapolate=0.5)
