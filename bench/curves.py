@@ -3,9 +3,9 @@
 For each scene, a sweep of quality points (one curve per knob, `sweep()`): rays per probe (16 … 65536,
 powers of 4, the path tracer with Russian roulette from bounce 5: meep's estimator), the same with
 roulette from the first bounce (`min_bounces_rr` 1), max_bounces (0, 1, 2, 4, 8, 64 at 4096 rays),
-target_error (adaptive rounds of 64 rays, cap 65536), and — where `Quality` has an `estimator` field — the surface
-cache (`estimator: "cache"`: its cache built from all the bake's valid probes, as the graph's cache
-stage does, and counted in the cost). Per point:
+target_error (adaptive rounds of 64 rays, cap 65536), and, where `Quality` has an `estimator` field,
+the surface cache (`estimator: "cache"`: its cache built from all the bake's valid probes, as the
+graph's cache stage does, and counted in the cost). Per point:
 
   probes   error against the scene's reference at its probes: per probe RMS_n |E − E_ref| / RMS_n E_ref
            (luminance irradiance from the SH at 64 normals, `reference_scene.probe_errors`), then the
@@ -13,9 +13,9 @@ stage does, and counted in the cost). Per point:
   surfaces the receiver benchmark's figures (`receivers.figures`: nrms of E(x, n) at visible surface
            points against Mitsuba) for the scene's receiver volume re-traced at this quality (same
            probes, same depth maps: only the SH changes), through the default sampler
-  cost     rays cast per probe (every ray, shadow rays included), CPU and wall milliseconds per probe
-           on one core (the surface volume's many probes time it best; the machine is shared, so CPU
-           time is the figure plotted)
+  cost     rays cast per probe (every ray: shadow and cache rays included), CPU and wall milliseconds
+           per probe on one core, for the benchmark probes and for the receiver volume (its hundreds
+           of probes time a bake best); the machine is shared, so CPU time is the figure plotted
 
 What rays cannot fix, measured apart (`decompose`): the reference's own noise; L2 truncation — a
 probe's exact L2 irradiance against its exact full irradiance at the same normals (both from the same
@@ -23,15 +23,18 @@ probe's exact L2 irradiance against its exact full irradiance at the same normal
 order; it is not in the probe error, whose reference is L2 too); on surfaces the floor (a probe 1 cm
 off each receiver, `receivers.floor`: truncation + noise) and interpolation (the volume over it).
 
-Scenes and references (each reference's own error is under 0.2%):
-  cornell  the bench's Cornell box (bench/cornell.py, area light), its 16 free-air probes; Mitsuba
+Scenes and references (own error about 0.2% or under, RMS over probes: cornell 0.10%, mcguire 0.15%,
+atrium 0.21%, sponza 0.18%):
+  cornell  McGuire's Cornell box as the benches parse it (bench/cornell.py, area light), its 16
+           free-air probes; Mitsuba
            (`reference_scene.py cornell --passes 2048`, bench/results/cornell_reference.npz)
-  mcguire  the same McGuire OBJ through the loader users get (`worker.loaders`), 16 probes 2 cm off
-           walls, floor and boxes (where a dense grid's probes sit); Mitsuba, rendered here
+  mcguire  the same OBJ through the loader users get (`worker.loaders`), 16 probes 2 cm off walls,
+           floor and boxes (where a dense grid's probes sit); Mitsuba, rendered here when missing
   atrium   the sunlit atrium (examples/atrium, sun baked "indirect" as in the receiver bench, gradient
            sky), the valid probes of a 3 × 2 × 3 grid; our own bake at 2^20 rays (Mitsuba's reference
            here has no gradient sky nor sun disc), so this one measures noise, not bias
-  sponza   the Dabrovic Sponza (66k triangles, local), its 25 probes by region; Mitsuba (cached)
+  sponza   the Dabrovic Sponza (66k triangles, local), its 25 probes by region; Mitsuba (cached); its
+           surfaces are the receiver bench's scene, where the sun is baked "indirect"
 
 Usage (one command per figure; heavy: niced, one at a time):
   nice -n 10 .venv/bin/python bench/curves.py --scene cornell [--seeds 2] [--curves rays,bounces]

@@ -209,7 +209,8 @@ def test_bake_is_accepted_with_location_and_queued_status(client):
     assert response.headers["location"] == f"/v1/bakes/{body['id']}"
     assert body["status"] in ("queued", "running", "succeeded")
     assert [s["name"] for s in body["stages"]] == ["prepare", "irradiance", "depth", "assemble"]
-    assert body["quality"]["rays_per_probe"] == 64 and body["quality"]["max_bounces"] == 1
+    # the preset resolved with the request's overrides: preview keeps every bounce
+    assert body["quality"]["rays_per_probe"] == 64 and body["quality"]["max_bounces"] == 64
     listed = client.get("/v1/bakes").json()["items"]
     assert [b["id"] for b in listed] == [body["id"]]
 
