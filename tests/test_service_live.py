@@ -48,7 +48,7 @@ def read_events(client, path, headers=None, stop_after=None):
 
 EXAMPLES = ROOT / "examples"
 # the bundled white furnace: albedo 0.5 and emission 1 everywhere inside a closed box, so with one
-# bounce (the preview preset) the radiance is 1 + 0.5 in every direction and irradiance is 1.5 π
+# bounce (max_bounces 1) the radiance is 1 + 0.5 in every direction and irradiance is 1.5 π
 FURNACE_IRRADIANCE = 1.5 * np.pi
 FURNACE_LAYOUT = {"grid": {"min": [-0.5, -0.5, -0.5], "max": [0.5, 0.5, 0.5], "resolution": [1, 1, 1]}}
 
@@ -62,7 +62,8 @@ def baked(tmp_path_factory):
     client = api(service)
     furnace = (EXAMPLES / "furnace" / "furnace.glb").read_bytes()
     scene = client.post("/v1/scenes", files={"file": ("furnace.glb", furnace)}).json()["id"]
-    bake = start_bake(client, scene, quality={"preset": "preview", "rays_per_probe": 4096}, layout=FURNACE_LAYOUT)
+    bake = start_bake(client, scene, quality={"preset": "preview", "rays_per_probe": 4096, "max_bounces": 1},
+                      layout=FURNACE_LAYOUT)
     events = read_events(client, f"/v1/bakes/{bake}/events")
     yield service, client, bake, events
     client.close()
