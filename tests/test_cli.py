@@ -231,6 +231,12 @@ def test_a_service_error_prints_the_problem_title_and_detail_with_exit_code_1(se
     assert result.stderr.strip().splitlines()[-1].count(":") >= 2, "title and detail"
 
 
+def _as_in_a_terminal() -> None:
+    # A shell starts a background job with SIGINT ignored, and the CLI would inherit that when the
+    # suite itself runs in the background; a user's Ctrl-C reaches a foreground command.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(service, tmp_path):
     box = write_scene(tmp_path / "box", BOX_OBJ, "box.obj")
     (tmp_path / "light.json").write_text(json.dumps(BOX_LIGHT))
@@ -240,7 +246,7 @@ def test_ctrl_c_cancels_the_bake_on_the_service_and_exits_130(service, tmp_path)
         [sys.executable, "-m", "client.cli", "bake", str(box), "--settings", "light.json", "--grid", grid,
          "--preset", "draft", "--rays", "8192", "--url", service.url, "-o", "out.lpv"],
         cwd=tmp_path, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-        env={**os.environ, "PYTHONPATH": str(ROOT)})
+        env={**os.environ, "PYTHONPATH": str(ROOT)}, preexec_fn=_as_in_a_terminal)
     try:
         bake_id = None
         deadline = time.monotonic() + 60
