@@ -15,6 +15,8 @@ from conftest import wait_for_terminal
 
 from lightprobes.volume import read_volume
 
+STATIC = Path(__file__).resolve().parents[1] / "service" / "static"
+
 pytestmark = pytest.mark.browser
 
 
@@ -112,7 +114,9 @@ def test_the_bake_page_shows_the_report_figures_downloads_and_preset(live_servic
     assert json.loads(page.text_content("#report-body")) == report
     # the preset's point is ringed on the speed/accuracy figure, as README's table measures it
     assert page.get_attribute("#fig-preset g.current", "data-preset") == "preview"
-    assert "21.0% error" in page.text_content("#fig-preset")
+    presets = json.loads((STATIC / "presets.json").read_text())["presets"]
+    preview = next(p for p in presets if p["name"] == "preview")
+    assert f"{100 * preview['error']:.1f}% error" in page.text_content("#fig-preset")
 
     # every download link serves what the API serves
     links = page.eval_on_selector_all("#page-downloads a", "as => as.map(a => [a.getAttribute('href'), a.download])")
