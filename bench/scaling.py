@@ -21,6 +21,7 @@ import hashlib
 import multiprocessing
 import os
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -34,6 +35,9 @@ from worker.executors.local import LocalExecutor
 from worker.graph import BakeRequest, _build_bake_context, run_bake
 from worker.loaders import load_scene_file
 from worker.quality import PRESETS
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from scale import peak_kib  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "bench" / "out"
@@ -158,10 +162,7 @@ def overhead(make, label: str, request: BakeRequest, sizes: dict[str, int], repe
 
 
 def rss_kib(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    return 0
+    return peak_kib(pid, "VmRSS")
 
 
 def sphere_scene(subdivisions: int = 8):
