@@ -221,6 +221,9 @@ class QualitySpec(Input):
                                                               "irradiance cache, a bake stage of its own (docs/estimators.md)")
     cache_cell: Finite | None = Field(default=None, description="cache cell edge as a fraction of the probe spacing")
     cache_points_per_probe: int | None = Field(default=None, description="cache points traced from each valid probe")
+    cache_seed_points_per_probe: int | None = Field(
+        default=None, description="seed cache points (full paths) per valid probe, on which the cache's paths end; "
+                                  "0: the cache in one pass")
 
 
 class BakeCreate(Input):

@@ -32,6 +32,8 @@ CACHE = Quality(rays_per_probe=512, rounds=8, estimator="cache", cache_points_pe
         ({"cache_cell": float("nan")}, "quality.cache_cell"),
         ({"cache_cell": "0.3"}, "quality.cache_cell"),
         ({"cache_points_per_probe": 0}, "quality.cache_points_per_probe"),
+        ({"cache_seed_points_per_probe": -1}, "quality.cache_seed_points_per_probe"),
+        ({"cache_seed_points_per_probe": 1.5}, "quality.cache_seed_points_per_probe"),
     ],
 )
 def test_estimator_fields_are_validated_with_the_field_named(fields, field):
@@ -69,6 +71,37 @@ def test_white_furnace_gives_le_over_one_minus_albedo_and_counts_the_cache_noise
     assert 0.4 < ratio < 2.0, (true_error, error)
 
 
+def test_the_seed_pass_ends_the_cache_paths_and_its_noise_is_counted():
+    # white furnace again: the cache's own paths end on the seed at their second vertex (about 3 rays a
+    # point, not a whole walk), the value stays Le/(1 − a), and the seed's noise, shared by every cache
+    # cell its points ended on, is in the estimate: without it the estimate would be too low
+    from worker import cache as cache_module
+
+    a, le = 0.5, 1.0
+    ctx = BakeContext.from_scene(closed_box(1.0, a, le))
+    positions = np.random.default_rng(4).uniform(-0.7, 0.7, (24, 3))
+    one = replace(CACHE, max_bounces=200, cache_points_per_probe=48, cache_cell=1.5, cache_seed_points_per_probe=0)
+    two = replace(one, cache_seed_points_per_probe=48)
+    truth = np.pi * le / (1 - a)
+    caches = {}
+    for name, quality in (("one", one), ("two", two)):
+        (sh, error), caches[name] = _bake(ctx, positions, quality)
+        e = irradiance(sh, spherical_fibonacci(ERROR_NORMALS))[:, :, 0]
+        true_error = np.sqrt(((e - truth) ** 2).mean(1)) / truth
+        assert 0.4 < float(np.mean((true_error / error) ** 2)) < 2.0, (name, true_error, error)
+    assert caches["two"].summary()["seed"]["points"] == 48 * len(positions)
+    assert caches["two"].rays_traced < 0.6 * caches["one"].rays_traced
+    idx = np.arange(len(positions))
+    _, with_seed = trace_probes(ctx, positions, idx, two, caches["two"])
+    original = cache_module._seed_error_sq
+    try:
+        cache_module._seed_error_sq = lambda *args: np.zeros(len(positions))
+        _, without = trace_probes(ctx, positions, idx, two, caches["two"])
+    finally:
+        cache_module._seed_error_sq = original
+    assert np.all(with_seed > without)
+
+
 def test_a_sunlit_plane_seen_from_above_takes_the_sun_at_each_hit_never_from_the_cache():
     # black sky, one sun baked "indirect": the plane's radiance is ρ E cosθ / π everywhere, the lower
     # hemisphere's c_0 = 2 Y00 ρ E cosθ; the cache holds zeros, and each hit's shadow ray is the path
@@ -96,7 +129,7 @@ def test_cache_and_estimates_have_the_same_bits_for_any_split():
     valid = np.ones(len(positions), bool)
     whole = build_cache(ctx, positions, valid, CACHE, batch_probes=64)
     split = build_cache(ctx, positions, valid, CACHE, batch_probes=3)
-    for name in ("keys", "mean", "cov", "count"):
+    for name in ("keys", "mean", "cov", "count", "seed_draws"):
         assert np.array_equal(getattr(whole, name), getattr(split, name)), name
     idx = np.arange(len(positions))
     sh, err = trace_probes(ctx, positions, idx, CACHE, whole)
@@ -118,7 +151,10 @@ def test_a_cache_bake_lists_its_stage_in_the_service_status(tmp_path):
     store = Store(tmp_path / "store.sqlite3")
     bake, _ = store.create_bake("b1", "t", "s", "l", Quality(estimator="cache").to_dict(), None, "h", 10)
     path, _ = store.create_bake("b2", "t", "s", "l", Quality().to_dict(), None, "h2", 10)
-    assert [s["name"] for s in bake.stages] == ["prepare", "cache", "irradiance", "depth", "assemble"]
+    one = Quality(estimator="cache", cache_seed_points_per_probe=0).to_dict()
+    one_pass, _ = store.create_bake("b3", "t", "s", "l", one, None, "h3", 10)
+    assert [s["name"] for s in bake.stages] == ["prepare", "cache_seed", "cache", "irradiance", "depth", "assemble"]
+    assert [s["name"] for s in one_pass.stages] == ["prepare", "cache", "irradiance", "depth", "assemble"]
     assert [s["name"] for s in path.stages] == ["prepare", "irradiance", "depth", "assemble"]
 
 
@@ -140,9 +176,9 @@ def test_a_cache_bake_is_bit_identical_for_one_or_two_workers_and_any_batch_size
                               threading.Event(), sizing=sizing)
         assert result.status == "succeeded", result.error
         started = [e.stage for e in events if e.kind == "stage_started"]
-        assert started == ["prepare", "cache", "irradiance", "depth", "assemble"]
-        assert result.report["cache"]["points"] > 0
-        assert result.report["stage_seconds"]["cache"] > 0
+        assert started == ["prepare", "cache_seed", "cache", "irradiance", "depth", "assemble"]
+        assert result.report["cache"]["points"] > 0 and result.report["cache"]["seed"]["points"] > 0
+        assert result.report["stage_seconds"]["cache"] > 0 and result.report["stage_seconds"]["cache_seed"] > 0
         results[(workers, sizing.fixed)] = result.volume_path.read_bytes()
     assert len(set(results.values())) == 1
 

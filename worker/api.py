@@ -44,8 +44,8 @@ def bake(
     quality     : default `production`; validated here
     workers     : processes to bake with: 1 runs here, in this process; more run the job graph
                   (`worker.graph.run_bake`) on a local pool of that many processes
-    on_progress : called as ``on_progress(stage, done, total)`` with stage in prepare, (cache, for the
-                  cache estimator,) irradiance, depth, assemble and done/total in probes
+    on_progress : called as ``on_progress(stage, done, total)`` with stage in prepare, (cache_seed and
+                  cache, for the cache estimator,) irradiance, depth, assemble and done/total in probes
     batch_probes: probes per irradiance and depth batch (never changes the result)
     created     : the volume's ``created`` metadata (ISO 8601 UTC); default now. Pin it for byte-identical
                   files.
@@ -76,14 +76,12 @@ def bake(
     progress("prepare", n, n)
 
     cache = None
-    if quality.estimator == "cache":  # the graph's cache stage, in one call (worker.cache)
+    if quality.estimator == "cache":  # the graph's cache stages, in one call (worker.cache)
         from lightprobes.volume import FLAG_VALID
         from worker.cache import build_cache
 
         valid = (setup.flags & FLAG_VALID) != 0
-        progress("cache", 0, int(valid.sum()))
-        cache = build_cache(ctx, setup.positions, valid, quality, batch_probes)
-        progress("cache", int(valid.sum()), int(valid.sum()))
+        cache = build_cache(ctx, setup.positions, valid, quality, batch_probes, progress)
 
     sh, error = np.zeros((n, 9, 3)), np.zeros(n)
     progress("irradiance", 0, n)

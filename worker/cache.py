@@ -22,8 +22,14 @@ Le(x) (as the path tracer finds it) + ρ(x)/π·E_delta(x) (one shadow ray per d
 tracer's first vertex casts them) + ρ(x)·C[cell(x)]; the path ends there. A hit in a thinner cell goes
 on as the path tracer's path (unbiased). The bias is the cell's mean standing for the value at x.
 
+Two passes (`quality.cache_seed_points_per_probe` > 0, the default): a first, thinner cache of full
+paths (the seed, the graph's `cache_seed` stage) is built first; the cache's own paths then end on the
+seed at their second vertex as camera rays end on the cache at their first, so each cache point costs
+about 3 rays instead of 9 and carries only its first bounce's noise (docs/estimators.md measures it).
+
 Error: the rounds share the cache, so their spread misses its noise; `cache_error_sq` adds the linear
-propagation Σ_cells (∂E/∂C_cell)ᵀ Cov(C_cell) (∂E/∂C_cell) to each probe's squared error.
+propagation Σ_cells (∂E/∂C_cell)ᵀ Cov(C_cell) (∂E/∂C_cell) to each probe's squared error, and through
+the cache's links to its seed (∂C/∂C_seed) the seed's as well.
 """
 
 from __future__ import annotations
@@ -44,6 +50,8 @@ MIN_CELL_POINTS = 4
 #: Cache rays count from here in each probe's counter space: camera rays stay far below it
 #: (MAX_RAYS_PER_PROBE = 2^22), so the cache's random numbers never repeat a camera ray's.
 CACHE_COUNTER_BASE = 1 << 40
+#: The seed pass counts from here (cache points per probe stay below 2^16, far from it).
+SEED_COUNTER_BASE = CACHE_COUNTER_BASE + (1 << 32)
 #: Hash stream of the cache rays' rotation (the integrator's streams are 1-3, 16+, 2^19+, 2^20+).
 _S_CACHE_ROTATION = 7
 #: Cell indices per axis are kept in 18 bits around the grid's origin (with the normal bins: 59 bits).
@@ -90,7 +98,10 @@ def cache_grid(valid_positions: np.ndarray, fraction: float) -> CacheGrid:
 @dataclass
 class SurfaceCache:
     """The reduced cache: sorted keys (K,) int64, mean L (K, 3), covariance of the mean (K, 3, 3),
-    points per cell (K,), and the points and rays it was built from."""
+    points per cell (K,), and the points and rays it was built from. A cache whose paths ended on a
+    seed cache keeps the seed's summary and `seed_draws` (K, SEED_DRAWS, 3) float32: how its means move
+    under random draws of the seed's noise (δ ~ N(0, Cov) per seed cell, carried through the links
+    ∂mean/∂seed), from which the seed's share of each probe's error is estimated."""
 
     grid: CacheGrid
     keys: np.ndarray
@@ -99,6 +110,8 @@ class SurfaceCache:
     count: np.ndarray
     points: int
     rays_traced: int
+    seed: dict | None = None
+    seed_draws: np.ndarray | None = None
 
     def find(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         """Cell index (k,) of each point, −1 where its cell is missing or thinner than MIN_CELL_POINTS."""
@@ -110,14 +123,20 @@ class SurfaceCache:
         return np.where(ok, j, -1)
 
     def summary(self) -> dict:
-        """For the bake report: cell size, points, cells used (≥ MIN_CELL_POINTS) and all cells."""
-        return {"cell": self.grid.cell, "points": int(self.points), "rays_traced": int(self.rays_traced),
-                "cells": int(len(self.keys)), "cells_used": int((self.count >= MIN_CELL_POINTS).sum())}
+        """For the bake report: cell size, points, cells used (≥ MIN_CELL_POINTS) and all cells; the
+        seed's the same way, where there is one."""
+        out = {"cell": self.grid.cell, "points": int(self.points), "rays_traced": int(self.rays_traced),
+               "cells": int(len(self.keys)), "cells_used": int((self.count >= MIN_CELL_POINTS).sum())}
+        if self.seed is not None:
+            out["seed"] = self.seed
+        return out
 
 
-def reduce_cache(grid: CacheGrid, parts: list[dict[str, np.ndarray]]) -> SurfaceCache:
-    """One cache from the batches' points (`cache_points` as dicts with keys, radiance, rays_traced), in
-    probe order: concatenated first, then binned, so the sums never depend on the split."""
+def reduce_cache(grid: CacheGrid, parts: list[dict[str, np.ndarray]], seed: SurfaceCache | None = None,
+                 draws_seed: int = 0) -> SurfaceCache:
+    """One cache from the batches' points (`cache_points` as dicts with keys, radiance, rays_traced, and
+    with a `seed` the links of the paths that ended on it), in probe order: concatenated first, then
+    binned, so the sums never depend on the split."""
     keys = np.concatenate([np.asarray(p["keys"], np.int64) for p in parts]) if parts else np.zeros(0, np.int64)
     values = np.concatenate([np.asarray(p["radiance"], np.float64).reshape(-1, 3) for p in parts]) if parts \
         else np.zeros((0, 3))
@@ -132,7 +151,52 @@ def reduce_cache(grid: CacheGrid, parts: list[dict[str, np.ndarray]]) -> Surface
     for a in range(3):
         for b in range(a, 3):
             cov[:, a, b] = cov[:, b, a] = np.bincount(inv, d[:, a] * d[:, b], minlength=k) * scale
-    return SurfaceCache(grid, uniq, mean, cov, count, int(len(keys)), rays)
+    cache = SurfaceCache(grid, uniq, mean, cov, count, int(len(keys)), rays)
+    if seed is not None:
+        cache.seed = seed.summary()
+        cache.seed_draws = _seed_draws(seed, *_links(parts, inv, count), k, draws_seed)
+    return cache
+
+
+#: Draws of the seed's noise carried into the cache for its error estimate (the estimate's own relative
+#: noise is about √(2 / SEED_DRAWS) of the seed's share).
+SEED_DRAWS = 16
+
+
+def _seed_draws(seed: SurfaceCache, cell, seed_cell, weight, k, draws_seed: int) -> np.ndarray:
+    """(k, SEED_DRAWS, 3) float32: Σ_links weight · δ[seed cell] for δ ~ N(0, Cov(seed mean)) per seed
+    cell, drawn from a generator keyed by the bake seed (deterministic; the sparse matrix sums the
+    repeated (cell, seed cell) links in a fixed order)."""
+    from scipy import sparse
+
+    rng = np.random.default_rng([int(draws_seed), 0x5EED])
+    w, v = np.linalg.eigh(seed.cov)
+    root = v * np.sqrt(np.maximum(w, 0.0))[:, None, :]  # (S, 3, 3): root rootᵀ = Cov, also where Cov is singular
+    delta = np.einsum("sab,sdb->sda", root, rng.standard_normal((len(seed.keys), SEED_DRAWS, 3)))
+    out = np.empty((k, SEED_DRAWS, 3))
+    for c in range(3):
+        links = sparse.csr_matrix((weight[:, c], (cell, seed_cell)), shape=(k, len(seed.keys)))
+        out[:, :, c] = links @ delta[:, :, c]
+    return out.astype(np.float32)
+
+
+def join_links(parts: list[dict]) -> dict[str, np.ndarray]:
+    """The links of batches (or pieces of one) as one batch's: link_point offset by the points before."""
+    offsets = np.cumsum([0] + [len(p["keys"]) for p in parts])[:-1]
+    return {
+        "link_point": np.concatenate([np.asarray(p["link_point"], np.int64) + o for p, o in zip(parts, offsets, strict=True)]),
+        "link_seed": np.concatenate([np.asarray(p["link_seed"], np.int64) for p in parts]),
+        "link_weight": np.concatenate([np.asarray(p["link_weight"], np.float64).reshape(-1, 3) for p in parts]),
+    }
+
+
+def _links(parts, inv, count):
+    """(cell, seed cell, ∂mean[cell]/∂seed.mean[seed cell] contribution (l, 3)) per path that ended on the
+    seed: a point's path that ended on seed cell s with weight w adds w / count[cell] (repeats are summed
+    where they are used)."""
+    links = join_links(parts)
+    cell = inv[links["link_point"]]
+    return cell, links["link_seed"], links["link_weight"] / count[cell][:, None]
 
 
 def _tables(ctx) -> dict:
@@ -147,17 +211,23 @@ def _tables(ctx) -> dict:
     return tables
 
 
-def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality, grid: CacheGrid) -> dict:
+def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality, grid: CacheGrid,
+                 seed: SurfaceCache | None = None, seed_pass: bool = False) -> dict:
     """One batch's contribution: {keys (k,) int64, radiance (k, 3) f64 = E/π estimates, rays_traced}, for
-    probes (B, 3) with their layout indices (B,). Points come in probe order, then ray order."""
+    probes (B, 3) with their layout indices (B,). Points come in probe order, then ray order.
+    `seed_pass`: the seed's points (`cache_seed_points_per_probe` of them, full paths). With a `seed`,
+    paths end on it at their second vertex (`final_gather`), and the batch adds the links
+    {link_point (l,) (index into its points), link_seed (l,) (seed cell), link_weight (l, 3)}."""
     from worker.integrator import MAX_WAVEFRONT_RAYS, _continue_paths, _gather
 
     tracer = ctx.tracer
     positions = np.ascontiguousarray(positions, np.float64).reshape(-1, 3)
     probe_indices = np.asarray(probe_indices)
     start = tracer.rays_traced
-    n = int(quality.cache_points_per_probe)
-    keys_out, values_out = [], []
+    n = int(quality.cache_seed_points_per_probe if seed_pass else quality.cache_points_per_probe)
+    base = SEED_COUNTER_BASE if seed_pass else CACHE_COUNTER_BASE
+    keys_out, values_out, links = [], [], []
+    done = 0
     per_chunk = max(1, MAX_WAVEFRONT_RAYS // n)
     tables = _tables(ctx)
     fib = spherical_fibonacci(n)
@@ -165,10 +235,10 @@ def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality,
         pos, idx = positions[i : i + per_chunk], probe_indices[i : i + per_chunk]
         b = len(pos)
         pkeys = probe_keys(quality.seed, idx)
-        rot = random_rotation(hash_uniforms(pkeys, np.full(b, CACHE_COUNTER_BASE, np.uint64), _S_CACHE_ROTATION, 3))
+        rot = random_rotation(hash_uniforms(pkeys, np.full(b, base, np.uint64), _S_CACHE_ROTATION, 3))
         dirs = np.einsum("bij,nj->bni", rot, fib).reshape(-1, 3)
         ray_key = np.repeat(pkeys, n)
-        ray_counter = (CACHE_COUNTER_BASE + np.tile(np.arange(n, dtype=np.uint64), b)).astype(np.uint64)
+        ray_counter = (base + np.tile(np.arange(n, dtype=np.uint64), b)).astype(np.uint64)
         total = b * n
         d32 = np.ascontiguousarray(dirs, dtype=np.float32)
         o32 = np.ascontiguousarray(np.repeat(pos, n, axis=0) - tracer.shift, dtype=np.float32)
@@ -178,31 +248,55 @@ def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality,
                         tracer.intersect_prepared(o32, d32), True, pmf, row, 1.0, 0, 0, scratch)
         ray, point, shade_n = state[0], state[1], state[2]
         radiance = np.zeros((total, 3))
+        ended = [] if seed is not None else None
         _continue_paths(ctx, tables, state, radiance, ray_key, ray_counter, pmf, row, 1.0, 0, 0, quality,
-                        first_albedo=np.ones((len(ray), 3)), first_shade=tables["shade_no_delta"])
+                        first_albedo=np.ones((len(ray), 3)), first_shade=tables["shade_no_delta"],
+                        end_cache=seed, ended=ended)
         keys_out.append(grid.keys(point, shade_n))
         values_out.append(radiance[ray])
-    return {
+        if ended:
+            point_of_ray = np.full(total, -1, np.int64)
+            point_of_ray[ray] = done + np.arange(len(ray))
+            links += [(point_of_ray[r], c, w) for r, c, w in ended]
+        done += len(ray)
+    out = {
         "keys": np.concatenate(keys_out) if keys_out else np.zeros(0, np.int64),
         "radiance": np.concatenate(values_out) if values_out else np.zeros((0, 3)),
         "rays_traced": np.int64(tracer.rays_traced - start),
     }
+    if seed is not None:
+        out["link_point"] = np.concatenate([r for r, _, _ in links]) if links else np.zeros(0, np.int64)
+        out["link_seed"] = np.concatenate([c for _, c, _ in links]) if links else np.zeros(0, np.int64)
+        out["link_weight"] = np.concatenate([w for _, _, w in links]) if links else np.zeros((0, 3))
+    return out
 
 
-def build_cache(ctx, positions: np.ndarray, valid: np.ndarray, quality, batch_probes: int = 64) -> SurfaceCache:
-    """The whole cache in this process (what the graph's cache stage and reduction do, in one call)."""
+def build_cache(ctx, positions: np.ndarray, valid: np.ndarray, quality, batch_probes: int = 64,
+                progress=None) -> SurfaceCache:
+    """The whole cache in this process (what the graph's cache_seed and cache stages and their
+    reductions do, in one call); `progress(stage, done, total)` is told of each pass."""
     positions = np.asarray(positions, np.float64)
     idx = np.flatnonzero(valid)
     grid = cache_grid(positions[idx], quality.cache_cell)
-    parts = [cache_points(ctx, positions[idx[a : a + batch_probes]], idx[a : a + batch_probes], quality, grid)
-             for a in range(0, len(idx), batch_probes)]
-    return reduce_cache(grid, parts)
+    progress = progress or (lambda stage, done, total: None)
+
+    def one_pass(stage, seed):
+        progress(stage, 0, len(idx))
+        parts = [cache_points(ctx, positions[idx[a : a + batch_probes]], idx[a : a + batch_probes], quality, grid,
+                              seed, stage == "cache_seed") for a in range(0, len(idx), batch_probes)]
+        cache = reduce_cache(grid, parts, seed, quality.seed)
+        progress(stage, len(idx), len(idx))
+        return cache
+
+    seed = one_pass("cache_seed", None) if quality.cache_seed_points_per_probe > 0 else None
+    return one_pass("cache", seed)
 
 
-def final_gather(ctx, cache: SurfaceCache, state, radiance, ray_key, ray_counter, quality, cached: list):
-    """Ends the paths whose first vertex lies in a usable cell: radiance[ray] += β ρ C[cell] plus the
-    delta lights' direct light at the vertex. Appends (ray, cell, β ρ) of those to `cached` and returns
-    the state of the others, which go on as traced paths."""
+def final_gather(ctx, cache: SurfaceCache, state, radiance, ray_key, ray_counter, quality, cached: list,
+                 bounce: int = 1):
+    """Ends the paths whose vertex (the `bounce`th) lies in a usable cell: radiance[ray] += β ρ C[cell]
+    plus the delta lights' direct light at the vertex. Appends (ray, cell, β ρ) of those to `cached` and
+    returns the state of the others, which go on as traced paths."""
     ray, point, shade_n, geo_n, face, beta = state
     cell = cache.find(point, shade_n)
     use = np.flatnonzero(cell >= 0)
@@ -214,15 +308,15 @@ def final_gather(ctx, cache: SurfaceCache, state, radiance, ray_key, ray_counter
         weight = beta[use] * albedo
         radiance[ray[use]] += weight * cache.mean[cell[use]]  # one vertex per ray: no repeated index
         _delta_lights(ctx, radiance, ray[use], x, shade_n[use], geo_n[use], f, albedo, beta[use], ray_key,
-                      ray_counter)
+                      ray_counter, bounce)
         cached.append((ray[use], cell[use], weight))
     rest = cell < 0
     return tuple(a[rest] for a in state)
 
 
-def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta, ray_key, ray_counter):
-    """The path tracer's first-vertex shadow rays to point, spot and directional lights (same hash
-    stream), without its emitter sample and continuation."""
+def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta, ray_key, ray_counter, bounce):
+    """The path tracer's shadow rays to point, spot and directional lights at a vertex of the `bounce`th
+    bounce (same hash stream), without its emitter sample and continuation."""
     from worker.integrator import _S_BOUNCE, MAX_SHADOW_RAYS
 
     tracer = ctx.tracer
@@ -240,7 +334,7 @@ def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta,
         c_beta, c_pdf, c_ray = np.empty((kk, 3)), np.empty(kk), np.empty(kk, np.int64)
         ns, _ = shade_vertices(
             ray[sl], point[sl], shade_n[sl], geo_n[sl], face[sl], albedo[sl], beta[sl], ray_key, ray_counter,
-            _S_BOUNCE + 1, False, *shade, tracer.shift, tracer.epsilon, tracer.shadow_shorten,
+            _S_BOUNCE + bounce, False, *shade, tracer.shift, tracer.epsilon, tracer.shadow_shorten,
             s_o, s_d, s_t, s_c, s_ray, c_o, c_d, c_beta, c_pdf, c_ray,
         )  # fmt: skip
         if ns:
@@ -305,8 +399,34 @@ def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_mat
     _accumulate_rows(inv, np.ascontiguousarray(g), summed)
     g = summed / done[probe][:, None, None]
     s = error_matrix @ error_matrix.T / error_matrix.shape[1]  # (9, 9): mean over the normals
+    out = _propagated(probe, cell, g, s, cache.cov, b)
+    if cache.seed is not None:
+        out += _seed_error_sq(cache, probe, cell, g, s, b)
+    return out
+
+
+def _propagated(probe, cell, g, s, cov, b):
+    """Σ over (probe, cell) pairs of the luminance variance gᵀ S g under Cov(C[cell]), per probe. → (b,)"""
+    k = len(probe)
     gt = np.ascontiguousarray(g.transpose(0, 2, 1))
     h = gt @ s @ g  # (k, 3, 3): G_aᵀ S G_b
     lum = np.asarray(LUMINANCE, np.float64)
-    var = (h * cache.cov[cell]).reshape(k, 9) @ np.outer(lum, lum).reshape(9)
+    var = (h * cov[cell]).reshape(k, 9) @ np.outer(lum, lum).reshape(9)
     return np.bincount(probe, var, minlength=b)
+
+
+def _seed_error_sq(cache, probe, cell, g, s, b):
+    """The seed's share, from its draws: each draw's change of the luminance sh, Σ_pairs ∂sh/∂C[cell] δC[cell]
+    (one sparse product a channel), as the variance over the error normals, averaged over the draws. → (b,)"""
+    from scipy import sparse
+
+    lum = np.asarray(LUMINANCE, np.float64)
+    rows = (probe[:, None] * 9 + np.arange(9)[None, :]).reshape(-1)
+    cols = np.repeat(cell, 9)
+    draws = cache.seed_draws
+    per_probe = np.zeros((b * 9, draws.shape[1]))
+    for c in range(3):
+        sens = sparse.csr_matrix((g[:, :, c].reshape(-1) * lum[c], (rows, cols)), shape=(b * 9, len(draws)))
+        per_probe += sens @ draws[:, :, c].astype(np.float64)
+    per_probe = per_probe.reshape(b, 9, -1)
+    return np.einsum("bid,ij,bjd->b", per_probe, s, per_probe) / draws.shape[1]

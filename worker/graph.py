@@ -52,6 +52,8 @@ from worker.store import BatchStore, gaps
 STAGES = ("prepare", "irradiance", "depth", "assemble")
 #: The stage the `cache` estimator adds between prepare and irradiance (worker.cache).
 CACHE_STAGE = "cache"
+#: Before it, the seed cache its paths end on (`quality.cache_seed_points_per_probe` > 0).
+SEED_STAGE = "cache_seed"
 EVENT_KINDS = ("stage_started", "progress", "stage_done", "succeeded", "failed", "cancelled")
 
 #: Bumped when stored batch results change meaning, so older ones are not resumed from.
@@ -140,7 +142,8 @@ class BakeTasks:
     irradiance(context, positions, probe_indices, quality) -> obj  .sh (B,9,3) f64, .error (B,) f64, .rays_traced
     depth(context, positions, probe_indices, depth_max, quality)   .depth (B,R,R,2) f32, .rays_traced
     assemble(setup, sh, error, depth, metadata) -> Volume
-    cache(context, positions, probe_indices, quality, grid) -> dict  keys, radiance, rays_traced (estimator "cache")
+    cache(context, positions, probe_indices, quality, grid, seed, seed_pass) -> dict  keys, radiance, rays_traced
+                                                     (and links to the seed) (estimator "cache")
     """
 
     build_context: Callable[[bytes], Any]
@@ -159,10 +162,17 @@ def default_tasks() -> BakeTasks:
                      tasks.assemble_volume, tasks.cache_batch)
 
 
+def cache_stages(quality: Quality) -> tuple[str, ...]:
+    """The stages the cache estimator adds after prepare: `cache_seed` (where it has a seed), `cache`."""
+    if quality.estimator != "cache":
+        return ()
+    return ((SEED_STAGE,) if quality.cache_seed_points_per_probe > 0 else ()) + (CACHE_STAGE,)
+
+
 def bake_stages(quality: Quality) -> tuple[str, ...]:
-    """The stages a bake of `quality` runs, in order: STAGES, with `cache` after prepare for the cache
-    estimator (an added stage: the others keep their names and meaning)."""
-    return STAGES[:1] + ((CACHE_STAGE,) if quality.estimator == "cache" else ()) + STAGES[1:]
+    """The stages a bake of `quality` runs, in order: STAGES, with the cache estimator's after prepare
+    (added stages: the others keep their names and meaning)."""
+    return STAGES[:1] + cache_stages(quality) + STAGES[1:]
 
 
 def _build_bake_context(payload: bytes):
@@ -238,14 +248,21 @@ def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, qualit
     return {"sh": np.concatenate(sh), "error": np.concatenate(error), "rays_traced": np.int64(rays)}
 
 
-def _cache_task(context, tasks: BakeTasks, positions, probe_indices, quality, grid) -> dict[str, np.ndarray]:
-    keys, radiance, rays = [], [], 0
-    for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // quality.cache_points_per_probe)):
-        r = tasks.cache(context, positions[piece], probe_indices[piece], quality, grid)
-        keys.append(np.asarray(r["keys"], np.int64))
-        radiance.append(np.asarray(r["radiance"], np.float64).reshape(-1, 3))
-        rays += int(r["rays_traced"])
-    return {"keys": np.concatenate(keys), "radiance": np.concatenate(radiance), "rays_traced": np.int64(rays)}
+def _cache_task(context, tasks: BakeTasks, positions, probe_indices, quality, grid, seed=None,
+                seed_pass=False) -> dict[str, np.ndarray]:
+    n = quality.cache_seed_points_per_probe if seed_pass else quality.cache_points_per_probe
+    parts, rays = [], 0
+    for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // n)):
+        parts.append(tasks.cache(context, positions[piece], probe_indices[piece], quality, grid, seed, seed_pass))
+        rays += int(parts[-1]["rays_traced"])
+    out = {"keys": np.concatenate([np.asarray(r["keys"], np.int64) for r in parts]),
+           "radiance": np.concatenate([np.asarray(r["radiance"], np.float64).reshape(-1, 3) for r in parts]),
+           "rays_traced": np.int64(rays)}
+    if seed is not None:  # the links of the paths that ended on the seed, by point index into this batch
+        from worker.cache import join_links
+
+        out.update(join_links(parts))
+    return out
 
 
 def _depth_task(context, tasks: BakeTasks, positions, probe_indices, depth_max, quality) -> dict[str, np.ndarray]:
@@ -461,30 +478,41 @@ class _Bake:
     # -- the surface cache (estimator "cache", worker.cache) ----------------------------------------------
 
     def surface_cache(self, setup, timings: dict):
-        """The cache stage: batches by probe over the valid probes, then one reduction in probe order (the
-        same bits for any split), stored so a resume reads it back."""
-        from worker.cache import cache_grid, reduce_cache
+        """The cache stages: the seed (where there is one), then the cache, each in batches by probe over
+        the valid probes and one reduction in probe order (the same bits for any split), stored so a
+        resume reads them back."""
+        from worker.cache import cache_grid
 
         quality = self.request.quality
         positions = np.asarray(setup.positions, np.float64)
         valid = (np.asarray(setup.flags) & FLAG_VALID) != 0
         grid = cache_grid(positions[valid], quality.cache_cell)
-        self.task_seconds[CACHE_STAGE] = 0.0
-        self.enter(CACHE_STAGE, int(valid.sum()))
+        seed = self.cache_pass(SEED_STAGE, positions, valid, grid, None, timings) \
+            if SEED_STAGE in cache_stages(quality) else None
+        return self.cache_pass(CACHE_STAGE, positions, valid, grid, seed, timings)
+
+    def cache_pass(self, stage: str, positions, valid, grid, seed, timings: dict):
+        from worker.cache import reduce_cache
+
+        quality = self.request.quality
+        seed_pass = stage == SEED_STAGE
+        self.task_seconds[stage] = 0.0
+        self.enter(stage, int(valid.sum()))
         t0 = time.perf_counter()
 
         def cache_args(a, b):
-            return (_cache_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, grid)
+            return (_cache_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, grid, seed,
+                    seed_pass)
 
-        if self.batched(CACHE_STAGE, cache_args, ~valid):
-            timings[CACHE_STAGE] = timings.get(CACHE_STAGE, 0.0) + time.perf_counter() - t0
+        if self.batched(stage, cache_args, ~valid):
+            timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
             self.store.put_object("timings", timings)
-        cache = self.store.get_object("cache")
+        cache = self.store.get_object(stage)
         if cache is None:
-            _, batches = self.store.covered(CACHE_STAGE, self.total)
+            _, batches = self.store.covered(stage, self.total)
             parts = [self.store.load_batch(b) for b in sorted(batches, key=lambda b: b.start)]
-            cache = reduce_cache(grid, parts)
-            self.store.put_object("cache", cache)
+            cache = reduce_cache(grid, parts, seed, quality.seed)
+            self.store.put_object(stage, cache)
         self.finish_stage()
         return cache
 
@@ -666,7 +694,7 @@ class _Bake:
         write_atomic(textures_dir / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True).encode())
 
         timings = {**timings, "assemble": time.perf_counter() - t0}
-        cache_rays = 0 if self.cache is None else self.cache.rays_traced
+        cache_rays = 0 if self.cache is None else self.cache.rays_traced + (self.cache.seed or {}).get("rays_traced", 0)
         self.report = build_report(volume, setup, timings, irr_rays + dep_rays + cache_rays, self.executor.workers,
                                    self.retries, self.task_seconds)
         self.report["time_breakdown"] = {s: f.summary() if isinstance(f, StageFlow) else f
@@ -757,7 +785,8 @@ def build_report(volume, setup, stage_seconds: dict, batch_rays: int, workers: i
         "classification": {k: int(v) for k, v in counts.items()},
         "error": stats,
         "stage_seconds": {s: round(float(stage_seconds.get(s, 0.0)), 6)
-                          for s in STAGES[:1] + ((CACHE_STAGE,) if CACHE_STAGE in stage_seconds else ()) + STAGES[1:]},
+                          for s in STAGES[:1] + tuple(c for c in (SEED_STAGE, CACHE_STAGE) if c in stage_seconds)
+                          + STAGES[1:]},
         "task_seconds": {s: round(float(v), 6) for s, v in task_seconds.items()},
         "rays_traced": batch_rays + int(setup.rays_traced),
         "workers": int(workers),

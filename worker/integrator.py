@@ -522,10 +522,11 @@ def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n
 
 
 def _continue_paths(ctx, tables, state, radiance, ray_key, ray_counter, pmf, ray_row, n_pdf, m, m_sky, quality,
-                    first_albedo=None, first_shade=None):
+                    first_albedo=None, first_shade=None, end_cache=None, ended=None):
     """The bounce loop from the vertices `state` (bounce 1 first): next-event estimation, roulette and
     continuation, adding into radiance. `first_albedo` (k, 3) and `first_shade` (a `shade` table) replace
-    the first vertices' albedo and light tables (the surface cache's build, `worker.cache`)."""
+    the first vertices' albedo and light tables, and second vertices in a cell of `end_cache` end on it
+    (appending to `ended`): the surface cache's build (`worker.cache`)."""
     tracer, em, pl, dl = ctx.tracer, ctx.emitters, ctx.punctual, ctx.directional
     n_shadow = pl.count + dl.count + (1 if em.count else 0)
     for bounce in range(1, quality.max_bounces + 1):
@@ -575,6 +576,10 @@ def _continue_paths(ctx, tables, state, radiance, ray_key, ray_counter, pmf, ray
         c_o, c_d = c_o[:nc], c_d[:nc]
         state = _gather(ctx, tables, c_ray[:nc], c_d, c_beta[:nc], c_pdf[:nc],
                         tracer.intersect_prepared(c_o, c_d), False, pmf, ray_row, n_pdf, m, m_sky, radiance)  # fmt: skip
+        if bounce == 1 and end_cache is not None:
+            from worker.cache import final_gather
+
+            state = final_gather(ctx, end_cache, state, radiance, ray_key, ray_counter, quality, ended, bounce=2)
 
 
 def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_row, n_pdf, m, m_sky, radiance):

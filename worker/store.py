@@ -21,7 +21,7 @@ import numpy as np
 
 from lightprobes.atomic import write_atomic
 
-_BATCH_NAME = re.compile(r"^(?P<stage>[a-z]+)-(?P<start>\d+)-(?P<stop>\d+)-(?P<digest>[0-9a-f]{20})\.npz$")
+_BATCH_NAME = re.compile(r"^(?P<stage>[a-z_]+)-(?P<start>\d+)-(?P<stop>\d+)-(?P<digest>[0-9a-f]{20})\.npz$")
 
 
 @dataclass(frozen=True)

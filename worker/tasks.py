@@ -1,7 +1,7 @@
 """The pure, deterministic functions a bake is made of (DESIGN §6; contracts in docs/architecture.md).
 
     setup  = prepare_probes(ctx, layout, quality)
-    pts    = cache_batch(ctx, positions, probe_indices, quality, grid)   # estimator "cache" only
+    pts    = cache_batch(ctx, positions, probe_indices, quality, grid, seed, seed_pass)  # estimator "cache" only
     irr    = irradiance_batch(ctx, positions, probe_indices, quality, cache=None)
     dep    = depth_batch(ctx, positions, probe_indices, depth_max, quality)
     volume = assemble_volume(setup, sh, error, depth, metadata)
@@ -139,12 +139,14 @@ def irradiance_batch(
     )
 
 
-def cache_batch(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality, grid) -> dict:
-    """One batch of the `cache` stage: the surface points these probes see and their irradiance
-    estimates (`worker.cache.cache_points`: keys, radiance, rays_traced)."""
+def cache_batch(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality: Quality, grid, seed=None,
+                seed_pass: bool = False) -> dict:
+    """One batch of the `cache_seed` or `cache` stage: the surface points these probes see and their
+    irradiance estimates (`worker.cache.cache_points`: keys, radiance, rays_traced, and links to the seed)."""
     from worker.cache import cache_points
 
-    return cache_points(ctx, np.asarray(positions, np.float64), np.asarray(probe_indices), quality, grid)
+    return cache_points(ctx, np.asarray(positions, np.float64), np.asarray(probe_indices), quality, grid, seed,
+                        seed_pass)
 
 
 def depth_batch(
