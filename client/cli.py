@@ -23,7 +23,7 @@ from ._base import MANIFEST_NAME
 from ._client import Client
 from ._errors import ProbebakeError, ProblemError
 
-PRESETS = ("preview", "draft", "production", "reference")
+PRESETS = ("preview", "draft", "production", "reference", "interior")
 EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130

@@ -59,3 +59,14 @@ def test_invalid_fields_are_refused_naming_the_field(overrides, field):
 def test_unknown_preset_is_refused_naming_the_choices():
     with pytest.raises(QualityError, match="quality.preset.*production"):
         Quality.from_request("ultra")
+
+
+def test_the_command_line_offers_every_preset_and_interior_bakes_on_the_seeded_cache():
+    from client.cli import PRESETS as CLI_PRESETS
+    from worker.graph import bake_stages
+
+    assert set(CLI_PRESETS) == set(PRESETS)
+    interior = Quality.from_request("interior")
+    assert interior.estimator == "cache" and interior.cache_seed_points_per_probe > 0
+    assert bake_stages(interior) == ("prepare", "cache_seed", "cache", "irradiance", "depth", "assemble")
+    assert bake_stages(Quality()) == ("prepare", "irradiance", "depth", "assemble")

@@ -49,6 +49,8 @@ class Quality:
     surfaces the probes see; camera rays end on it at their first hit: `worker.cache`).
     cache_cell: the cache's cell edge as a fraction of the probes' median spacing.
     cache_points_per_probe: cache points (one path each) traced from every valid probe.
+    cache_seed_points_per_probe: points of the seed cache (full paths, traced first) on which the cache's
+    own paths end at their second vertex; 0 builds the cache from full paths in one pass.
     """
 
     rays_per_probe: int = 4096
@@ -60,7 +62,8 @@ class Quality:
     rounds: int = 16
     estimator: str = "path"
     cache_cell: float = 1 / 3
-    cache_points_per_probe: int = 1024
+    cache_points_per_probe: int = 4096
+    cache_seed_points_per_probe: int = 512
 
     @classmethod
     def from_request(cls, preset: str | None = None, **overrides) -> Quality:
@@ -91,6 +94,7 @@ class Quality:
             "rounds": (1, MAX_ROUNDS),
             "seed": (0, 2**63 - 1),
             "cache_points_per_probe": (1, MAX_CACHE_POINTS_PER_PROBE),
+            "cache_seed_points_per_probe": (0, MAX_CACHE_POINTS_PER_PROBE),
         }
         for key, (lo, hi) in ints.items():
             value = getattr(self, key)
@@ -134,4 +138,8 @@ PRESETS: dict[str, Quality] = {
     "draft": Quality(rays_per_probe=1024, rounds=8),
     "production": Quality(),
     "reference": Quality(rays_per_probe=65536, rounds=64),
+    # the surface cache on a seed (worker.cache, docs/estimators.md): a real interior lit through openings
+    # (Sponza) within 1% RMS at fewer rays than production casts there; not the default, as a rebake that
+    # names a base rebuilds the whole cache, and its bias in Sponza's galleries (+0.4%) is over 0.3%
+    "interior": Quality(rays_per_probe=12288, rounds=16, estimator="cache"),
 }

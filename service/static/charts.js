@@ -1,7 +1,8 @@
 // Small SVG figures for the bake page's report; each returns an <svg> element sized by its viewBox.
 
 const NS = "http://www.w3.org/2000/svg";
-export const STAGE_COLOURS = { prepare: "#8e6cd1", irradiance: "#2f6fdb", depth: "#1f8a4c", assemble: "#f0a03c" };
+export const STAGE_COLOURS = { prepare: "#8e6cd1", cache_seed: "#7a9cc9", cache: "#5b8fd0", irradiance: "#2f6fdb",
+                                depth: "#1f8a4c", assemble: "#f0a03c" };
 
 function svg(width, height, cls) {
   const s = document.createElementNS(NS, "svg");
@@ -122,12 +123,14 @@ export function presetFigure(presets, { current = null, rays = null, estimate = 
   node(s, "line", { x1: left, y1: top, x2: left, y2: height - bottom, class: "axis" });
   node(s, "text", { x: (left + width) / 2, y: height - 4, "text-anchor": "middle" }, "rays per probe");
   node(s, "text", { x: 4, y: top + 8 }, "error");
-  node(s, "polyline", { points: presets.map((p) => `${X(p.rays_per_probe)},${Y(p.error)}`).join(" "), class: "curve" });
+  // the path tracer's presets are one curve; a preset on another estimator is a point beside it
+  const curve = presets.filter((p) => !p.estimator);
+  node(s, "polyline", { points: curve.map((p) => `${X(p.rays_per_probe)},${Y(p.error)}`).join(" "), class: "curve" });
   for (const p of presets) {
     const cls = p.name === current ? "point current" : "point";
     const g = node(s, "g", { "data-preset": p.name, class: p.name === current ? "current" : "" });
     node(g, "circle", { cx: X(p.rays_per_probe), cy: Y(p.error), r: p.name === current ? 6 : 4, class: cls });
-    const last = p === presets[presets.length - 1];
+    const last = p === curve[curve.length - 1] || Boolean(p.estimator);
     node(g, "text", { x: X(p.rays_per_probe) + (last ? -7 : 7), y: Y(p.error) - 6, class: "label",
                       "text-anchor": last ? "end" : "start" }, `${p.name} ${(100 * p.error).toFixed(1)}%`);
     node(s, "text", { x: X(p.rays_per_probe), y: height - bottom + 12, "text-anchor": "middle" }, formatCount(p.rays_per_probe));
