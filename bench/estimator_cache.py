@@ -14,6 +14,8 @@ Scenes and references:
            Mitsuba reference of bench/reference_scene.py at its 25 probes (bench/results/sponza_reference.npz)
   cornell  the Cornell box (its area light cached), a 10×10×10 grid, the Mitsuba reference at 16 probes
            (bench/results/cornell_reference.npz, `reference_scene.py cornell --passes 2048`)
+  mcguire  the Cornell box OBJ through the loader users get, a 10×10×10 grid, the Mitsuba reference at 16
+           probes 2 cm off its surfaces (bench/results/mcguire_reference.npz, made by bench/curves.py)
   atrium   examples/atrium (sun disc, gradient sky, ranged point lights: outside what the Mitsuba
            reference reproduces), 1.5 spacing, 16 probes against the path tracer at 8 × 32768 rays
            (unbiased, kept in bench/out)
@@ -63,7 +65,9 @@ PRODUCTION = PRESETS["production"]
 def configs() -> dict[str, Quality]:
     # spelled out, so a name keeps meaning what it measured when defaults or presets move
     cache = Quality(rays_per_probe=4096, rounds=16, max_bounces=64, estimator="cache", cache_points_per_probe=256,
-                    cache_cell=1 / 3)
+                    cache_cell=1 / 3, cache_seed_points_per_probe=0)
+    # the cache's paths ending on a seed cache at their second vertex: seedS-pP-rR-roundsN
+    seeded = replace(cache, cache_seed_points_per_probe=512, cache_points_per_probe=4096, rays_per_probe=12288)
     return {
         "path-production": PRODUCTION,
         "cache-1024-p256-c1/3": replace(cache, rays_per_probe=1024, rounds=8),
@@ -74,6 +78,11 @@ def configs() -> dict[str, Quality]:
         "cache-8192-p1024-c1/2": replace(cache, rays_per_probe=8192, rounds=32, cache_points_per_probe=1024,
                                          cache_cell=1 / 2),
         "cache-16384-p1024-c1/3": replace(cache, rays_per_probe=16384, rounds=32, cache_points_per_probe=1024),
+        "seed256-p1024-r4096-16": replace(seeded, cache_seed_points_per_probe=256, cache_points_per_probe=1024,
+                                          rays_per_probe=4096),
+        "seed512-p4096-r12288-16": seeded,
+        "seed512-p4096-r14336-16": replace(seeded, rays_per_probe=14336),
+        "seed512-p4096-r12288-16-c1/6": replace(seeded, cache_cell=1 / 6),
     }
 
 
@@ -122,7 +131,12 @@ def benchmark(name: str):
         ref, groups = atrium_reference(ctx, positions)
         regions, spacing, described = ["atrium"] * len(positions), 1.5, "path tracer, 8 x 32768 rays"
     else:
-        scene, _, _ = SCENES[name]()
+        if name == "mcguire":  # the same OBJ through the loader users get (bench/curves.py), probes 2 cm off surfaces
+            from worker.loaders import load_scene_file
+
+            scene = load_scene_file(ROOT / "examples" / "cornell-box" / "CornellBox-Original.obj")
+        else:
+            scene, _, _ = SCENES[name]()
         ctx = BakeContext.from_scene(scene)
         positions, regions, ref, groups, passes = load_reference(name)
         spacing, described = (1.5 if name == "sponza" else None), f"Mitsuba, {passes} passes"
@@ -209,12 +223,13 @@ def plot(rows: list[dict], presets: list[dict], path: Path) -> None:
         if presets:
             ax.loglog([r["rays_per_probe_cast"] for r in presets], [r["regions"][region]["rms"] * 100 for r in presets],
                       "o-", color=colour, label=f"{region}: path tracer presets")
-        cache = [r for r in rows if r["config"].startswith("cache")]
-        ax.loglog([r["rays_per_probe_cast"] for r in cache], [r["regions"][region]["rms"] * 100 for r in cache],
-                  "*", color=colour, ms=10, label=f"{region}: cache estimator")
+        for prefix, marker, what in (("cache", "*", "cache, one pass"), ("seed", "D", "cache on a seed")):
+            cache = [r for r in rows if r["config"].startswith(prefix)]
+            ax.loglog([r["rays_per_probe_cast"] for r in cache], [r["regions"][region]["rms"] * 100 for r in cache],
+                      marker, color=colour, ms=8 if marker == "*" else 5, label=f"{region}: {what}")
     for r in rows:
-        if r["config"].startswith("cache"):
-            ax.annotate(r["config"][6:], (r["rays_per_probe_cast"], r["rms_all"] * 100), fontsize=6)
+        if r["config"].startswith(("cache", "seed")):
+            ax.annotate(r["config"].removeprefix("cache-"), (r["rays_per_probe_cast"], r["rms_all"] * 100), fontsize=6)
     ax.axhline(1.0, color="k", lw=0.5, ls="--")
     ax.set_xlabel("rays cast per probe, as the bake pays them (cache rays / valid probes + probe rays)")
     ax.set_ylabel("RMS irradiance error vs reference (%)")
@@ -226,7 +241,7 @@ def plot(rows: list[dict], presets: list[dict], path: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scene", default="sponza", choices=["sponza", "cornell", "atrium"])
+    parser.add_argument("--scene", default="sponza", choices=["sponza", "cornell", "atrium", "mcguire"])
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--configs", default=None, help="comma-separated names (default: all)")
     parser.add_argument("--evaluate-only", action="store_true", help="re-score the estimates kept in bench/out")

@@ -1,7 +1,7 @@
 """Whole-bake throughput through the service, against embree alone and the single-core bench rate.
 
     OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 .venv/bin/python bench/service_throughput.py
-        [--probes-per-axis 10] [--workers 2] [--skip-lazy]
+        [--probes-per-axis 10] [--workers 2] [--skip-lazy] [--preset production|interior]
 
 What a user waits for: a real service (`InProcessServer`, as the CLI starts it) with `--workers` local
 workers, the Cornell box uploaded through the SDK, a 10³ grid, a production bake followed to the end
@@ -25,7 +25,9 @@ wall-clock ratios compare like with like; on a quiet one the two agree). Printed
            scene loading, slow first batches (compiling), idle before the first batch, between
            batches and at the end (the report's `time_breakdown`)
 
-Writes bench/results/service_throughput.json and .png.
+With `--preset interior` (the surface cache on a seed) the bakes use that preset; its rays/s ratio is the
+figure to read (the tracer's bench rate and the irradiance stage's ideal stay the path tracer's).
+Writes bench/results/service_throughput.json and .png (`service_throughput_interior.*` for interior).
 """
 
 from __future__ import annotations
@@ -53,13 +55,13 @@ def load_average() -> float:
     return os.getloadavg()[0]
 
 
-def bake_once(pb, scene, layout: dict, label: str, volume_dir: Path) -> dict:
-    """One production bake through the SDK: the client's wall time, the report, the volume's SH."""
+def bake_once(pb, scene, layout: dict, label: str, volume_dir: Path, preset: str = "production") -> dict:
+    """One bake of `preset` through the SDK: the client's wall time, the report, the volume's SH."""
     from client import Volume
 
     load = load_average()
     t0 = time.perf_counter()
-    bake = pb.bake(scene, layout, "production")
+    bake = pb.bake(scene, layout, preset)
     bake.wait(progress=False)
     wall = time.perf_counter() - t0
     report = bake.report()
@@ -70,7 +72,8 @@ def bake_once(pb, scene, layout: dict, label: str, volume_dir: Path) -> dict:
             "sh": np.asarray(volume.sh)}
 
 
-def run_service(workers: int, warm_workers: bool, labels: list[str], tmp: Path, layout: dict) -> list[dict]:
+def run_service(workers: int, warm_workers: bool, labels: list[str], tmp: Path, layout: dict,
+                preset: str = "production") -> list[dict]:
     from client import Client
     from service.config import Settings
     from service.main import InProcessServer
@@ -82,7 +85,7 @@ def run_service(workers: int, warm_workers: bool, labels: list[str], tmp: Path, 
         t1 = time.perf_counter()
         scene = pb.upload_scene(cornell_obj_path())
         upload = time.perf_counter() - t1
-        bakes = [bake_once(pb, scene, layout, label, tmp) for label in labels]
+        bakes = [bake_once(pb, scene, layout, label, tmp, preset) for label in labels]
     bakes[0]["service_start_seconds"], bakes[0]["upload_seconds"] = started, upload
     return bakes
 
@@ -227,7 +230,7 @@ def plot(results: dict, path: Path) -> None:
                         (last["irradiance_ideal_seconds_wall"], "--", "ideal at this load (wall rate)")):
         ax.axvline(x, color="k", ls=ls, lw=1, label=text)
     ax.set_xlabel("seconds the client waited")
-    ax.set_title(f"{results['probes']}-probe Cornell production bake through the service, {workers} workers"
+    ax.set_title(f"{results['probes']}-probe Cornell {results.get('preset', 'production')} bake through the service, {workers} workers"
                  f" (load {results['load']:.1f})", fontsize=9)
     ax.invert_yaxis()
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -239,6 +242,7 @@ def main() -> None:
     parser.add_argument("--probes-per-axis", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--skip-lazy", action="store_true", help="leave out the bake on a lazily started pool")
+    parser.add_argument("--preset", default="production", choices=["production", "interior"])
     args = parser.parse_args()
     n = args.probes_per_axis - 1
     layout = {"grid": {"min": [-0.9, 0.1, -0.9], "max": [0.9, 1.9, 0.9], "resolution": [n, n, n]}}
@@ -247,19 +251,19 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         if not args.skip_lazy:
-            bakes += run_service(args.workers, False, ["lazy"], tmp, layout)
-        bakes += run_service(args.workers, True, ["cold", "warm"], tmp, layout)
+            bakes += run_service(args.workers, False, ["lazy"], tmp, layout, args.preset)
+        bakes += run_service(args.workers, True, ["cold", "warm"], tmp, layout, args.preset)
     rates = single_core_rates(bakes[-1]["positions"])
     same = all(np.array_equal(b["sh"], bakes[0]["sh"]) for b in bakes)
 
-    print(f"Cornell box, {args.probes_per_axis ** 3} probes, production ({rates['rays_per_probe']} rays), "
-          f"{args.workers} workers")
+    print(f"Cornell box, {args.probes_per_axis ** 3} probes, {args.preset} (path tracer bench rate at "
+          f"{rates['rays_per_probe']} rays), {args.workers} workers")
     print(f"raw embree closest-hit, one core : {rates['raw_closest_hit_rays_per_s'] / 1e6:.2f} M rays/s CPU "
           f"({rates['raw_closest_hit_rays_per_s_wall'] / 1e6:.2f} wall)")
     print(f"tracer bench rate, one core      : {rates['probes_per_s']:.1f} probes/s CPU "
           f"({rates['probes_per_s_wall']:.1f} wall), {rates['camera_rays_per_s'] / 1e6:.2f} M camera rays/s")
     print(f"load average {load_average():.1f} on {os.cpu_count()} cores")
-    results = {"probes": args.probes_per_axis ** 3, "workers": args.workers, "load": load_average(),
+    results = {"probes": args.probes_per_axis ** 3, "workers": args.workers, "preset": args.preset, "load": load_average(),
                "cores": os.cpu_count(), "single_core": rates,
                "same_sh_in_every_bake": bool(same), "bakes": {}}
     for bake in bakes:
@@ -269,9 +273,10 @@ def main() -> None:
     print(f"\nevery bake's SH bit-identical: {same}")
 
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "service_throughput.json").write_text(json.dumps(results, indent=2) + "\n")
-    plot(results, RESULTS / "service_throughput.png")
-    print(f"wrote {RESULTS / 'service_throughput.json'} and .png")
+    name = "service_throughput" + ("" if args.preset == "production" else f"_{args.preset}")
+    (RESULTS / f"{name}.json").write_text(json.dumps(results, indent=2) + "\n")
+    plot(results, RESULTS / f"{name}.png")
+    print(f"wrote {RESULTS / name}.json and .png")
 
 
 if __name__ == "__main__":
