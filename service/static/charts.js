@@ -130,9 +130,11 @@ export function presetFigure(presets, { current = null, rays = null, estimate = 
     const cls = p.name === current ? "point current" : "point";
     const g = node(s, "g", { "data-preset": p.name, class: p.name === current ? "current" : "" });
     node(g, "circle", { cx: X(p.rays_per_probe), cy: Y(p.error), r: p.name === current ? 6 : 4, class: cls });
-    const last = p === curve[curve.length - 1] || Boolean(p.estimator);
-    node(g, "text", { x: X(p.rays_per_probe) + (last ? -7 : 7), y: Y(p.error) - 6, class: "label",
-                      "text-anchor": last ? "end" : "start" }, `${p.name} ${(100 * p.error).toFixed(1)}%`);
+    const last = p === curve[curve.length - 1];
+    // a preset off the curve is labelled below its point, clear of the curve's labels above theirs
+    node(g, "text", { x: X(p.rays_per_probe) + (last ? -7 : p.estimator ? 0 : 7), y: Y(p.error) + (p.estimator ? 14 : -6),
+                      class: "label", "text-anchor": last ? "end" : p.estimator ? "middle" : "start" },
+         `${p.name} ${(100 * p.error).toFixed(1)}%`);
     node(s, "text", { x: X(p.rays_per_probe), y: height - bottom + 12, "text-anchor": "middle" }, formatCount(p.rays_per_probe));
   }
   if (rays && estimate > 0) {
