@@ -39,7 +39,6 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from lightprobes.octahedral import texel_of
 from lightprobes.sh import Y00, Y1, Y2_ABS, Y20, Y22
 from worker.lighting import LUMINANCE
 from worker.pathkernels import add_unoccluded, shade_vertices
@@ -73,14 +72,31 @@ class CacheGrid:
     def keys(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         """int64 (k,) key of (cell, octahedral bin of the normal) for points (k, 3), unit normals (k, 3).
         Cells beyond 2^17 of them from the origin on an axis share the outermost one."""
-        half = 1 << (_AXIS_BITS - 1)
-        c = np.floor((points - np.asarray(self.origin)) / self.cell)
-        c = np.clip(c, -half, half - 1).astype(np.int64) + half
-        if len(normals) == 0:
-            return np.zeros(0, np.int64)
-        uv = texel_of(normals, NORMAL_BINS)
-        side = uv[:, 1] * NORMAL_BINS + uv[:, 0]
-        return ((c[:, 0] << (2 * _AXIS_BITS)) | (c[:, 1] << _AXIS_BITS) | c[:, 2]) * NORMAL_BINS**2 + side
+        out = np.empty(len(points), np.int64)
+        _cell_keys(np.ascontiguousarray(points, np.float64), np.ascontiguousarray(normals, np.float64),
+                   np.asarray(self.origin, np.float64), float(self.cell), out)
+        return out
+
+
+@njit(cache=True, error_model="numpy")
+def _cell_keys(points, normals, origin, cell, out):
+    """`CacheGrid.keys` per point: the cell's axis indices (clamped to 2^17 either side of the origin) and
+    the normal's texel on the NORMAL_BINS² octahedral tile (`lightprobes.octahedral.texel_of`)."""
+    half = 1 << (_AXIS_BITS - 1)
+    for i in range(points.shape[0]):
+        key = 0
+        for a in range(3):
+            c = np.floor((points[i, a] - origin[a]) / cell)
+            c = min(max(c, -half), half - 1)
+            key = (key << _AXIS_BITS) | (np.int64(c) + half)
+        x, y, z = normals[i, 0], normals[i, 1], normals[i, 2]
+        s = abs(x) + abs(y) + abs(z)
+        pu, pv = x / s, z / s
+        if y < 0.0:
+            pu, pv = (1.0 - abs(pv)) * (1.0 if pu >= 0.0 else -1.0), (1.0 - abs(pu)) * (1.0 if pv >= 0.0 else -1.0)
+        u = min(max(np.floor((pu + 1.0) * (0.5 * NORMAL_BINS)), 0.0), NORMAL_BINS - 1.0)
+        v = min(max(np.floor((pv + 1.0) * (0.5 * NORMAL_BINS)), 0.0), NORMAL_BINS - 1.0)
+        out[i] = key * NORMAL_BINS**2 + np.int64(v) * NORMAL_BINS + np.int64(u)
 
 
 def cache_grid(valid_positions: np.ndarray, fraction: float) -> CacheGrid:
@@ -301,16 +317,20 @@ def final_gather(ctx, cache: SurfaceCache, state, radiance, ray_key, ray_counter
     cell = cache.find(point, shade_n)
     use = np.flatnonzero(cell >= 0)
     if len(use):
-        f, x = face[use], point[use]
+        f, r, b = face[use], ray[use], beta[use]
         albedo = ctx.face_albedo[f]
         if ctx.surface is not None:
-            albedo = ctx.surface.modulate(f, x, albedo)
-        weight = beta[use] * albedo
-        radiance[ray[use]] += weight * cache.mean[cell[use]]  # one vertex per ray: no repeated index
-        _delta_lights(ctx, radiance, ray[use], x, shade_n[use], geo_n[use], f, albedo, beta[use], ray_key,
-                      ray_counter, bounce)
-        cached.append((ray[use], cell[use], weight))
-    rest = cell < 0
+            albedo = ctx.surface.modulate(f, point[use], albedo)
+        weight = b * albedo
+        c = cell[use]
+        radiance[r] += weight * cache.mean[c]  # one vertex per ray: no repeated index
+        if ctx.punctual.count + ctx.directional.count:
+            _delta_lights(ctx, radiance, r, point[use], shade_n[use], geo_n[use], f, albedo, b, ray_key,
+                          ray_counter, bounce)
+        cached.append((r, c, weight))
+    if len(use) == len(ray):
+        return tuple(a[:0] for a in state)
+    rest = np.flatnonzero(cell < 0)
     return tuple(a[rest] for a in state)
 
 
@@ -407,11 +427,11 @@ def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_mat
 
 def _propagated(probe, cell, g, s, cov, b):
     """Σ over (probe, cell) pairs of the luminance variance gᵀ S g under Cov(C[cell]), per probe. → (b,)"""
-    k = len(probe)
-    gt = np.ascontiguousarray(g.transpose(0, 2, 1))
-    h = gt @ s @ g  # (k, 3, 3): G_aᵀ S G_b
     lum = np.asarray(LUMINANCE, np.float64)
-    var = (h * cov[cell]).reshape(k, 9) @ np.outer(lum, lum).reshape(9)
+    sg = s @ g  # (k, 9, 3)
+    # Σ_ab LUM_a LUM_b Cov_ab (gᵀ S g)_ab, as Σ_i,a g_ia Σ_b (S g)_ib W_ab with W = Cov ∘ LUM LUMᵀ
+    w = cov[cell] * np.outer(lum, lum)
+    var = np.einsum("kia,kia->k", g, sg @ w.transpose(0, 2, 1))
     return np.bincount(probe, var, minlength=b)
 
 
@@ -429,4 +449,4 @@ def _seed_error_sq(cache, probe, cell, g, s, b):
         sens = sparse.csr_matrix((g[:, :, c].reshape(-1) * lum[c], (rows, cols)), shape=(b * 9, len(draws)))
         per_probe += sens @ draws[:, :, c].astype(np.float64)
     per_probe = per_probe.reshape(b, 9, -1)
-    return np.einsum("bid,ij,bjd->b", per_probe, s, per_probe) / draws.shape[1]
+    return (per_probe * (s @ per_probe)).sum(axis=(1, 2)) / draws.shape[1]  # two plain products, not one einsum
