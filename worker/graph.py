@@ -226,6 +226,9 @@ def _load_context_task(context) -> None:
 #: as fast on a few probes as on many (measured: 4 probes per call cost no more per probe than 48), and
 #: randomness is per probe, so the pieces give the same bits as one call.
 STOP_CHECK_RAYS = 1 << 15
+#: The cache estimator's gathers do per-call numpy work that 2 probes a call do not amortise (measured
+#: on the Cornell box's interior bake: 17 ms a probe in calls of 2, 11 ms in calls of 16).
+STOP_CHECK_CACHE_PROBES = 16
 #: Depth maps are cheaper per probe (R² texels of a few rays): this many probes per piece.
 STOP_CHECK_DEPTH_PROBES = 256
 
@@ -240,7 +243,8 @@ def _pieces(n: int, step: int):
 def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, quality, cache=None) -> dict[str, np.ndarray]:
     sh, error, rays = [], [], 0
     extra = () if cache is None else (cache,)  # only the cache estimator passes one
-    for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // quality.rays_per_probe)):
+    least = STOP_CHECK_CACHE_PROBES if cache is not None else 1
+    for piece in _pieces(len(probe_indices), max(least, STOP_CHECK_RAYS // quality.rays_per_probe)):
         r = tasks.irradiance(context, positions[piece], probe_indices[piece], quality, *extra)
         sh.append(np.asarray(r.sh, np.float64))
         error.append(np.asarray(r.error, np.float64))
@@ -504,15 +508,17 @@ class _Bake:
             return (_cache_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, grid, seed,
                     seed_pass)
 
-        if self.batched(stage, cache_args, ~valid):
-            timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
-            self.store.put_object("timings", timings)
+        ran = self.batched(stage, cache_args, ~valid)
         cache = self.store.get_object(stage)
         if cache is None:
             _, batches = self.store.covered(stage, self.total)
             parts = [self.store.load_batch(b) for b in sorted(batches, key=lambda b: b.start)]
             cache = reduce_cache(grid, parts, seed, quality.seed)
             self.store.put_object(stage, cache)
+            ran = True
+        if ran:  # the reduction is the stage's too: it runs here, while the workers wait
+            timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+            self.store.put_object("timings", timings)
         self.finish_stage()
         return cache
 
