@@ -83,6 +83,10 @@ def configs() -> dict[str, Quality]:
         "seed512-p4096-r12288-16": seeded,
         "seed512-p4096-r14336-16": replace(seeded, rays_per_probe=14336),
         "seed512-p4096-r12288-16-c1/6": replace(seeded, cache_cell=1 / 6),
+        # rebalanced by the measured split of the aisles' and galleries' variance (seed, cache, rounds)
+        "seed1024-p6144-r6144-16": replace(seeded, cache_seed_points_per_probe=1024, cache_points_per_probe=6144,
+                                           rays_per_probe=6144),
+        "seed1024-p4096-r8192-16": replace(seeded, cache_seed_points_per_probe=1024, rays_per_probe=8192),
     }
 
 

@@ -63,7 +63,7 @@ class Quality:
     estimator: str = "path"
     cache_cell: float = 1 / 3
     cache_points_per_probe: int = 4096
-    cache_seed_points_per_probe: int = 512
+    cache_seed_points_per_probe: int = 1024
 
     @classmethod
     def from_request(cls, preset: str | None = None, **overrides) -> Quality:
@@ -140,6 +140,6 @@ PRESETS: dict[str, Quality] = {
     "reference": Quality(rays_per_probe=65536, rounds=64),
     # the surface cache on a seed (worker.cache, docs/estimators.md): a real interior lit through openings
     # (Sponza) within 1% RMS at fewer rays than production casts there; not the default, as a rebake that
-    # names a base rebuilds the whole cache, and its bias in Sponza's galleries (+0.4%) is over 0.3%
-    "interior": Quality(rays_per_probe=12288, rounds=16, estimator="cache"),
+    # names a base rebuilds the whole cache, and its galleries stay over 1% on Sponza
+    "interior": Quality(rays_per_probe=8192, rounds=16, estimator="cache"),
 }
