@@ -122,7 +122,10 @@ def test_cancel_on_ray_kills_running_actors_and_cleans_the_store(ray_executor, t
     assert busy_at_cancel and set(busy_at_cancel) <= set(ray_executor.worker_pids())
 
 
-def test_a_real_cornell_bake_on_ray_equals_the_local_pool_byte_for_byte(ray_executor, tmp_path):
+@pytest.mark.parametrize("overrides", [{}, {"estimator": "cache", "cache_points_per_probe": 64,
+                                           "cache_seed_points_per_probe": 32}], ids=["path", "seeded-cache"])
+def test_a_real_cornell_bake_on_ray_equals_the_local_pool_byte_for_byte(ray_executor, tmp_path, overrides):
+    # the seeded cache's stages pass the seed to every cache batch and the cache to every irradiance batch
     from lightprobes.layout import grid
     from worker.graph import BakeRequest, run_bake
     from worker.loaders import load_scene_file
@@ -134,7 +137,8 @@ def test_a_real_cornell_bake_on_ray_equals_the_local_pool_byte_for_byte(ray_exec
     path.write_bytes(scene.to_bytes())
     lo, hi = scene.bounds
     layout = grid(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), resolution=(2, 2, 2))
-    request = BakeRequest(path, layout, Quality.from_request("preview"), metadata={"created": "2026-01-01T00:00:00Z"})
+    quality = Quality.from_request("preview", **overrides)
+    request = BakeRequest(path, layout, quality, metadata={"created": "2026-01-01T00:00:00Z"})
     on_ray = run_bake(request, tmp_path / "ray", ray_executor, lambda e: None, threading.Event())
     with LocalExecutor(workers=2) as pool:
         on_pool = run_bake(request, tmp_path / "local", pool, lambda e: None, threading.Event(),
