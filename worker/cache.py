@@ -420,7 +420,7 @@ def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_mat
     g = summed / done[probe][:, None, None]
     s = error_matrix @ error_matrix.T / error_matrix.shape[1]  # (9, 9): mean over the normals
     out = _propagated(probe, cell, g, s, cache.cov, b)
-    if cache.seed is not None:
+    if cache.seed_draws is not None:
         out += _seed_error_sq(cache, probe, cell, g, s, b)
     return out
 
