@@ -192,7 +192,7 @@ def run(ctx, setup, positions, indices, quality: Quality, seeds: int) -> dict:
         t0 = time.process_time()
         if q.estimator == "cache":
             cache = build_cache(ctx, setup.positions, valid, q, batch_probes=256)
-            rays += (cache.rays_traced + (cache.seed or {}).get("rays_traced", 0)) / n_valid  # the seed's too
+            rays += cache.total_rays / n_valid  # the seed's too
             cpu += (time.process_time() - t0) / n_valid
             summaries.append(cache.summary())
         r0, t0 = ctx.tracer.rays_traced, time.process_time()

@@ -44,12 +44,12 @@ STAGE_NAMES = ("prepare", "irradiance", "depth", "assemble")
 
 
 def stage_names(quality: dict[str, Any]) -> tuple[str, ...]:
-    """A bake's stages: the cache estimator adds `cache_seed` (unless its seed has no points) and `cache`
-    after prepare (worker.graph.bake_stages)."""
-    if quality.get("estimator") != "cache":
-        return STAGE_NAMES
-    seed = () if quality.get("cache_seed_points_per_probe", 1) == 0 else ("cache_seed",)
-    return STAGE_NAMES[:1] + seed + ("cache",) + STAGE_NAMES[1:]
+    """A bake's stages, as the job graph runs them (`worker.graph.bake_stages`: the cache estimator adds
+    `cache_seed` and `cache` after prepare)."""
+    from worker.graph import bake_stages
+    from worker.quality import Quality
+
+    return bake_stages(Quality(**quality))
 
 
 class BakeStatus(StrEnum):

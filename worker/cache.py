@@ -138,6 +138,11 @@ class SurfaceCache:
         ok = (self.keys[j] == k) & (self.count[j] >= MIN_CELL_POINTS)
         return np.where(ok, j, -1)
 
+    @property
+    def total_rays(self) -> int:
+        """Rays the cache cost, its seed's included."""
+        return int(self.rays_traced) + (self.seed or {}).get("rays_traced", 0)
+
     def summary(self) -> dict:
         """For the bake report: cell size, points, cells used (≥ MIN_CELL_POINTS) and all cells; the
         seed's the same way, where there is one."""
@@ -153,10 +158,8 @@ def reduce_cache(grid: CacheGrid, parts: list[dict[str, np.ndarray]], seed: Surf
     """One cache from the batches' points (`cache_points` as dicts with keys, radiance, rays_traced, and
     with a `seed` the links of the paths that ended on it), in probe order: concatenated first, then
     binned, so the sums never depend on the split."""
-    keys = np.concatenate([np.asarray(p["keys"], np.int64) for p in parts]) if parts else np.zeros(0, np.int64)
-    values = np.concatenate([np.asarray(p["radiance"], np.float64).reshape(-1, 3) for p in parts]) if parts \
-        else np.zeros((0, 3))
-    rays = int(sum(int(p["rays_traced"]) for p in parts))
+    joined = join_points(parts)
+    keys, values, rays = joined["keys"], joined["radiance"], int(joined["rays_traced"])
     uniq, inv = np.unique(keys, return_inverse=True)
     k = len(uniq)
     count = np.bincount(inv, minlength=k).astype(np.int64)
@@ -170,7 +173,7 @@ def reduce_cache(grid: CacheGrid, parts: list[dict[str, np.ndarray]], seed: Surf
     cache = SurfaceCache(grid, uniq, mean, cov, count, int(len(keys)), rays)
     if seed is not None:
         cache.seed = seed.summary()
-        cache.seed_draws = _seed_draws(seed, *_links(parts, inv, count), k, draws_seed)
+        cache.seed_draws = _seed_draws(seed, *_links(joined, inv, count), k, draws_seed)
     return cache
 
 
@@ -196,23 +199,30 @@ def _seed_draws(seed: SurfaceCache, cell, seed_cell, weight, k, draws_seed: int)
     return out.astype(np.float32)
 
 
-def join_links(parts: list[dict]) -> dict[str, np.ndarray]:
-    """The links of batches (or pieces of one) as one batch's: link_point offset by the points before."""
-    offsets = np.cumsum([0] + [len(p["keys"]) for p in parts])[:-1]
-    return {
-        "link_point": np.concatenate([np.asarray(p["link_point"], np.int64) + o for p, o in zip(parts, offsets, strict=True)]),
-        "link_seed": np.concatenate([np.asarray(p["link_seed"], np.int64) for p in parts]),
-        "link_weight": np.concatenate([np.asarray(p["link_weight"], np.float64).reshape(-1, 3) for p in parts]),
+def join_points(parts: list[dict]) -> dict[str, np.ndarray]:
+    """Batches (or pieces of one) as one batch: points and rays in order, and where they ended on a
+    seed their links, link_point offset by the points before."""
+    out = {
+        "keys": np.concatenate([np.asarray(p["keys"], np.int64) for p in parts] + [np.zeros(0, np.int64)]),
+        "radiance": np.concatenate([np.asarray(p["radiance"], np.float64).reshape(-1, 3) for p in parts]
+                                   + [np.zeros((0, 3))]),
+        "rays_traced": np.int64(sum(int(p["rays_traced"]) for p in parts)),
     }
+    if parts and "link_point" in parts[0]:
+        offsets = np.cumsum([0] + [len(p["keys"]) for p in parts])[:-1]
+        out["link_point"] = np.concatenate([np.asarray(p["link_point"], np.int64) + o
+                                            for p, o in zip(parts, offsets, strict=True)])
+        out["link_seed"] = np.concatenate([np.asarray(p["link_seed"], np.int64) for p in parts])
+        out["link_weight"] = np.concatenate([np.asarray(p["link_weight"], np.float64).reshape(-1, 3) for p in parts])
+    return out
 
 
-def _links(parts, inv, count):
+def _links(joined, inv, count):
     """(cell, seed cell, ∂mean[cell]/∂seed.mean[seed cell] contribution (l, 3)) per path that ended on the
     seed: a point's path that ended on seed cell s with weight w adds w / count[cell] (repeats are summed
     where they are used)."""
-    links = join_links(parts)
-    cell = inv[links["link_point"]]
-    return cell, links["link_seed"], links["link_weight"] / count[cell][:, None]
+    cell = inv[joined["link_point"]]
+    return cell, joined["link_seed"], joined["link_weight"] / count[cell][:, None]
 
 
 def _tables(ctx) -> dict:

@@ -254,19 +254,12 @@ def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, qualit
 
 def _cache_task(context, tasks: BakeTasks, positions, probe_indices, quality, grid, seed=None,
                 seed_pass=False) -> dict[str, np.ndarray]:
-    n = quality.cache_seed_points_per_probe if seed_pass else quality.cache_points_per_probe
-    parts, rays = [], 0
-    for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // n)):
-        parts.append(tasks.cache(context, positions[piece], probe_indices[piece], quality, grid, seed, seed_pass))
-        rays += int(parts[-1]["rays_traced"])
-    out = {"keys": np.concatenate([np.asarray(r["keys"], np.int64) for r in parts]),
-           "radiance": np.concatenate([np.asarray(r["radiance"], np.float64).reshape(-1, 3) for r in parts]),
-           "rays_traced": np.int64(rays)}
-    if seed is not None:  # the links of the paths that ended on the seed, by point index into this batch
-        from worker.cache import join_links
+    from worker.cache import join_points
 
-        out.update(join_links(parts))
-    return out
+    n = quality.cache_seed_points_per_probe if seed_pass else quality.cache_points_per_probe
+    parts = [tasks.cache(context, positions[piece], probe_indices[piece], quality, grid, seed, seed_pass)
+             for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // n))]
+    return join_points(parts)
 
 
 def _depth_task(context, tasks: BakeTasks, positions, probe_indices, depth_max, quality) -> dict[str, np.ndarray]:
@@ -700,7 +693,7 @@ class _Bake:
         write_atomic(textures_dir / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True).encode())
 
         timings = {**timings, "assemble": time.perf_counter() - t0}
-        cache_rays = 0 if self.cache is None else self.cache.rays_traced + (self.cache.seed or {}).get("rays_traced", 0)
+        cache_rays = 0 if self.cache is None else self.cache.total_rays
         self.report = build_report(volume, setup, timings, irr_rays + dep_rays + cache_rays, self.executor.workers,
                                    self.retries, self.task_seconds)
         self.report["time_breakdown"] = {s: f.summary() if isinstance(f, StageFlow) else f
