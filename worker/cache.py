@@ -99,6 +99,40 @@ def _cell_keys(points, normals, origin, cell, out):
         out[i] = key * NORMAL_BINS**2 + np.int64(v) * NORMAL_BINS + np.int64(u)
 
 
+_HASH_MUL = np.uint64(0x9E3779B97F4A7C15)
+
+
+@njit(cache=True, inline="always")
+def _slot(key, mask):
+    return np.int64((np.uint64(key) * _HASH_MUL) >> np.uint64(20)) & mask
+
+
+@njit(cache=True)
+def _fill(table, keys, cells):
+    mask = table.shape[0] - 1
+    for i in range(keys.shape[0]):
+        j = _slot(keys[i], mask)
+        while table[j, 1] >= 0:
+            j = (j + 1) & mask
+        table[j, 0] = keys[i]
+        table[j, 1] = cells[i]
+
+
+@njit(cache=True)
+def _lookup(table, keys):
+    """keys (k,) int64 → in place, the cell of each key, −1 where the table has none."""
+    mask = table.shape[0] - 1
+    for i in range(keys.shape[0]):
+        j = _slot(keys[i], mask)
+        found = -1
+        while table[j, 1] >= 0:
+            if table[j, 0] == keys[i]:
+                found = table[j, 1]
+                break
+            j = (j + 1) & mask
+        keys[i] = found
+
+
 def cache_grid(valid_positions: np.ndarray, fraction: float) -> CacheGrid:
     """The grid of a bake: cells of `fraction` × the median nearest-neighbour spacing of the valid
     probes (scene units; 1 for a single probe), from their bounds' lower corner."""
@@ -133,10 +167,27 @@ class SurfaceCache:
         """Cell index (k,) of each point, −1 where its cell is missing or thinner than MIN_CELL_POINTS."""
         if len(self.keys) == 0:
             return np.full(len(points), -1, np.int64)
-        k = self.grid.keys(points, normals)
-        j = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
-        ok = (self.keys[j] == k) & (self.count[j] >= MIN_CELL_POINTS)
-        return np.where(ok, j, -1)
+        out = self.grid.keys(points, normals)
+        _lookup(self._usable_table(), out)
+        return out
+
+    def _usable_table(self) -> np.ndarray:
+        """Open-addressing table (2^b, 2) int64 of (key, cell) for the usable cells, made once per process
+        (not pickled): a lookup costs a probe or two where a binary search over the cells missed the
+        caches at every step."""
+        table = self.__dict__.get("_table")
+        if table is None:
+            usable = np.flatnonzero(self.count >= MIN_CELL_POINTS)
+            size = 1 << max(4, int(2 * len(usable)).bit_length())
+            table = np.full((size, 2), -1, np.int64)
+            _fill(table, self.keys[usable], usable)
+            self.__dict__["_table"] = table
+        return table
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_table", None)
+        return state
 
     @property
     def total_rays(self) -> int:
@@ -159,22 +210,86 @@ def reduce_cache(grid: CacheGrid, parts: list[dict[str, np.ndarray]], seed: Surf
     with a `seed` the links of the paths that ended on it), in probe order: concatenated first, then
     binned, so the sums never depend on the split."""
     joined = join_points(parts)
-    keys, values, rays = joined["keys"], joined["radiance"], int(joined["rays_traced"])
-    uniq, inv = np.unique(keys, return_inverse=True)
+    keys, values, rays = joined["keys"], np.ascontiguousarray(joined["radiance"]), int(joined["rays_traced"])
+    uniq, inv = _group(keys)
     k = len(uniq)
-    count = np.bincount(inv, minlength=k).astype(np.int64)
-    mean = np.stack([np.bincount(inv, values[:, c], minlength=k) for c in range(3)], 1) / np.maximum(count, 1)[:, None]
-    d = values - mean[inv]
-    cov = np.zeros((k, 3, 3))
-    scale = 1.0 / np.maximum(count * (count - 1), 1)  # sample covariance / n: the covariance of the mean
-    for a in range(3):
-        for b in range(a, 3):
-            cov[:, a, b] = cov[:, b, a] = np.bincount(inv, d[:, a] * d[:, b], minlength=k) * scale
+    count, mean, cov = np.zeros(k, np.int64), np.zeros((k, 3)), np.zeros((k, 3, 3))
+    _cell_moments(inv, values, count, mean, cov)
     cache = SurfaceCache(grid, uniq, mean, cov, count, int(len(keys)), rays)
     if seed is not None:
         cache.seed = seed.summary()
         cache.seed_draws = _seed_draws(seed, *_links(joined, inv, count), k, draws_seed)
     return cache
+
+
+def _group(keys: np.ndarray):
+    """(sorted distinct keys, index of each key among them): np.unique's answer, by a hash table over the
+    keys and a sort of the distinct ones alone (there are far fewer cells than points)."""
+    keys = np.ascontiguousarray(keys, np.int64)
+    first, distinct = np.empty(len(keys), np.int64), np.empty(len(keys), np.int64)
+    bits = max(4, int(len(keys) // 4).bit_length())  # most cells hold several points: start small, grow
+    while True:
+        table = np.full((1 << bits, 2), -1, np.int64)
+        n = _first_seen(table, keys, first, distinct)
+        if n >= 0:
+            break
+        bits += 2
+    distinct = distinct[:n]
+    order = np.argsort(distinct, kind="stable")
+    rank = np.empty(len(order), np.int64)
+    rank[order] = np.arange(len(order))
+    return distinct[order], rank[first]
+
+
+@njit(cache=True)
+def _first_seen(table, keys, out, distinct):
+    """out[i] = the order in which keys[i] was first seen, distinct[:n] the keys in that order; → n, or −1
+    where the table is too small to stay at most half full."""
+    mask = table.shape[0] - 1
+    n = 0
+    for i in range(keys.shape[0]):
+        key = keys[i]
+        j = _slot(key, mask)
+        while table[j, 1] >= 0 and table[j, 0] != key:
+            j = (j + 1) & mask
+        if table[j, 1] < 0:
+            if 2 * n >= table.shape[0]:
+                return -1
+            table[j, 0] = key
+            table[j, 1] = n
+            distinct[n] = key
+            n += 1
+        out[i] = table[j, 1]
+    return n
+
+
+@njit(cache=True, error_model="numpy")
+def _cell_moments(inv, values, count, mean, cov):
+    """Per cell: points, mean, and the sample covariance / n (the covariance of the mean), summed in point
+    order as np.bincount sums."""
+    k = count.shape[0]
+    for i in range(inv.shape[0]):
+        count[inv[i]] += 1
+        for c in range(3):
+            mean[inv[i], c] += values[i, c]
+    for j in range(k):
+        for c in range(3):
+            mean[j, c] /= max(count[j], 1)
+    for i in range(inv.shape[0]):
+        j = inv[i]
+        d0, d1, d2 = values[i, 0] - mean[j, 0], values[i, 1] - mean[j, 1], values[i, 2] - mean[j, 2]
+        cov[j, 0, 0] += d0 * d0
+        cov[j, 0, 1] += d0 * d1
+        cov[j, 0, 2] += d0 * d2
+        cov[j, 1, 1] += d1 * d1
+        cov[j, 1, 2] += d1 * d2
+        cov[j, 2, 2] += d2 * d2
+    for j in range(k):
+        scale = 1.0 / max(count[j] * (count[j] - 1), 1)
+        for a in range(3):
+            for b in range(a, 3):
+                cov[j, a, b] *= scale
+                cov[j, b, a] = cov[j, a, b]
 
 
 #: Draws of the seed's noise carried into the cache for its error estimate (the estimate's own relative
@@ -184,19 +299,25 @@ SEED_DRAWS = 16
 
 def _seed_draws(seed: SurfaceCache, cell, seed_cell, weight, k, draws_seed: int) -> np.ndarray:
     """(k, SEED_DRAWS, 3) float32: Σ_links weight · δ[seed cell] for δ ~ N(0, Cov(seed mean)) per seed
-    cell, drawn from a generator keyed by the bake seed (deterministic; the sparse matrix sums the
-    repeated (cell, seed cell) links in a fixed order)."""
-    from scipy import sparse
-
+    cell, drawn from a generator keyed by the bake seed (deterministic: links are summed in their order)."""
     rng = np.random.default_rng([int(draws_seed), 0x5EED])
     w, v = np.linalg.eigh(seed.cov)
     root = v * np.sqrt(np.maximum(w, 0.0))[:, None, :]  # (S, 3, 3): root rootᵀ = Cov, also where Cov is singular
-    delta = np.einsum("sab,sdb->sda", root, rng.standard_normal((len(seed.keys), SEED_DRAWS, 3)))
-    out = np.empty((k, SEED_DRAWS, 3))
-    for c in range(3):
-        links = sparse.csr_matrix((weight[:, c], (cell, seed_cell)), shape=(k, len(seed.keys)))
-        out[:, :, c] = links @ delta[:, :, c]
+    delta = np.matmul(rng.standard_normal((len(seed.keys), SEED_DRAWS, 3)), root.transpose(0, 2, 1))
+    out = np.zeros((k, SEED_DRAWS, 3))
+    _carry_draws(np.ascontiguousarray(cell, np.int64), np.ascontiguousarray(seed_cell, np.int64),
+                 np.ascontiguousarray(weight), delta, out)
     return out.astype(np.float32)
+
+
+@njit(cache=True, error_model="numpy")
+def _carry_draws(cell, seed_cell, weight, delta, out):
+    """out[cell] += weight · delta[seed cell] per link, in link order (points in probe order)."""
+    for i in range(cell.shape[0]):
+        a, b = cell[i], seed_cell[i]
+        for d in range(delta.shape[1]):
+            for c in range(3):
+                out[a, d, c] += weight[i, c] * delta[b, d, c]
 
 
 def join_points(parts: list[dict]) -> dict[str, np.ndarray]:
@@ -262,7 +383,7 @@ def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality,
         b = len(pos)
         pkeys = probe_keys(quality.seed, idx)
         rot = random_rotation(hash_uniforms(pkeys, np.full(b, base, np.uint64), _S_CACHE_ROTATION, 3))
-        dirs = np.einsum("bij,nj->bni", rot, fib).reshape(-1, 3)
+        dirs = np.matmul(fib, rot.transpose(0, 2, 1)).reshape(-1, 3)
         ray_key = np.repeat(pkeys, n)
         ray_counter = (base + np.tile(np.arange(n, dtype=np.uint64), b)).astype(np.uint64)
         total = b * n
@@ -327,21 +448,34 @@ def final_gather(ctx, cache: SurfaceCache, state, radiance, ray_key, ray_counter
     cell = cache.find(point, shade_n)
     use = np.flatnonzero(cell >= 0)
     if len(use):
-        f, r, b = face[use], ray[use], beta[use]
-        albedo = ctx.face_albedo[f]
+        f, r, c = face[use], ray[use], cell[use]
+        per_vertex = ctx.surface is not None or ctx.punctual.count + ctx.directional.count  # ρ as rows
+        albedo = ctx.face_albedo[f] if per_vertex else None
         if ctx.surface is not None:
             albedo = ctx.surface.modulate(f, point[use], albedo)
-        weight = b * albedo
-        c = cell[use]
-        radiance[r] += weight * cache.mean[c]  # one vertex per ray: no repeated index
+        weight = np.empty((len(use), 3))
+        _add_cached(use, r, c, f, beta, ctx.face_albedo if albedo is None else albedo, albedo is None,
+                    cache.mean, radiance, weight)
         if ctx.punctual.count + ctx.directional.count:
-            _delta_lights(ctx, radiance, r, point[use], shade_n[use], geo_n[use], f, albedo, b, ray_key,
+            _delta_lights(ctx, radiance, r, point[use], shade_n[use], geo_n[use], f, albedo, beta[use], ray_key,
                           ray_counter, bounce)
         cached.append((r, c, weight))
     if len(use) == len(ray):
         return tuple(a[:0] for a in state)
     rest = np.flatnonzero(cell < 0)
     return tuple(a[rest] for a in state)
+
+
+@njit(cache=True, error_model="numpy")
+def _add_cached(use, ray, cell, face, beta, albedo, per_face, mean, radiance, weight):
+    """weight = β ρ of each cached vertex and radiance[ray] += weight · C[cell] (one vertex per ray); ρ is
+    albedo[face] where `per_face`, else albedo's row of the vertex."""
+    for k in range(use.shape[0]):
+        row = face[k] if per_face else k
+        for ch in range(3):
+            w = beta[use[k], ch] * albedo[row, ch]
+            weight[k, ch] = w
+            radiance[ray[k], ch] += w * mean[cell[k], ch]
 
 
 def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta, ray_key, ray_counter, bounce):
@@ -389,8 +523,8 @@ def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_p
 
 def _pairs(probe: np.ndarray, cell: np.ndarray):
     """Distinct (probe, cell) pairs: (probe (k,), cell (k,), index of each input's pair, k)."""
-    uniq, inv = np.unique(probe.astype(np.int64) * (1 << 40) + cell, return_inverse=True)
-    return uniq >> 40, uniq & ((1 << 40) - 1), inv.reshape(-1), len(uniq)
+    uniq, inv = _group(probe.astype(np.int64) * (1 << 40) + cell)
+    return uniq >> 40, uniq & ((1 << 40) - 1), inv, len(uniq)
 
 
 @njit(cache=True, error_model="numpy")
@@ -437,26 +571,48 @@ def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_mat
 
 def _propagated(probe, cell, g, s, cov, b):
     """Σ over (probe, cell) pairs of the luminance variance gᵀ S g under Cov(C[cell]), per probe. → (b,)"""
-    lum = np.asarray(LUMINANCE, np.float64)
-    sg = s @ g  # (k, 9, 3)
-    # Σ_ab LUM_a LUM_b Cov_ab (gᵀ S g)_ab, as Σ_i,a g_ia Σ_b (S g)_ib W_ab with W = Cov ∘ LUM LUMᵀ
-    w = cov[cell] * np.outer(lum, lum)
-    var = np.einsum("kia,kia->k", g, sg @ w.transpose(0, 2, 1))
-    return np.bincount(probe, var, minlength=b)
+    out = np.zeros(b)
+    _propagated_loop(probe, cell, np.ascontiguousarray(g), np.ascontiguousarray(s), cov,
+                     np.asarray(LUMINANCE, np.float64), out)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _propagated_loop(probe, cell, g, s, cov, lum, out):
+    """Per pair k: Σ_ab LUM_a LUM_b Cov_ab Σ_ij g_ia S_ij g_jb, added to its probe (pairs in order)."""
+    sg = np.empty((9, 3))
+    for k in range(probe.shape[0]):
+        for i in range(9):
+            for c in range(3):
+                acc = 0.0
+                for j in range(9):
+                    acc += s[i, j] * g[k, j, c]
+                sg[i, c] = acc
+        var = 0.0
+        for a in range(3):
+            for c in range(3):
+                m = 0.0
+                for i in range(9):
+                    m += g[k, i, a] * sg[i, c]
+                var += m * cov[cell[k], a, c] * lum[a] * lum[c]
+        out[probe[k]] += var
 
 
 def _seed_error_sq(cache, probe, cell, g, s, b):
-    """The seed's share, from its draws: each draw's change of the luminance sh, Σ_pairs ∂sh/∂C[cell] δC[cell]
-    (one sparse product a channel), as the variance over the error normals, averaged over the draws. → (b,)"""
-    from scipy import sparse
-
-    lum = np.asarray(LUMINANCE, np.float64)
-    rows = (probe[:, None] * 9 + np.arange(9)[None, :]).reshape(-1)
-    cols = np.repeat(cell, 9)
+    """The seed's share, from its draws: each draw's change of the luminance sh, Σ_pairs ∂sh/∂C[cell] δC[cell],
+    as the variance over the error normals, averaged over the draws. → (b,)"""
     draws = cache.seed_draws
-    per_probe = np.zeros((b * 9, draws.shape[1]))
-    for c in range(3):
-        sens = sparse.csr_matrix((g[:, :, c].reshape(-1) * lum[c], (rows, cols)), shape=(b * 9, len(draws)))
-        per_probe += sens @ draws[:, :, c].astype(np.float64)
-    per_probe = per_probe.reshape(b, 9, -1)
+    per_probe = np.zeros((b, 9, draws.shape[1]))
+    _seed_shift(probe, cell, np.ascontiguousarray(g), draws, np.asarray(LUMINANCE, np.float64), per_probe)
     return (per_probe * (s @ per_probe)).sum(axis=(1, 2)) / draws.shape[1]  # two plain products, not one einsum
+
+
+@njit(cache=True, error_model="numpy")
+def _seed_shift(probe, cell, g, draws, lum, out):
+    """out[probe, i, d] += Σ_c LUM_c g[k, i, c] draws[cell, d, c] over the pairs k, in order."""
+    for k in range(probe.shape[0]):
+        p, q = probe[k], cell[k]
+        for i in range(9):
+            g0, g1, g2 = lum[0] * g[k, i, 0], lum[1] * g[k, i, 1], lum[2] * g[k, i, 2]
+            for d in range(draws.shape[1]):
+                out[p, i, d] += g0 * draws[q, d, 0] + g1 * draws[q, d, 1] + g2 * draws[q, d, 2]
