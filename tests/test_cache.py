@@ -207,3 +207,77 @@ def test_the_command_line_bakes_the_cornell_box_with_the_cache_estimator_through
     error = np.asarray(volume.probe_error)[valid]
     # probes outside the box see no light at all (error 0); those inside carry the cache's noise too
     assert np.isfinite(volume.probe_sh).all() and (error >= 0).all() and (error > 0).mean() > 0.5
+
+
+@pytest.mark.parametrize("distinct", [0, 1, 7, 5000, 200_000])
+def test_grouping_gives_np_uniques_answer(distinct):
+    # 200k distinct among 200k keys outgrows the first table several times
+    from worker.cache import _group
+
+    rng = np.random.default_rng(distinct)
+    n = 0 if distinct == 0 else 200_000
+    keys = (rng.integers(0, max(distinct, 1), n) * 0x9E3779B1 + (1 << 45)).astype(np.int64)
+    uniq, inv = _group(keys)
+    want_uniq, want_inv = np.unique(keys, return_inverse=True)
+    assert np.array_equal(uniq, want_uniq) and np.array_equal(inv, want_inv.reshape(-1))
+    assert np.array_equal(uniq[inv], keys)
+
+
+def test_cell_moments_and_lookup_match_a_plain_reduction_and_survive_pickling():
+    import pickle
+
+    from worker.cache import MIN_CELL_POINTS, CacheGrid, reduce_cache
+
+    rng = np.random.default_rng(3)
+    grid_ = CacheGrid((0.0, 0.0, 0.0), 0.25)
+    points = rng.uniform(0, 2, (20_000, 3))
+    normals = rng.normal(size=(20_000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    keys = grid_.keys(points, normals)
+    values = rng.exponential(size=(20_000, 3))
+    parts = [{"keys": keys[a : a + 3000], "radiance": values[a : a + 3000], "rays_traced": 1}
+             for a in range(0, 20_000, 3000)]
+    cache = reduce_cache(grid_, parts)
+    for j in rng.choice(len(cache.keys), 50, replace=False):
+        sel = keys == cache.keys[j]
+        v = values[sel]
+        assert cache.count[j] == sel.sum()
+        np.testing.assert_allclose(cache.mean[j], v.mean(0), rtol=1e-12)
+        if len(v) > 1:
+            np.testing.assert_allclose(cache.cov[j], np.cov(v.T) / len(v), rtol=1e-9, atol=1e-15)
+    usable = {int(k): j for j, k in enumerate(cache.keys) if cache.count[j] >= MIN_CELL_POINTS}
+    queries = np.concatenate([points[:500], rng.uniform(-1, 3, (500, 3))])
+    qn = np.concatenate([normals[:500], normals[500:1000]])
+    want = np.array([usable.get(int(k), -1) for k in grid_.keys(queries, qn)])
+    assert (want >= 0).any() and (want < 0).any()
+    assert np.array_equal(cache.find(queries, qn), want)
+    again = pickle.loads(pickle.dumps(cache))  # the lookup table is not carried, and is rebuilt
+    assert "_table" not in again.__dict__ and np.array_equal(again.find(queries, qn), want)
+
+
+def test_error_propagation_matches_its_written_out_sums():
+    import types
+
+    from worker.cache import _propagated, _seed_error_sq
+    from worker.lighting import LUMINANCE
+
+    rng = np.random.default_rng(5)
+    k, b, cells = 400, 6, 50
+    probe, cell = np.sort(rng.integers(0, b, k)), rng.integers(0, cells, k)
+    g = rng.normal(size=(k, 9, 3))
+    s = rng.normal(size=(9, 9))
+    s = s @ s.T
+    a = rng.normal(size=(cells, 3, 3))
+    cov = a @ a.transpose(0, 2, 1)
+    lum = np.asarray(LUMINANCE)
+    want = np.zeros(b)
+    for i in range(k):  # Σ_ab LUM_a LUM_b Cov_ab (gᵀ S g)_ab
+        want[probe[i]] += np.sum(np.outer(lum, lum) * cov[cell[i]] * (g[i].T @ s @ g[i]))
+    np.testing.assert_allclose(_propagated(probe, cell, g, s, cov, b), want, rtol=1e-12)
+    draws = rng.normal(size=(cells, 16, 3)).astype(np.float32)
+    shift = np.zeros((b, 9, 16))
+    for i in range(k):
+        shift[probe[i]] += np.einsum("ic,dc->id", g[i] * lum, draws[cell[i]].astype(np.float64))
+    want = np.einsum("pid,ij,pjd->p", shift, s, shift) / 16
+    got = _seed_error_sq(types.SimpleNamespace(seed_draws=draws), probe, cell, g, s, b)
+    np.testing.assert_allclose(got, want, rtol=1e-10)
