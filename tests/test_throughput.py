@@ -95,14 +95,14 @@ def test_the_time_breakdown_accounts_for_every_worker_second_of_a_stage(warm_poo
 
 @pytest.mark.slow
 def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
-    """After `warm_up`, a real bake's tasks add no compiled signature to any kernel: nothing is compiled
-    (or loaded from numba's cache) while a bake waits."""
+    """After `warm_up`, a real bake's tasks, the surface cache's included, add no compiled signature to
+    any kernel: nothing is compiled (or loaded from numba's cache) while a bake waits."""
     script = textwrap.dedent("""
         import sys
         import numpy as np
         sys.path.insert(0, "bench")
         from numba.core.registry import CPUDispatcher
-        import worker.pathkernels, worker.sampling, worker.classify, worker.depth, worker.integrator
+        import worker.pathkernels, worker.sampling, worker.classify, worker.depth, worker.integrator, worker.cache
         from worker import tasks
         from worker.integrator import BakeContext
         from worker.quality import Quality
@@ -111,7 +111,8 @@ def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
 
         def signatures():
             out = {}
-            for module in (worker.pathkernels, worker.sampling, worker.classify, worker.depth, worker.integrator):
+            for module in (worker.pathkernels, worker.sampling, worker.classify, worker.depth, worker.integrator,
+                           worker.cache):
                 for name, obj in vars(module).items():
                     if isinstance(obj, CPUDispatcher):
                         out[f"{module.__name__}.{name}"] = len(obj.signatures)
@@ -126,6 +127,12 @@ def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
         idx = np.arange(len(setup.positions))
         tasks.irradiance_batch(ctx, setup.positions, idx, quality)
         tasks.depth_batch(ctx, setup.positions, idx, setup.depth_max, quality)
+        # and the interior preset's cache stages and gathers (worker.graph runs the same calls)
+        from dataclasses import replace
+        from worker.cache import build_cache
+        cached = replace(quality, estimator="cache", cache_points_per_probe=256, cache_seed_points_per_probe=64)
+        valid = np.ones(len(idx), bool)
+        tasks.irradiance_batch(ctx, setup.positions, idx, cached, build_cache(ctx, setup.positions, valid, cached))
         after = signatures()
         grown = {k: (before.get(k, 0), v) for k, v in after.items() if v != before.get(k, 0)}
         assert sum(before.values()) > 0, before

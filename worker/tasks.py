@@ -14,7 +14,7 @@ tasks use its `tracer`.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from importlib import metadata as _metadata
 
@@ -162,7 +162,8 @@ def depth_batch(
 
 def warm_up_steps():
     """Load every compiled kernel a bake uses (numba's on-disk cache, or a compile the first time) by
-    baking four probes of a small lit box, one stage per step (a generator): a worker runs it when it
+    baking four probes of a small lit box, one stage per step (a generator; the last, the surface
+    cache's): a worker runs it when it
     starts and serves a task that arrives between two steps first, so prepare does not wait for the
     path tracer's kernels. `warm_up()` runs every step."""
     from worker.integrator import BakeContext
@@ -190,6 +191,13 @@ def warm_up_steps():
     yield "irradiance"
     depth_batch(ctx, setup.positions, indices, setup.depth_max, quality)
     yield "depth"
+    # the surface cache's kernels (`interior`), built and gathered on a seed as its stages do
+    from worker.cache import build_cache
+
+    cached = replace(quality, estimator="cache", cache_points_per_probe=1024, cache_seed_points_per_probe=256)
+    cache = build_cache(ctx, setup.positions, np.ones(4, bool), cached)
+    irradiance_batch(ctx, setup.positions, indices, cached, cache)
+    yield "cache"
 
 
 def warm_up() -> float:
