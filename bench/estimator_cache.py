@@ -87,6 +87,17 @@ def configs() -> dict[str, Quality]:
         "seed1024-p6144-r6144-16": replace(seeded, cache_seed_points_per_probe=1024, cache_points_per_probe=6144,
                                            rays_per_probe=6144),
         "seed1024-p4096-r8192-16": replace(seeded, cache_seed_points_per_probe=1024, rays_per_probe=8192),
+        # camera rays guided by the probe's first rounds (worker.guide)
+        "seed1024-p4096-r8192-16-guided": replace(seeded, cache_seed_points_per_probe=1024, rays_per_probe=8192,
+                                                  guiding=True),
+        "seed1536-p2560-r8192-16-guided": replace(seeded, cache_seed_points_per_probe=1536, cache_points_per_probe=2560,
+                                                  rays_per_probe=8192, guiding=True),
+        "seed1024-p4096-r10240-20-guided": replace(seeded, cache_seed_points_per_probe=1024, rays_per_probe=10240,
+                                                   rounds=20, guiding=True),
+        "seed1536-p2560-r10240-20-guided": replace(seeded, cache_seed_points_per_probe=1536,
+                                                   cache_points_per_probe=2560, rays_per_probe=10240, rounds=20,
+                                                   guiding=True),
+        "path-production-guided": replace(PRODUCTION, guiding=True),
     }
 
 
@@ -286,6 +297,12 @@ def main() -> None:
         rows.append(row)
         print_row(row)
     out = RESULTS / f"{args.scene}_cache_bake.json"
+    # rows whose estimates are not kept here (a fresh clone keeps none) stay as committed
+    scored = {r["config"] for r in rows}
+    if out.exists():
+        order = list(table)
+        rows += [r for r in json.loads(out.read_text())["rows"] if r["config"] not in scored]
+        rows.sort(key=lambda r: order.index(r["config"]) if r["config"] in order else len(order))
     out.write_text(json.dumps({"scene": args.scene, "reference": described, "layout_probes": layout.probe_count,
                                "reference_self_error_rms": float(np.sqrt((ref_self**2).mean())), "rows": rows},
                               indent=1) + "\n")

@@ -224,6 +224,9 @@ class QualitySpec(Input):
     cache_seed_points_per_probe: int | None = Field(
         default=None, description="seed cache points (full paths) per valid probe, on which the cache's paths end; "
                                   "0: the cache in one pass")
+    guiding: bool | None = Field(
+        default=None, description="camera rays drawn where each probe's first rounds found its light "
+                                  "(docs/estimators.md); off by default")
 
 
 class BakeCreate(Input):

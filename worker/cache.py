@@ -507,12 +507,14 @@ def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta,
 
 def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_pdf: float):
     """∂sh/∂C summed per (probe, cell) over the cached hits of one trace: (probe (k,), cell (k,),
-    g (k, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir). `ray_probe` maps each camera ray to its probe."""
+    g (k, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir). `ray_probe` maps each camera ray to its probe; `n_pdf`
+    is n p_dir, one number or one per camera ray (guided rays)."""
     if not cached:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 9, 3))
     ray = np.concatenate([c[0] for c in cached])
     cell = np.concatenate([c[1] for c in cached])
-    weight = np.ascontiguousarray(np.concatenate([c[2] for c in cached]) / n_pdf)
+    weight = np.concatenate([c[2] for c in cached])
+    weight = np.ascontiguousarray(weight / (n_pdf if np.isscalar(n_pdf) else n_pdf[ray][:, None]))
     probe, cell, inv, k = _pairs(ray_probe[ray], cell)
     # Σ Y(ω) w per pair, the basis evaluated inline (pathkernels.project_groups), in ray order
     out = np.zeros((k, 9, 3))

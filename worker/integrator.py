@@ -5,7 +5,9 @@ Estimator, per probe and per independent round of n camera rays:
     c_i = Σ_rays Y_i(ω) L(ω) / (n p_dir)  +  Σ_light-samples Y_i(ω) Le V / (n p_dir + m p_light(ω))
           + Σ_lights E V Y_i(s)                                     (punctual lights and suns: exact deltas)
 
-Camera rays are a spherical Fibonacci set (p_dir = 1/4π) under a random rotation per (probe, round);
+Camera rays are a spherical Fibonacci set (p_dir = 1/4π) under a random rotation per (probe, round), or,
+with `quality.guiding`, after the first quarter of the rounds a lattice drawn from the density those
+rounds found (`worker.guide`; p_dir per ray);
 m light samples per round pick an emissive triangle by the power the probe receives from it and a point
 on it by area. Both techniques see direct emission, combined by the balance heuristic (Veach 1997 §9.2),
 so direct emission in a camera ray's L carries the weight n p_dir / (n p_dir + m p_light). L(ω) is a
@@ -87,6 +89,40 @@ _S_PROBE_SUN_BASE = 1 << 20  # + directional light index
 _S_PROBE_SKY = 3
 _S_SKY_NEE = 1 << 19  # + bounce
 _S_BOUNCE = 16  # + bounce: continuation, roulette, emitter choice, sun cone
+_S_GUIDE = 4
+
+
+class _Guide:
+    """The guided camera rays of one `trace_probes` call (`worker.guide`): the pilot rounds' binned
+    luminance per probe (by index into the call's probes), then the densities drawn from."""
+
+    def __init__(self, pilot: int, count: int):
+        from worker import guide as guiding
+
+        self.pilot = pilot
+        self.acc = np.zeros((count, guiding.GUIDE_BINS))
+        self.row_cdf = self.col_cdf = None
+
+    @classmethod
+    def start(cls, ctx, quality: Quality, count: int):
+        """A guide for `count` probes, or None where `quality.guiding` is off, the rounds are too few, or
+        the probe samples lights or the sky itself (its camera rays' MIS weights assume uniform rays)."""
+        from worker.guide import pilot_rounds
+
+        pilot = pilot_rounds(quality.traced_rounds) if quality.guiding else 0
+        probe_samples = ctx.emitters.direct.any() or (ctx.sky_dist is not None and ctx.sky_direct)
+        return cls(pilot, count) if pilot and not probe_samples else None
+
+    def add(self, probe, dirs, luminance):
+        from worker import guide as guiding
+
+        guiding.accumulate(self.acc, probe, dirs, luminance)
+
+    def ready(self):
+        if self.row_cdf is None:
+            from worker import guide as guiding
+
+            self.row_cdf, self.col_cdf = guiding.build(self.acc)
 
 
 @dataclass
@@ -232,15 +268,24 @@ def trace_probes(
     n = max(1, quality.rays_per_probe // total_rounds)
     rounds_sh = np.zeros((b, total_rounds, 9, 3))
     done = np.zeros(b, dtype=np.int64)
+    guide = _Guide.start(ctx, quality, b)
+
+    def trace(sel, rounds):
+        # a call traces pilot rounds or guided ones, never both: the guide is built between them
+        if guide is not None and rounds[0] < guide.pilot < rounds[-1] + 1:
+            return np.concatenate([trace(sel, rounds[rounds < guide.pilot]),
+                                   trace(sel, rounds[rounds >= guide.pilot])], axis=1)
+        if guide is not None and rounds[0] >= guide.pilot:
+            guide.ready()
+        return _trace_rounds_chunked(ctx, positions[sel], keys[sel], rounds, n, quality, cache, sens, probes[sel],
+                                     guide)
 
     if quality.target_error is None:
-        rounds_sh[:] = _trace_rounds_chunked(ctx, positions, keys, np.arange(total_rounds), n, quality, cache, sens,
-                                             probes)
+        rounds_sh[:] = trace(probes, np.arange(total_rounds))
         done[:] = total_rounds
     else:
         first = min(MIN_ROUNDS, total_rounds)
-        rounds_sh[:, :first] = _trace_rounds_chunked(ctx, positions, keys, np.arange(first), n, quality, cache, sens,
-                                                     probes)
+        rounds_sh[:, :first] = trace(probes, np.arange(first))
         done[:] = first
         # Every live probe has done the same number of rounds, so the schedule depends on the probe alone.
         for _step in range(total_rounds):
@@ -250,9 +295,7 @@ def trace_probes(
                 break
             start = int(done[live[0]])
             stop = min(total_rounds, start + max(1, start // 4))
-            rounds_sh[live, start:stop] = _trace_rounds_chunked(
-                ctx, positions[live], keys[live], np.arange(start, stop), n, quality, cache, sens, probes[live]
-            )
+            rounds_sh[live, start:stop] = trace(live, np.arange(start, stop))
             done[live] = stop
 
     mask = np.arange(total_rounds)[None, :] < done[:, None]
@@ -308,7 +351,8 @@ def _round_error(rounds_sh: np.ndarray, done: np.ndarray, extra_se2: np.ndarray 
     return np.where(done >= 2, error, UNKNOWN_ERROR)  # one round has no spread (Quality.traced_rounds)
 
 
-def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality, cache=None, sens=None, probes=None) -> np.ndarray:
+def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality, cache=None, sens=None, probes=None,
+                          guide=None) -> np.ndarray:
     """`_trace_rounds` over slices of the probes, so one wavefront holds at most MAX_WAVEFRONT_RAYS camera
     rays (memory stays bounded whatever the batch; each probe's bits do not depend on its slice). With a
     surface cache, each slice's sensitivities to it go to `sens`, by index into `probes` (B,)."""
@@ -317,7 +361,7 @@ def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality, cache=None, 
         # which are independent, so the bits do not change.
         step = max(1, MAX_WAVEFRONT_RAYS // n)
         return np.concatenate(
-            [_trace_rounds_chunked(ctx, positions, keys, rounds[j : j + step], n, quality, cache, sens, probes)
+            [_trace_rounds_chunked(ctx, positions, keys, rounds[j : j + step], n, quality, cache, sens, probes, guide)
              for j in range(0, len(rounds), step)],
             axis=1,
         )
@@ -326,16 +370,17 @@ def _trace_rounds_chunked(ctx, positions, keys, rounds, n, quality, cache=None, 
     for i in range(0, len(positions), per_chunk):
         sl = slice(i, i + per_chunk)
         parts.append(_trace_rounds(ctx, positions[sl], keys[sl], rounds, n, quality, cache, sens,
-                                   None if probes is None else probes[sl]))
+                                   None if probes is None else probes[sl], guide))
     return np.concatenate(parts, axis=0)
 
 
 def _trace_rounds(
     ctx: BakeContext, positions: np.ndarray, keys: np.ndarray, rounds: np.ndarray, n: int, quality: Quality,
-    cache=None, sens=None, probes=None,
+    cache=None, sens=None, probes=None, guide=None,
 ) -> np.ndarray:
     """SH estimates (B, len(rounds), 9, 3) of the given rounds (each n camera rays) for B probes; with a
-    surface cache, (probe, cell, ∂sh/∂C) of the cached hits are appended to `sens` (probe from `probes`)."""
+    surface cache, (probe, cell, ∂sh/∂C) of the cached hits are appended to `sens` (probe from `probes`).
+    With a `_Guide`, pilot rounds add to its bins and later rounds draw from it (`worker.guide`)."""
     b, r = positions.shape[0], len(rounds)
     q = b * r  # (probe, round) groups, probe-major
     group_probe = np.repeat(np.arange(b), r)
@@ -343,13 +388,22 @@ def _trace_rounds(
     group_key = keys[group_probe]
     sh = np.zeros((q, 9, 3))
 
-    # Camera rays: a spherical Fibonacci set under one random rotation per (probe, round).
-    rot = random_rotation(hash_uniforms(group_key, group_round, _S_ROTATION, 3))  # (q, 3, 3)
-    dirs = np.matmul(spherical_fibonacci(n), rot.transpose(0, 2, 1)).reshape(-1, 3)  # 7× einsum's speed
     ray_group = np.repeat(np.arange(q), n)
     ray_key = group_key[ray_group]
     ray_counter = (group_round[ray_group] * n + np.tile(np.arange(n), q)).astype(np.uint64)
     n_pdf = n / (4.0 * np.pi)  # n · p_dir
+    guided = guide is not None and rounds[0] >= guide.pilot
+    if guided:
+        # a randomised lattice per (probe, round) through the probe's guided density
+        from worker import guide as guiding
+
+        u = lattice_uniforms(group_key, group_round, _S_GUIDE, n, permute=False).reshape(-1, 2)
+        dirs, pdf = guiding.sample(u, probes[group_probe][ray_group], guide.row_cdf, guide.col_cdf)
+        ray_weight = 1.0 / (n * pdf)
+    else:
+        # Camera rays: a spherical Fibonacci set under one random rotation per (probe, round).
+        rot = random_rotation(hash_uniforms(group_key, group_round, _S_ROTATION, 3))  # (q, 3, 3)
+        dirs = np.matmul(spherical_fibonacci(n), rot.transpose(0, 2, 1)).reshape(-1, 3)  # 7× einsum's speed
 
     probe_pmf = None
     pmf_row = np.zeros(b, np.int64)  # which row of probe_pmf each probe samples its emitters from
@@ -386,8 +440,14 @@ def _trace_rounds(
     if cache is not None:
         from worker.cache import cache_sensitivity
 
-        sens.append(cache_sensitivity(dirs, probes[group_probe[ray_group]], cached, n_pdf))
-    sh += project_groups(dirs, radiance, q, n) / n_pdf
+        sens.append(cache_sensitivity(dirs, probes[group_probe[ray_group]], cached,
+                                      1.0 / ray_weight if guided else n_pdf))
+    if guided:
+        sh += project_groups(dirs, radiance * ray_weight[:, None], q, n)
+    else:
+        sh += project_groups(dirs, radiance, q, n) / n_pdf
+        if guide is not None:
+            guide.add(probes[group_probe][ray_group], dirs, radiance @ LUMINANCE)
 
     if m:
         sh += _probe_light_samples(

@@ -51,6 +51,8 @@ class Quality:
     cache_points_per_probe: cache points (one path each) traced from every valid probe.
     cache_seed_points_per_probe: points of the seed cache (full paths, traced first) on which the cache's
     own paths end at their second vertex; 0 builds the cache from full paths in one pass.
+    guiding: the first quarter of the rounds learns where each probe's light comes from and the rest draw
+    their camera rays there (`worker.guide`); off where the probe samples emitters or an equirect sky.
     """
 
     rays_per_probe: int = 4096
@@ -64,6 +66,7 @@ class Quality:
     cache_cell: float = 1 / 3
     cache_points_per_probe: int = 4096
     cache_seed_points_per_probe: int = 1024
+    guiding: bool = False
 
     @classmethod
     def from_request(cls, preset: str | None = None, **overrides) -> Quality:
@@ -102,6 +105,8 @@ class Quality:
                 raise QualityError(f"quality.{key}", f"must be an integer, got {value!r}")
             if not lo <= value <= hi:
                 raise QualityError(f"quality.{key}", f"must be in [{lo}, {hi}], got {value}")
+        if not isinstance(self.guiding, bool):
+            raise QualityError("quality.guiding", f"must be true or false, got {self.guiding!r}")
         if not isinstance(self.estimator, str) or self.estimator not in ESTIMATORS:
             raise QualityError(
                 "quality.estimator", f"unknown estimator {self.estimator!r}; choose one of {list(ESTIMATORS)}"
@@ -138,8 +143,9 @@ PRESETS: dict[str, Quality] = {
     "draft": Quality(rays_per_probe=1024, rounds=8),
     "production": Quality(),
     "reference": Quality(rays_per_probe=65536, rounds=64),
-    # the surface cache on a seed (worker.cache, docs/estimators.md): a real interior lit through openings
-    # (Sponza) within 1% RMS at fewer rays than production casts there; not the default, as a rebake that
-    # names a base rebuilds the whole cache, and its galleries stay over 1% on Sponza
-    "interior": Quality(rays_per_probe=8192, rounds=16, estimator="cache"),
+    # the surface cache on a seed (worker.cache, docs/estimators.md) with guided camera rays (worker.guide):
+    # a real interior lit through openings (Sponza) within 1% RMS in every region at fewer rays than
+    # production casts there; not the default, as a rebake that names a base rebuilds the whole cache
+    "interior": Quality(rays_per_probe=10240, rounds=20, estimator="cache", cache_points_per_probe=2560,
+                        cache_seed_points_per_probe=1536, guiding=True),
 }

@@ -197,6 +197,12 @@ def warm_up_steps():
     cached = replace(quality, estimator="cache", cache_points_per_probe=1024, cache_seed_points_per_probe=256)
     cache = build_cache(ctx, setup.positions, np.ones(4, bool), cached)
     irradiance_batch(ctx, setup.positions, indices, cached, cache)
+    # and the guided camera rays' kernels (the box's lamp turns guiding off, so called directly)
+    from worker import guide
+
+    row_cdf, col_cdf = guide.build(np.ones((1, guide.GUIDE_BINS)))
+    dirs, _ = guide.sample(np.full((1, 2), 0.5), np.zeros(1, np.int64), row_cdf, col_cdf)
+    guide.guide_bins(dirs, guide.GUIDE_Z, guide.GUIDE_PHI)
     yield "cache"
 
 
