@@ -242,9 +242,14 @@ def plot(rows: list[dict], presets: list[dict], path: Path) -> None:
             cache = [r for r in rows if r["config"].startswith(prefix)]
             ax.loglog([r["rays_per_probe_cast"] for r in cache], [r["regions"][region]["rms"] * 100 for r in cache],
                       marker, color=colour, ms=8 if marker == "*" else 5, label=f"{region}: {what}")
+    interior = [name for name, q in configs().items() if q == PRESETS["interior"]]
     for r in rows:
-        if r["config"].startswith(("cache", "seed")):
+        # the one-pass rows are spread out; the seeded ones crowd near 1%, so only the preset is named
+        if r["config"].startswith("cache"):
             ax.annotate(r["config"].removeprefix("cache-"), (r["rays_per_probe_cast"], r["rms_all"] * 100), fontsize=6)
+        elif r["config"] in interior:
+            ax.plot(r["rays_per_probe_cast"], r["rms_all"] * 100, "ko", mfc="none", ms=11)
+            ax.annotate("interior (all probes)", (r["rays_per_probe_cast"] * 1.1, r["rms_all"] * 100), fontsize=7)
     ax.axhline(1.0, color="k", lw=0.5, ls="--")
     ax.set_xlabel("rays cast per probe, as the bake pays them (cache rays / valid probes + probe rays)")
     ax.set_ylabel("RMS irradiance error vs reference (%)")
