@@ -281,3 +281,30 @@ def test_error_propagation_matches_its_written_out_sums():
     want = np.einsum("pid,ij,pjd->p", shift, s, shift) / 16
     got = _seed_error_sq(types.SimpleNamespace(seed_draws=draws), probe, cell, g, s, b)
     np.testing.assert_allclose(got, want, rtol=1e-10)
+
+
+def test_sensitivities_are_summed_per_probe_and_cell_as_written_out_and_merged_across_traces():
+    from lightprobes.sh import sh_basis
+    from worker.cache import _merge_pairs, cache_sensitivity
+
+    rng = np.random.default_rng(8)
+    rays, probes, cells = 3000, 7, 40
+    dirs = rng.normal(size=(rays, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    ray_probe = np.sort(rng.integers(0, probes, rays))  # camera rays come probe by probe
+    hit = np.sort(rng.choice(rays, 2000, replace=False))
+    cell, weight = rng.integers(0, cells, len(hit)), rng.exponential(size=(len(hit), 3))
+    n_pdf = rng.uniform(0.5, 2.0, rays)  # guided rays: one density a ray
+    want = {}
+    for r, c, w in zip(hit, cell, weight, strict=True):
+        key = (int(ray_probe[r]), int(c))
+        want[key] = want.get(key, 0.0) + sh_basis(dirs[r])[:, None] * w[None, :] / n_pdf[r]
+    probe, got_cell, g = cache_sensitivity(dirs, ray_probe, [(hit, cell, weight)], n_pdf, cells)
+    assert len(probe) == len(want) and np.all(np.diff(probe) >= 0)  # distinct pairs, grouped by probe
+    for p, c, gk in zip(probe, got_cell, g, strict=True):
+        np.testing.assert_allclose(gk, want[(int(p), int(c))], rtol=1e-12)
+    # two traces of the same probes (pilot and guided rounds) merge into the sum of both
+    merged_probe, merged_cell, merged = _merge_pairs(np.concatenate([probe, probe]), np.concatenate([got_cell, got_cell]),
+                                                     np.concatenate([g, 2 * g]), probes, cells)
+    assert np.array_equal(merged_probe, probe) and np.array_equal(merged_cell, got_cell)
+    np.testing.assert_allclose(merged, 3 * g, rtol=1e-12)

@@ -360,11 +360,11 @@ def _tables(ctx) -> dict:
 
 def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality, grid: CacheGrid,
                  seed: SurfaceCache | None = None, seed_pass: bool = False) -> dict:
-    """One batch's contribution: {keys (k,) int64, radiance (k, 3) f64 = E/π estimates, rays_traced}, for
+    """One batch's contribution: {keys (k,) int64, radiance (k, 3) f32 = E/π estimates, rays_traced}, for
     probes (B, 3) with their layout indices (B,). Points come in probe order, then ray order.
     `seed_pass`: the seed's points (`cache_seed_points_per_probe` of them, full paths). With a `seed`,
     paths end on it at their second vertex (`final_gather`), and the batch adds the links
-    {link_point (l,) (index into its points), link_seed (l,) (seed cell), link_weight (l, 3)}."""
+    {link_point (l,) int32 (index into its points), link_seed (l,) int32 (seed cell), link_weight (l, 3) f32}."""
     from worker.integrator import MAX_WAVEFRONT_RAYS, _continue_paths, _gather
 
     tracer = ctx.tracer
@@ -406,15 +406,17 @@ def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality,
             point_of_ray[ray] = done + np.arange(len(ray))
             links += [(point_of_ray[r], c, w) for r, c, w in ended]
         done += len(ray)
+    # stored as float32 and int32 (the reduction sums in float64): a batch travels back to the service
+    # and through its store, and half the bytes is most of the reduction's time
     out = {
         "keys": np.concatenate(keys_out) if keys_out else np.zeros(0, np.int64),
-        "radiance": np.concatenate(values_out) if values_out else np.zeros((0, 3)),
+        "radiance": (np.concatenate(values_out) if values_out else np.zeros((0, 3))).astype(np.float32),
         "rays_traced": np.int64(tracer.rays_traced - start),
     }
     if seed is not None:
-        out["link_point"] = np.concatenate([r for r, _, _ in links]) if links else np.zeros(0, np.int64)
-        out["link_seed"] = np.concatenate([c for _, c, _ in links]) if links else np.zeros(0, np.int64)
-        out["link_weight"] = np.concatenate([w for _, _, w in links]) if links else np.zeros((0, 3))
+        out["link_point"] = (np.concatenate([r for r, _, _ in links]) if links else np.zeros(0)).astype(np.int32)
+        out["link_seed"] = (np.concatenate([c for _, c, _ in links]) if links else np.zeros(0)).astype(np.int32)
+        out["link_weight"] = (np.concatenate([w for _, _, w in links]) if links else np.zeros((0, 3))).astype(np.float32)
     return out
 
 
@@ -505,46 +507,101 @@ def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta,
             add_unoccluded(radiance, s_ray[:ns], s_c[:ns], tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns]))
 
 
-def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_pdf: float):
+def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_pdf: float, cells: int):
     """∂sh/∂C summed per (probe, cell) over the cached hits of one trace: (probe (k,), cell (k,),
-    g (k, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir). `ray_probe` maps each camera ray to its probe; `n_pdf`
-    is n p_dir, one number or one per camera ray (guided rays)."""
+    g (k, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir), pairs grouped by probe, each probe's in the order its
+    rays first met them. `ray_probe` maps each camera ray to its probe; `n_pdf` is n p_dir, one number or
+    one per camera ray (guided rays); `cells` the cache's cell count."""
     if not cached:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 9, 3))
     ray = np.concatenate([c[0] for c in cached])
     cell = np.concatenate([c[1] for c in cached])
-    weight = np.concatenate([c[2] for c in cached])
-    weight = np.ascontiguousarray(weight / (n_pdf if np.isscalar(n_pdf) else n_pdf[ray][:, None]))
-    probe, cell, inv, k = _pairs(ray_probe[ray], cell)
-    # Σ Y(ω) w per pair, the basis evaluated inline (pathkernels.project_groups), in ray order
-    out = np.zeros((k, 9, 3))
-    d = np.ascontiguousarray(dirs[ray])
-    _accumulate_projection(inv, d, weight, out)
-    return probe, cell, out
+    weight = np.ascontiguousarray(np.concatenate([c[2] for c in cached]))
+    n_pdf_ray = np.full(1, float(n_pdf)) if np.isscalar(n_pdf) else np.ascontiguousarray(n_pdf, np.float64)
+    probe = np.ascontiguousarray(ray_probe[ray], np.int64)
+    return _group_hits(probe, cell.astype(np.int64), ray, np.ascontiguousarray(dirs), weight, n_pdf_ray,
+                       int(probe.max()) + 1, cells)
 
 
-def _pairs(probe: np.ndarray, cell: np.ndarray):
-    """Distinct (probe, cell) pairs: (probe (k,), cell (k,), index of each input's pair, k)."""
-    uniq, inv = _group(probe.astype(np.int64) * (1 << 40) + cell)
-    return uniq >> 40, uniq & ((1 << 40) - 1), inv, len(uniq)
+@njit(cache=True, inline="always")
+def _by_probe(probe, b):
+    """A stable counting sort of items by probe: (order, start of each probe's run (b + 1,))."""
+    start = np.zeros(b + 1, np.int64)
+    for k in range(probe.shape[0]):
+        start[probe[k] + 1] += 1
+    for p in range(b):
+        start[p + 1] += start[p]
+    order = np.empty(probe.shape[0], np.int64)
+    pos = start[:-1].copy()
+    for k in range(probe.shape[0]):
+        order[pos[probe[k]]] = k
+        pos[probe[k]] += 1
+    return order, start
+
+
+@njit(cache=True, inline="always")
+def _first_pairs(probe, cell, order, start, b, cells, out_probe, out_cell, pair):
+    """Number the distinct (probe, cell) pairs probe by probe, each probe's in the order its items come:
+    pair[i] of item i; a dense cell → pair map, reset after each probe (no hash, no sort). → count"""
+    slot = np.full(cells, -1, np.int64)
+    m = 0
+    for p in range(b):
+        first = m
+        for t in range(start[p], start[p + 1]):
+            i = order[t]
+            c = cell[i]
+            if slot[c] < 0:
+                slot[c] = m
+                out_probe[m] = p
+                out_cell[m] = c
+                m += 1
+            pair[i] = slot[c]
+        for s in range(first, m):
+            slot[out_cell[s]] = -1
+    return m
 
 
 @njit(cache=True, error_model="numpy")
-def _accumulate_projection(pair, dirs, weight, out):
-    for i in range(pair.shape[0]):
-        x, y, z = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+def _group_hits(probe, cell, ray, dirs, weight, n_pdf_ray, b, cells):
+    """Per (probe, cell) pair Σ Y(dir) · weight / n_pdf over the hits, the basis inline
+    (pathkernels.project_groups), summed in hit order."""
+    n = probe.shape[0]
+    order, start = _by_probe(probe, b)
+    out_probe, out_cell, pair = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    m = _first_pairs(probe, cell, order, start, b, cells, out_probe, out_cell, pair)
+    g = np.zeros((m, 9, 3))
+    per_ray = n_pdf_ray.shape[0] > 1
+    for i in range(n):
+        r = ray[i]
+        inv = 1.0 / (n_pdf_ray[r] if per_ray else n_pdf_ray[0])
+        x, y, z = dirs[r, 0], dirs[r, 1], dirs[r, 2]
         basis = (Y00, -Y1 * y, Y1 * z, -Y1 * x, Y2_ABS * x * y, -Y2_ABS * y * z, Y20 * (3.0 * z * z - 1.0),
                  -Y2_ABS * x * z, Y22 * (x * x - y * y))
-        p = pair[i]
+        w0, w1, w2 = weight[i, 0] * inv, weight[i, 1] * inv, weight[i, 2] * inv
+        s = pair[i]
         for j in range(9):
-            for c in range(3):
-                out[p, j, c] += basis[j] * weight[i, c]
+            g[s, j, 0] += basis[j] * w0
+            g[s, j, 1] += basis[j] * w1
+            g[s, j, 2] += basis[j] * w2
+    return out_probe[:m], out_cell[:m], g
 
 
 @njit(cache=True, error_model="numpy")
-def _accumulate_rows(pair, g, out):
-    for i in range(pair.shape[0]):
-        out[pair[i]] += g[i]
+def _merge_pairs(probe, cell, g, b, cells):
+    """Pairs of several traces (rounds traced in separate calls) summed into one per (probe, cell), grouped
+    by probe, each probe's in the order the traces gave them."""
+    n = probe.shape[0]
+    order, start = _by_probe(probe, b)
+    out_probe, out_cell, pair = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    m = _first_pairs(probe, cell, order, start, b, cells, out_probe, out_cell, pair)
+    out = np.zeros((m, 9, 3))
+    for t in range(n):  # in each probe's order, so a pair's terms add in trace order
+        i = order[t]
+        s = pair[i]
+        for j in range(9):
+            for ch in range(3):
+                out[s, j, ch] += g[i, j, ch]
+    return out_probe[:m], out_cell[:m], out
 
 
 def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_matrix: np.ndarray) -> np.ndarray:
@@ -560,10 +617,12 @@ def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_mat
     g = np.concatenate([p[2] for p in parts])
     if len(probe) == 0:
         return out
-    probe, cell, inv, k = _pairs(probe, cell)  # rounds traced in separate calls meet here
-    summed = np.zeros((k, 9, 3))
-    _accumulate_rows(inv, np.ascontiguousarray(g), summed)
-    g = summed / done[probe][:, None, None]
+    # each part's pairs are distinct and grouped by probe; parts over slices of the probes just join,
+    # while rounds of the same probes traced in separate calls (pilot and guided, adaptive) are summed
+    spans = sorted((int(p[0][0]), int(p[0][-1])) for p in parts if len(p[0]))
+    if any(lo <= prev_hi for (_, prev_hi), (lo, _) in zip(spans, spans[1:], strict=False)):
+        probe, cell, g = _merge_pairs(probe, cell, np.ascontiguousarray(g), b, len(cache.mean))
+    g = g / done[probe][:, None, None]
     s = error_matrix @ error_matrix.T / error_matrix.shape[1]  # (9, 9): mean over the normals
     out = _propagated(probe, cell, g, s, cache.cov, b)
     if cache.seed_draws is not None:

@@ -441,7 +441,7 @@ def _trace_rounds(
         from worker.cache import cache_sensitivity
 
         sens.append(cache_sensitivity(dirs, probes[group_probe[ray_group]], cached,
-                                      1.0 / ray_weight if guided else n_pdf))
+                                      1.0 / ray_weight if guided else n_pdf, len(cache.mean)))
     if guided:
         sh += project_groups(dirs, radiance * ray_weight[:, None], q, n)
     else:
