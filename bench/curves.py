@@ -306,7 +306,7 @@ def l2_truncation(ctx, positions: np.ndarray, paths: int = TRUNCATION_PATHS) -> 
                 np.arange(paths, dtype=np.uint64),
                 np.zeros(paths, np.int64),
                 None,
-                1.0,
+                np.ones(1),  # n p_dir: unused without light samples at the probe
                 0,
                 0,
                 quality,

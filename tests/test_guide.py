@@ -15,7 +15,7 @@ from worker.cache import build_cache
 from worker.integrator import BakeContext, trace_probes
 from worker.lighting import LUMINANCE
 from worker.quality import Quality, QualityError
-from worker.sampling import lattice_uniforms, spherical_fibonacci
+from worker.sampling import hash_uniforms, lattice_uniforms, spherical_fibonacci
 from worker.scene import Material, Scene, Sky
 
 HOLE = 0.25
@@ -31,6 +31,10 @@ def test_sampling_draws_each_bin_with_its_probability_and_reports_that_density()
     u = lattice_uniforms(np.array([7, 8], np.uint64), np.zeros(2, np.uint64), 1, n, permute=False).reshape(-1, 2)
     probe = np.repeat(np.arange(2), n)
     dirs, pdf = guide.sample(u, probe, row_cdf, col_cdf)
+    # the integrator's form, the lattice made in place, gives the same bits
+    shifts = hash_uniforms(np.array([7, 8], np.uint64), np.zeros(2, np.uint64), 1, 2)
+    in_place = guide.sample_lattice(shifts, n, np.arange(2), row_cdf, col_cdf)
+    assert np.array_equal(in_place[0], dirs) and np.array_equal(in_place[1], pdf)
     np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1.0, rtol=1e-12)
     bins = guide.guide_bins(dirs, guide.GUIDE_Z, guide.GUIDE_PHI)
     h = acc / acc.sum(axis=1, keepdims=True)
@@ -99,6 +103,24 @@ def test_guided_rounds_agree_with_the_skylight_closed_form_with_less_spread_than
         assert np.all(np.abs(runs.mean(0) - truth) <= 4 * se + 1e-6 * truth[0]), (guiding, runs.mean(0), truth)
     # 0.58 over 64 seeds (the uniform half of the density and the bins straddling the hole's edge bound it)
     assert errors[True] < 0.75 * errors[False], errors
+
+
+def test_guided_rays_beside_the_probes_light_samples_stay_unbiased():
+    """A lit box whose probes sample its lamp: the lamp's light found by guided camera rays keeps the
+    uniform rays' MIS weight (a partition of one with the light samples'), so guided and uniform bakes
+    agree within their spread over seeds."""
+    from test_integrator import closed_box
+
+    ctx = BakeContext.from_scene(closed_box(1.0, 0.5, 0.0, light=(0.3, 40.0)))
+    assert ctx.emitters.direct.any()
+    positions = np.array([[0.0, 0.0, 0.0], [0.5, 0.6, -0.4], [-0.6, -0.7, 0.5]])
+    quality = Quality(rays_per_probe=2048, rounds=16)
+    runs = {g: np.array([irradiance_lum(trace_probes(ctx, positions, np.arange(3), replace(quality, seed=s,
+                                                                                         guiding=g))[0])
+                         for s in range(12)]) for g in (False, True)}
+    diff = runs[True].mean(0) - runs[False].mean(0)
+    se = np.sqrt(runs[True].var(0, ddof=1) / 12 + runs[False].var(0, ddof=1) / 12)
+    assert np.all(np.abs(diff) <= 4.5 * se + 1e-9 * np.abs(runs[False].mean(0))), np.abs(diff / se).max()
 
 
 def test_guided_bits_do_not_depend_on_the_batch_or_the_adaptive_schedule(skylight):

@@ -103,6 +103,7 @@ def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
         sys.path.insert(0, "bench")
         from numba.core.registry import CPUDispatcher
         import worker.pathkernels, worker.sampling, worker.classify, worker.depth, worker.integrator, worker.cache
+        import worker.guide
         from worker import tasks
         from worker.integrator import BakeContext
         from worker.quality import Quality
@@ -112,7 +113,7 @@ def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
         def signatures():
             out = {}
             for module in (worker.pathkernels, worker.sampling, worker.classify, worker.depth, worker.integrator,
-                           worker.cache):
+                           worker.cache, worker.guide):
                 for name, obj in vars(module).items():
                     if isinstance(obj, CPUDispatcher):
                         out[f"{module.__name__}.{name}"] = len(obj.signatures)
@@ -130,7 +131,8 @@ def test_warm_up_loads_every_compiled_kernel_a_cornell_bake_then_uses():
         # and the interior preset's cache stages and gathers (worker.graph runs the same calls)
         from dataclasses import replace
         from worker.cache import build_cache
-        cached = replace(quality, estimator="cache", cache_points_per_probe=256, cache_seed_points_per_probe=64)
+        cached = replace(quality, estimator="cache", cache_points_per_probe=256, cache_seed_points_per_probe=64,
+                         guiding=True)
         valid = np.ones(len(idx), bool)
         tasks.irradiance_batch(ctx, setup.positions, idx, cached, build_cache(ctx, setup.positions, valid, cached))
         after = signatures()

@@ -53,6 +53,7 @@ CACHE_COUNTER_BASE = 1 << 40
 SEED_COUNTER_BASE = CACHE_COUNTER_BASE + (1 << 32)
 #: Hash stream of the cache rays' rotation (the integrator's streams are 1-3, 16+, 2^19+, 2^20+).
 _S_CACHE_ROTATION = 7
+_UNIT = np.ones(1)  # n p_dir of a cache point's first ray (no light samples at a cache point to weigh it against)
 #: Cell indices per axis are kept in 18 bits around the grid's origin (with the normal bins: 59 bits).
 _AXIS_BITS = 18
 #: Normals are binned on an R×R octahedral tile (about 40° a bin at 6): a cell on a curved surface
@@ -392,11 +393,11 @@ def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality,
         pmf, row = np.zeros((1, 1)), np.zeros(total, np.int64)
         scratch = np.zeros((total, 3))  # what the probe would see straight away: not part of the cache
         state = _gather(ctx, tables, np.arange(total, dtype=np.int64), d32, np.ones((total, 3)), np.zeros(total),
-                        tracer.intersect_prepared(o32, d32), True, pmf, row, 1.0, 0, 0, scratch)
+                        tracer.intersect_prepared(o32, d32), True, pmf, row, _UNIT, 0, 0, scratch)
         ray, point, shade_n = state[0], state[1], state[2]
         radiance = np.zeros((total, 3))
         ended = [] if seed is not None else None
-        _continue_paths(ctx, tables, state, radiance, ray_key, ray_counter, pmf, row, 1.0, 0, 0, quality,
+        _continue_paths(ctx, tables, state, radiance, ray_key, ray_counter, pmf, row, _UNIT, 0, 0, quality,
                         first_albedo=np.ones((len(ray), 3)), first_shade=tables["shade_no_delta"],
                         end_cache=seed, ended=ended)
         keys_out.append(grid.keys(point, shade_n))

@@ -11,7 +11,8 @@ rounds draw directions from the piecewise-constant density
     p(ω) = (B / 4π) · (α / B + (1 − α) · h_b / Σ h)       (b the bin of ω, B bins, α = GUIDE_UNIFORM)
 
 by inverting its marginal (rows of z) and conditional (φ within a row) on a randomised rank-1 lattice,
-so the rounds stay stratified, and each ray is weighted by 1 / (n p(ω)). The uniform share α bounds
+so the rounds stay stratified, and each ray is weighted by 1 / (n p(ω)); where the probe also samples
+its emitters or the sky, both sides of the balance heuristic use this p (`density`). The uniform share α bounds
 every weight by 1/α times a uniform ray's, so a bin the pilot missed costs at most that factor in
 variance, never bias. Each round is unbiased given the pilot (which only the probe's own earlier rounds
 decide), so the rounds' spread remains the error estimate, and a probe's bits depend on itself alone.
@@ -21,6 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from worker.sampling import lattice_point
 
 GUIDE_Z = 8
 GUIDE_PHI = 16
@@ -37,17 +40,31 @@ def pilot_rounds(traced_rounds: int) -> int:
     return p if p >= 1 and traced_rounds - p >= 2 else 0
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _bin(x, y, z, nz, nphi):
+    """(row, column) of a unit direction on the nz × nphi equal-area map."""
+    iz = min(max(int((1.0 - z) * 0.5 * nz), 0), nz - 1)
+    phi = np.arctan2(y, x) / (2.0 * np.pi)
+    if phi < 0.0:
+        phi += 1.0
+    return iz, min(max(int(phi * nphi), 0), nphi - 1)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _bin_density(g, iz, ip, row_cdf, col_cdf):
+    """Probe g's guided solid-angle density in bin (iz, ip)."""
+    nz, nphi = col_cdf.shape[1], col_cdf.shape[2]
+    p_row = row_cdf[g, iz] - (row_cdf[g, iz - 1] if iz > 0 else 0.0)
+    p_col = col_cdf[g, iz, ip] - (col_cdf[g, iz, ip - 1] if ip > 0 else 0.0)
+    return p_row * p_col * (nz * nphi) / (4.0 * np.pi)
+
+
 @njit(cache=True, error_model="numpy")
 def guide_bins(dirs, nz, nphi):
     """The equal-area bin (of nz × nphi) of each unit direction (N, 3) → int64 (N,)."""
     out = np.empty(dirs.shape[0], np.int64)
     for i in range(dirs.shape[0]):
-        z = dirs[i, 2]
-        iz = min(max(int((1.0 - z) * 0.5 * nz), 0), nz - 1)
-        phi = np.arctan2(dirs[i, 1], dirs[i, 0]) / (2.0 * np.pi)
-        if phi < 0.0:
-            phi += 1.0
-        ip = min(max(int(phi * nphi), 0), nphi - 1)
+        iz, ip = _bin(dirs[i, 0], dirs[i, 1], dirs[i, 2], nz, nphi)
         out[i] = iz * nphi + ip
     return out
 
@@ -72,34 +89,78 @@ def build(acc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return row_cdf, col_cdf
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _invert(u0, u1, g, row_cdf, col_cdf):
+    """Direction and solid-angle density of uniforms (u0, u1) through probe g's guide: the row by u0 on
+    the marginal, the bin by u1 on its row, each remapped to place the point inside its bin (the
+    inversion keeps a stratified u stratified)."""
+    nz, nphi = col_cdf.shape[1], col_cdf.shape[2]
+    iz = 0
+    while iz < nz - 1 and u0 >= row_cdf[g, iz]:
+        iz += 1
+    lo = row_cdf[g, iz - 1] if iz > 0 else 0.0
+    p_row = row_cdf[g, iz] - lo
+    f0 = min(max((u0 - lo) / p_row, 0.0), 1.0)
+    ip = 0
+    while ip < nphi - 1 and u1 >= col_cdf[g, iz, ip]:
+        ip += 1
+    lo1 = col_cdf[g, iz, ip - 1] if ip > 0 else 0.0
+    p_col = col_cdf[g, iz, ip] - lo1
+    f1 = min(max((u1 - lo1) / p_col, 0.0), 1.0)
+    z = 1.0 - 2.0 * (iz + f0) / nz
+    phi = 2.0 * np.pi * (ip + f1) / nphi
+    s = np.sqrt(max(0.0, 1.0 - z * z))
+    return s * np.cos(phi), s * np.sin(phi), z, p_row * p_col * (nz * nphi) / (4.0 * np.pi)
+
+
 @njit(cache=True, error_model="numpy")
 def sample(u, probe, row_cdf, col_cdf):
     """Directions (N, 3) and solid-angle densities (N,) for uniforms u (N, 2), ray i drawn from the guide of
-    probe[i]: the row by u0 on the marginal, the bin by u1 on its row, each remapped to place the point
-    inside its bin (the inversion keeps a stratified u stratified)."""
-    n, nz, nphi = u.shape[0], col_cdf.shape[1], col_cdf.shape[2]
+    probe[i]."""
+    n = u.shape[0]
     dirs = np.empty((n, 3))
     pdf = np.empty(n)
     for i in range(n):
-        g = probe[i]
-        u0, u1 = u[i, 0], u[i, 1]
-        iz = 0
-        while iz < nz - 1 and u0 >= row_cdf[g, iz]:
-            iz += 1
-        lo = row_cdf[g, iz - 1] if iz > 0 else 0.0
-        p_row = row_cdf[g, iz] - lo
-        f0 = min(max((u0 - lo) / p_row, 0.0), 1.0)
-        ip = 0
-        while ip < nphi - 1 and u1 >= col_cdf[g, iz, ip]:
-            ip += 1
-        lo1 = col_cdf[g, iz, ip - 1] if ip > 0 else 0.0
-        p_col = col_cdf[g, iz, ip] - lo1
-        f1 = min(max((u1 - lo1) / p_col, 0.0), 1.0)
-        z = 1.0 - 2.0 * (iz + f0) / nz
-        phi = 2.0 * np.pi * (ip + f1) / nphi
-        s = np.sqrt(max(0.0, 1.0 - z * z))
-        dirs[i, 0] = s * np.cos(phi)
-        dirs[i, 1] = s * np.sin(phi)
-        dirs[i, 2] = z
-        pdf[i] = p_row * p_col * (nz * nphi) / (4.0 * np.pi)
+        dirs[i, 0], dirs[i, 1], dirs[i, 2], pdf[i] = _invert(u[i, 0], u[i, 1], probe[i], row_cdf, col_cdf)
     return dirs, pdf
+
+
+@njit(cache=True, error_model="numpy")
+def sample_lattice(shifts, n, group_probe, row_cdf, col_cdf):
+    """`sample` of n rays a group on the randomised rank-1 lattice of `sampling.lattice_uniforms` (shifts
+    (q, 2)), generated in place: (q·n, 3) directions and (q·n,) densities, group-major."""
+    q = shifts.shape[0]
+    dirs = np.empty((q * n, 3))
+    pdf = np.empty(q * n)
+    for g in range(q):
+        for k in range(n):
+            u0, u1 = lattice_point(k, n, shifts[g, 0], shifts[g, 1])
+            i = g * n + k
+            dirs[i, 0], dirs[i, 1], dirs[i, 2], pdf[i] = _invert(u0, u1, group_probe[g], row_cdf, col_cdf)
+    return dirs, pdf
+
+
+@njit(cache=True, error_model="numpy")
+def density(probe, dirs, row_cdf, col_cdf):
+    """The solid-angle density (N,) that `sample` draws direction i (N, 3) with for probe[i]: what the
+    probe's sky samples weigh themselves against (the balance heuristic)."""
+    nz, nphi = col_cdf.shape[1], col_cdf.shape[2]
+    out = np.empty(dirs.shape[0])
+    for i in range(dirs.shape[0]):
+        iz, ip = _bin(dirs[i, 0], dirs[i, 1], dirs[i, 2], nz, nphi)
+        out[i] = _bin_density(probe[i], iz, ip, row_cdf, col_cdf)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def reweigh_light_samples(value, index, dirs, mp_light, n_pdf, n, m, group_probe, row_cdf, col_cdf):
+    """value[i] = Le / (n_pdf + m p_light) of the probe's light samples `index` (grouped m a (probe, round)
+    group) becomes Le / (n p_guided(dir) + m p_light): the balance heuristic against guided camera rays."""
+    nz, nphi = col_cdf.shape[1], col_cdf.shape[2]
+    for t in range(index.shape[0]):
+        i = index[t]
+        iz, ip = _bin(dirs[i, 0], dirs[i, 1], dirs[i, 2], nz, nphi)
+        n_p = n * _bin_density(group_probe[i // m], iz, ip, row_cdf, col_cdf)
+        scale = (n_pdf + mp_light[i]) / (n_p + mp_light[i])
+        for c in range(3):
+            value[i, c] *= scale

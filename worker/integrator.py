@@ -104,14 +104,15 @@ class _Guide:
         self.row_cdf = self.col_cdf = None
 
     @classmethod
-    def start(cls, ctx, quality: Quality, count: int):
-        """A guide for `count` probes, or None where `quality.guiding` is off, the rounds are too few, or
-        the probe samples lights or the sky itself (its camera rays' MIS weights assume uniform rays)."""
+    def start(cls, quality: Quality, count: int):
+        """A guide for `count` probes, or None where `quality.guiding` is off or the rounds are too few.
+        Where the probe also samples emitters or the sky, the MIS weights stay the balance heuristic of
+        uniform camera rays: any weights that sum to one over the techniques keep the sum unbiased, and
+        only the camera estimate's own density (1 / (n p(ω)) a guided ray) must be the true one."""
         from worker.guide import pilot_rounds
 
         pilot = pilot_rounds(quality.traced_rounds) if quality.guiding else 0
-        probe_samples = ctx.emitters.direct.any() or (ctx.sky_dist is not None and ctx.sky_direct)
-        return cls(pilot, count) if pilot and not probe_samples else None
+        return cls(pilot, count) if pilot else None
 
     def add(self, probe, dirs, luminance):
         from worker import guide as guiding
@@ -268,7 +269,7 @@ def trace_probes(
     n = max(1, quality.rays_per_probe // total_rounds)
     rounds_sh = np.zeros((b, total_rounds, 9, 3))
     done = np.zeros(b, dtype=np.int64)
-    guide = _Guide.start(ctx, quality, b)
+    guide = _Guide.start(quality, b)
 
     def trace(sel, rounds):
         # a call traces pilot rounds or guided ones, never both: the guide is built between them
@@ -397,13 +398,18 @@ def _trace_rounds(
         # a randomised lattice per (probe, round) through the probe's guided density
         from worker import guide as guiding
 
-        u = lattice_uniforms(group_key, group_round, _S_GUIDE, n, permute=False).reshape(-1, 2)
-        dirs, pdf = guiding.sample(u, probes[group_probe][ray_group], guide.row_cdf, guide.col_cdf)
-        ray_weight = 1.0 / (n * pdf)
+        shifts = hash_uniforms(group_key, group_round, _S_GUIDE, 2)  # `lattice_uniforms`' shifts
+        dirs, pdf = guiding.sample_lattice(shifts, n, probes[group_probe], guide.row_cdf, guide.col_cdf)
+        ray_n_pdf = n * pdf  # n · p_dir of each ray
+        ray_weight = 1.0 / ray_n_pdf
     else:
         # Camera rays: a spherical Fibonacci set under one random rotation per (probe, round).
         rot = random_rotation(hash_uniforms(group_key, group_round, _S_ROTATION, 3))  # (q, 3, 3)
         dirs = np.matmul(spherical_fibonacci(n), rot.transpose(0, 2, 1)).reshape(-1, 3)  # 7× einsum's speed
+        ray_n_pdf = np.full(1, n_pdf)  # one for every ray
+    # what the probe's sky samples weigh themselves against: n p_dir of (group, direction)
+    camera = (lambda group, d: n * guiding.density(probes[group_probe[group]], d, guide.row_cdf, guide.col_cdf)) \
+        if guided else (lambda group, d: n_pdf)
 
     probe_pmf = None
     pmf_row = np.zeros(b, np.int64)  # which row of probe_pmf each probe samples its emitters from
@@ -430,7 +436,7 @@ def _trace_rounds(
         ray_counter,
         pmf_row[group_probe][ray_group],
         probe_pmf,
-        n_pdf,
+        ray_n_pdf,
         m,
         m_sky,
         quality,
@@ -441,7 +447,7 @@ def _trace_rounds(
         from worker.cache import cache_sensitivity
 
         sens.append(cache_sensitivity(dirs, probes[group_probe[ray_group]], cached,
-                                      1.0 / ray_weight if guided else n_pdf, len(cache.mean)))
+                                      ray_n_pdf if guided else n_pdf, len(cache.mean)))
     if guided:
         sh += project_groups(dirs, radiance * ray_weight[:, None], q, n)
     else:
@@ -451,17 +457,21 @@ def _trace_rounds(
 
     if m:
         sh += _probe_light_samples(
-            ctx, positions, group_probe, pmf_row[group_probe], group_round, group_key, probe_pmf, n_pdf, m
+            ctx, positions, group_probe, pmf_row[group_probe], group_round, group_key, probe_pmf, n_pdf, m,
+            (guide, probes[group_probe], n) if guided else None,
         )
     if m_sky:
-        sh += _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, n_pdf, m_sky)
+        sh += _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, camera, m_sky)
     if ctx.punctual.direct.any() or ctx.directional.direct.any():
         sh += _probe_punctual(ctx, positions, group_probe, group_round, group_key)
     return sh.reshape(b, r, 9, 3)
 
 
-def _probe_light_samples(ctx, positions, group_probe, group_row, group_round, group_key, probe_pmf, n_pdf, m):
-    """The light-sampling technique at the probe: m emitter samples per (probe, round) group. → (q, 9, 3)"""
+def _probe_light_samples(ctx, positions, group_probe, group_row, group_round, group_key, probe_pmf, n_pdf, m,
+                         guided=None):
+    """The light-sampling technique at the probe: m emitter samples per (probe, round) group. → (q, 9, 3)
+    `guided` = (guide, its probe of each group, n): the balance heuristic weighs the samples against the
+    guided camera rays' n p_dir instead of the uniform `n_pdf`."""
     em, tracer = ctx.emitters, ctx.tracer
     q = len(group_probe)
     shifts = hash_uniforms(group_key, group_round, _S_PROBE_LIGHT, 2)
@@ -471,14 +481,21 @@ def _probe_light_samples(ctx, positions, group_probe, group_row, group_round, gr
     s_index = np.empty(q * m, np.int64)
     value = np.empty((q * m, 3))
     dirs = np.empty((q * m, 3))
+    mp_light = np.empty(q * m)
     v = ctx.kernel_tables["shade"]
     ns = probe_light_rays(
         positions, group_probe, group_row, shifts, m, discrete_cdf(probe_pmf), probe_pmf, em.radiance, em.area,
         em.normal, em.double_sided, v[5], v[6], v[7], n_pdf, tracer.shift, tracer.shadow_shorten,
-        s_o, s_d, s_t, s_index, value, dirs,
+        s_o, s_d, s_t, s_index, value, dirs, mp_light,
     )  # fmt: skip
     occluded = tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns])
     value[s_index[:ns][occluded]] = 0.0
+    if guided is not None and ns:
+        from worker.guide import reweigh_light_samples
+
+        guide, group_probe_of_guide, n = guided
+        reweigh_light_samples(value, s_index[:ns], dirs, mp_light, n_pdf, n, m, group_probe_of_guide, guide.row_cdf,
+                              guide.col_cdf)
     # Samples are grouped (q, m): a reshape and sum projects them, no scatter needed.
     return project_groups(dirs, value, q, m)
 
@@ -518,16 +535,16 @@ def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
     return out
 
 
-def _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, n_pdf, m_sky):
+def _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, camera, m_sky):
     """The sky-sampling technique at the probe (equirect skies): m_sky directions per (probe, round)
     group from the sky's luminance table on a randomised lattice, balance-weighted against the camera
-    rays that escape. → (q, 9, 3)"""
+    rays that escape (`camera(group, dirs)`: their n p_dir). → (q, 9, 3)"""
     q = len(group_probe)
     u = lattice_uniforms(group_key, group_round, _S_PROBE_SKY, m_sky, permute=False).reshape(-1, 2)
     w, p_sky = sample_sky(ctx.sky_dist, u)
     origin = positions[np.repeat(group_probe, m_sky)]
     escaped = ~ctx.tracer.occluded(origin, w, np.inf)
-    value = ctx.sky(w) * (escaped / (n_pdf + m_sky * p_sky))[:, None]
+    value = ctx.sky(w) * (escaped / (camera(np.repeat(np.arange(q), m_sky), w) + m_sky * p_sky))[:, None]
     return project_groups(np.ascontiguousarray(w), np.ascontiguousarray(value), q, m_sky)
 
 
@@ -555,8 +572,8 @@ def _vertex_sky_samples(
 def _trace_paths(ctx, origins, dirs, ray_key, ray_counter, ray_row, probe_pmf, n_pdf, m, m_sky, quality,
                  cache=None, cached=None):
     """Radiance (N, 3) arriving along each camera ray, direct emission MIS-weighted against the probe's
-    light samples (m per n camera rays; n_pdf = n · p_dir). The per-ray work of each bounce runs in
-    `worker.pathkernels`; this loop owns the wavefront and the embree calls. With a surface `cache`,
+    light samples (m per n camera rays; n_pdf = n · p_dir, (1,) for all rays or (N,) one a ray). The
+    per-ray work of each bounce runs in `worker.pathkernels`; this loop owns the wavefront and the embree calls. With a surface `cache`,
     first vertices in its cells end there (`worker.cache.final_gather`, which appends to `cached`)."""
     tracer = ctx.tracer
     total = origins.shape[0]
@@ -668,7 +685,8 @@ def _gather(ctx, tables, ray, d32, beta, pdf, hits, first, pmf, ray_row, n_pdf, 
             # The sky is also light-sampled (at the probe, and at every vertex): balance heuristic.
             p_sky = sky_pdf(ctx.sky_dist, wo)
             if first:
-                value *= (n_pdf / (n_pdf + m_sky * p_sky))[:, None]
+                n_p = n_pdf[ray[miss]] if len(n_pdf) > 1 else n_pdf[0]  # one a ray where guided
+                value *= (n_p / (n_p + m_sky * p_sky))[:, None]
             else:
                 value *= (pdf[miss] / (pdf[miss] + p_sky))[:, None]
         # Each ray is here once, so this fancy-indexed add does not drop repeats.

@@ -208,7 +208,8 @@ def gather_hits(
                 weight = 1.0
                 if m > 0:
                     p_light = probe_pmf[ray_row[r], j] * t * t / (em_area[j] * abs(cos_in))
-                    weight = n_pdf / (n_pdf + m * p_light)
+                    n_p = n_pdf[r] if n_pdf.shape[0] > 1 else n_pdf[0]  # one a ray where guided
+                    weight = n_p / (n_p + m * p_light)
             else:
                 p_light = em_pmf[j] * t * t / (em_area[j] * abs(cos_in))
                 weight = c_pdf[i] / (c_pdf[i] + p_light)
@@ -231,14 +232,15 @@ def gather_hits(
 @njit(cache=True, error_model="numpy")
 def probe_light_rays(
     positions, group_probe, group_row, shifts, m, probe_cdf, probe_pmf, em_radiance, em_area, em_normal, em_double,
-    em_v0, em_e1, em_e2, n_pdf, shift, shorten, s_o, s_d, s_t, s_index, value, dirs,
+    em_v0, em_e1, em_e2, n_pdf, shift, shorten, s_o, s_d, s_t, s_index, value, dirs, mp_light,
 ):  # fmt: skip
     """The probe's light samples: m per (probe, round) group q, on a randomised Fibonacci lattice
     (point k = (k/m, frac(kφ)) + shifts[q], as `sampling.lattice_uniforms` without permutation); the
     first coordinate picks the emitter from the probe's table and, remapped, the point on it.
 
-    Fills dirs (q·m, 3) and value (q·m, 3) = Le / (n p_dir + m p_light) for valid samples (0 for the
-    rest), and the shadow rays of the valid ones (s_index: their sample index). Returns their count.
+    Fills dirs (q·m, 3), value (q·m, 3) = Le / (n p_dir + m p_light) and mp_light (q·m,) = m p_light for
+    valid samples (0 for the rest), and the shadow rays of the valid ones (s_index: their sample index).
+    Returns their count.
     """
     q = group_probe.shape[0]
     n_em = probe_cdf.shape[1]
@@ -252,6 +254,7 @@ def probe_light_rays(
             i = g * m + k
             dirs[i, 0], dirs[i, 1], dirs[i, 2] = 0.0, 0.0, 1.0
             value[i, 0], value[i, 1], value[i, 2] = 0.0, 0.0, 0.0
+            mp_light[i] = 0.0
             if total <= 0:
                 continue
             u0, u1 = lattice_point(k, m, shifts[g, 0], shifts[g, 1])
@@ -272,6 +275,7 @@ def probe_light_rays(
             if not p_light > 0:
                 continue
             dirs[i, 0], dirs[i, 1], dirs[i, 2] = wx, wy, wz
+            mp_light[i] = m * p_light
             inv = 1.0 / (n_pdf + m * p_light)
             value[i, 0] = em_radiance[j, 0] * inv
             value[i, 1] = em_radiance[j, 1] * inv

@@ -52,7 +52,7 @@ class Quality:
     cache_seed_points_per_probe: points of the seed cache (full paths, traced first) on which the cache's
     own paths end at their second vertex; 0 builds the cache from full paths in one pass.
     guiding: the first quarter of the rounds learns where each probe's light comes from and the rest draw
-    their camera rays there (`worker.guide`); off where the probe samples emitters or an equirect sky.
+    their camera rays there (`worker.guide`).
     """
 
     rays_per_probe: int = 4096

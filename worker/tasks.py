@@ -191,18 +191,18 @@ def warm_up_steps():
     yield "irradiance"
     depth_batch(ctx, setup.positions, indices, setup.depth_max, quality)
     yield "depth"
-    # the surface cache's kernels (`interior`), built and gathered on a seed as its stages do
+    # the surface cache's kernels (`interior`), built and gathered on a seed as its stages do, guided
     from worker.cache import build_cache
 
-    cached = replace(quality, estimator="cache", cache_points_per_probe=1024, cache_seed_points_per_probe=256)
+    cached = replace(quality, estimator="cache", cache_points_per_probe=1024, cache_seed_points_per_probe=256,
+                     guiding=True)
     cache = build_cache(ctx, setup.positions, np.ones(4, bool), cached)
     irradiance_batch(ctx, setup.positions, indices, cached, cache)
-    # and the guided camera rays' kernels (the box's lamp turns guiding off, so called directly)
+    # the guide's density at sky samples (an equirect sky's, which the box has not)
     from worker import guide
 
     row_cdf, col_cdf = guide.build(np.ones((1, guide.GUIDE_BINS)))
-    dirs, _ = guide.sample(np.full((1, 2), 0.5), np.zeros(1, np.int64), row_cdf, col_cdf)
-    guide.guide_bins(dirs, guide.GUIDE_Z, guide.GUIDE_PHI)
+    guide.density(np.zeros(1, np.int64), np.array([[0.0, 0.0, 1.0]]), row_cdf, col_cdf)
     yield "cache"
 
 
