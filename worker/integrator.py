@@ -106,9 +106,8 @@ class _Guide:
     @classmethod
     def start(cls, quality: Quality, count: int):
         """A guide for `count` probes, or None where `quality.guiding` is off or the rounds are too few.
-        Where the probe also samples emitters or the sky, the MIS weights stay the balance heuristic of
-        uniform camera rays: any weights that sum to one over the techniques keep the sum unbiased, and
-        only the camera estimate's own density (1 / (n p(ω)) a guided ray) must be the true one."""
+        Where the probe also samples emitters or the sky, the balance heuristic of the guided rounds
+        takes each guided ray's n p(ω) on both sides (`_trace_rounds`)."""
         from worker.guide import pilot_rounds
 
         pilot = pilot_rounds(quality.traced_rounds) if quality.guiding else 0
