@@ -3,7 +3,7 @@ rest sample there.
 
 A probe in an aisle or gallery sees a few bright openings or sunlit patches among dim walls; uniform
 directions spend most rays on the walls, and the few that find the openings carry the variance
-(docs/estimators.md, "Where the variance is"). So the first `pilot_rounds(quality)` rounds are traced
+(docs/estimators.md, "Where the variance is"). So the first `pilot_rounds(traced_rounds)` rounds are traced
 as before, and the luminance their rays bring in is binned per probe on an equal-area map of the
 sphere (cylindrical: z = 1 − 2u, φ = 2πv, GUIDE_Z × GUIDE_PHI cells of equal solid angle). The later
 rounds draw directions from the piecewise-constant density
@@ -12,8 +12,8 @@ rounds draw directions from the piecewise-constant density
 
 by inverting its marginal (rows of z) and conditional (φ within a row) on a randomised rank-1 lattice,
 so the rounds stay stratified, and each ray is weighted by 1 / (n p(ω)); where the probe also samples
-its emitters or the sky, both sides of the balance heuristic use this p (`density`). The uniform share α bounds
-every weight by 1/α times a uniform ray's, so a bin the pilot missed costs at most that factor in
+its emitters or the sky, both sides of the balance heuristic use this p (`reweigh_light_samples`,
+`density`). The uniform share α bounds every weight by 1/α times a uniform ray's, so a bin the pilot missed costs at most that factor in
 variance, never bias. Each round is unbiased given the pilot (which only the probe's own earlier rounds
 decide), so the rounds' spread remains the error estimate, and a probe's bits depend on itself alone.
 """
