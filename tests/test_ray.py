@@ -123,7 +123,8 @@ def test_cancel_on_ray_kills_running_actors_and_cleans_the_store(ray_executor, t
 
 
 @pytest.mark.parametrize("overrides", [{}, {"estimator": "cache", "cache_points_per_probe": 64,
-                                           "cache_seed_points_per_probe": 32}], ids=["path", "seeded-cache"])
+                                           "cache_seed_points_per_probe": 32, "guiding": True}],
+                         ids=["path", "seeded-cache-guided"])
 def test_a_real_cornell_bake_on_ray_equals_the_local_pool_byte_for_byte(ray_executor, tmp_path, overrides):
     # the seeded cache's stages pass the seed to every cache batch and the cache to every irradiance batch
     from lightprobes.layout import grid
