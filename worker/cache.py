@@ -508,17 +508,17 @@ def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta,
             add_unoccluded(radiance, s_ray[:ns], s_c[:ns], tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns]))
 
 
-def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_pdf: float, cells: int):
+def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_pdf: np.ndarray, cells: int):
     """∂sh/∂C summed per (probe, cell) over the cached hits of one trace: (probe (k,), cell (k,),
     g (k, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir), pairs grouped by probe, each probe's in the order its
-    rays first met them. `ray_probe` maps each camera ray to its probe; `n_pdf` is n p_dir, one number or
-    one per camera ray (guided rays); `cells` the cache's cell count."""
+    rays first met them. `ray_probe` maps each camera ray to its probe; `n_pdf` is n p_dir, (1,) for every
+    ray or (N,) one a ray (guided rays), as the path kernels take it; `cells` the cache's cell count."""
     if not cached:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 9, 3))
     ray = np.concatenate([c[0] for c in cached])
     cell = np.concatenate([c[1] for c in cached])
     weight = np.ascontiguousarray(np.concatenate([c[2] for c in cached]))
-    n_pdf_ray = np.full(1, float(n_pdf)) if np.isscalar(n_pdf) else np.ascontiguousarray(n_pdf, np.float64)
+    n_pdf_ray = np.ascontiguousarray(np.atleast_1d(n_pdf), np.float64)
     probe = np.ascontiguousarray(ray_probe[ray], np.int64)
     return _group_hits(probe, cell.astype(np.int64), ray, np.ascontiguousarray(dirs), weight, n_pdf_ray,
                        int(probe.max()) + 1, cells)

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lightprobes.sh import A_HAT, sh_basis
+from worker import guide as guiding
 from worker.lighting import (
     LUMINANCE,
     DirectionalLights,
@@ -97,8 +98,6 @@ class _Guide:
     luminance per probe (by index into the call's probes), then the densities drawn from."""
 
     def __init__(self, pilot: int, count: int):
-        from worker import guide as guiding
-
         self.pilot = pilot
         self.acc = np.zeros((count, guiding.GUIDE_BINS))
         self.row_cdf = self.col_cdf = None
@@ -108,20 +107,14 @@ class _Guide:
         """A guide for `count` probes, or None where `quality.guiding` is off or the rounds are too few.
         Where the probe also samples emitters or the sky, the balance heuristic of the guided rounds
         takes each guided ray's n p(ω) on both sides (`_trace_rounds`)."""
-        from worker.guide import pilot_rounds
-
-        pilot = pilot_rounds(quality.traced_rounds) if quality.guiding else 0
+        pilot = guiding.pilot_rounds(quality.traced_rounds) if quality.guiding else 0
         return cls(pilot, count) if pilot else None
 
     def add(self, probe, dirs, luminance):
-        from worker import guide as guiding
-
         guiding.accumulate(self.acc, probe, dirs, luminance)
 
     def ready(self):
         if self.row_cdf is None:
-            from worker import guide as guiding
-
             self.row_cdf, self.col_cdf = guiding.build(self.acc)
 
 
@@ -393,22 +386,18 @@ def _trace_rounds(
     ray_counter = (group_round[ray_group] * n + np.tile(np.arange(n), q)).astype(np.uint64)
     n_pdf = n / (4.0 * np.pi)  # n · p_dir
     guided = guide is not None and rounds[0] >= guide.pilot
+    # the guide's probe of each group, for the guided rays and the probe's light and sky samples
+    guided_by = (guide, probes[group_probe], n) if guided else None
     if guided:
         # a randomised lattice per (probe, round) through the probe's guided density
-        from worker import guide as guiding
-
         shifts = hash_uniforms(group_key, group_round, _S_GUIDE, 2)  # `lattice_uniforms`' shifts
         dirs, pdf = guiding.sample_lattice(shifts, n, probes[group_probe], guide.row_cdf, guide.col_cdf)
         ray_n_pdf = n * pdf  # n · p_dir of each ray
-        ray_weight = 1.0 / ray_n_pdf
     else:
         # Camera rays: a spherical Fibonacci set under one random rotation per (probe, round).
         rot = random_rotation(hash_uniforms(group_key, group_round, _S_ROTATION, 3))  # (q, 3, 3)
         dirs = np.matmul(spherical_fibonacci(n), rot.transpose(0, 2, 1)).reshape(-1, 3)  # 7× einsum's speed
         ray_n_pdf = np.full(1, n_pdf)  # one for every ray
-    # what the probe's sky samples weigh themselves against: n p_dir of (group, direction)
-    camera = (lambda group, d: n * guiding.density(probes[group_probe[group]], d, guide.row_cdf, guide.col_cdf)) \
-        if guided else (lambda group, d: n_pdf)
 
     probe_pmf = None
     pmf_row = np.zeros(b, np.int64)  # which row of probe_pmf each probe samples its emitters from
@@ -442,25 +431,24 @@ def _trace_rounds(
         cache,
         cached,
     )  # (q·n, 3)
+    ray_probe = probes[group_probe][ray_group] if cache is not None or guide is not None else None
     if cache is not None:
         from worker.cache import cache_sensitivity
 
-        sens.append(cache_sensitivity(dirs, probes[group_probe[ray_group]], cached,
-                                      ray_n_pdf if guided else n_pdf, len(cache.mean)))
+        sens.append(cache_sensitivity(dirs, ray_probe, cached, ray_n_pdf, len(cache.mean)))
     if guided:
-        sh += project_groups(dirs, radiance * ray_weight[:, None], q, n)
+        sh += project_groups(dirs, radiance * (1.0 / ray_n_pdf)[:, None], q, n)
     else:
         sh += project_groups(dirs, radiance, q, n) / n_pdf
         if guide is not None:
-            guide.add(probes[group_probe][ray_group], dirs, radiance @ LUMINANCE)
+            guide.add(ray_probe, dirs, radiance @ LUMINANCE)
 
     if m:
         sh += _probe_light_samples(
-            ctx, positions, group_probe, pmf_row[group_probe], group_round, group_key, probe_pmf, n_pdf, m,
-            (guide, probes[group_probe], n) if guided else None,
+            ctx, positions, group_probe, pmf_row[group_probe], group_round, group_key, probe_pmf, n_pdf, m, guided_by
         )
     if m_sky:
-        sh += _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, camera, m_sky)
+        sh += _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, n_pdf, m_sky, guided_by)
     if ctx.punctual.direct.any() or ctx.directional.direct.any():
         sh += _probe_punctual(ctx, positions, group_probe, group_round, group_key)
     return sh.reshape(b, r, 9, 3)
@@ -490,11 +478,9 @@ def _probe_light_samples(ctx, positions, group_probe, group_row, group_round, gr
     occluded = tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns])
     value[s_index[:ns][occluded]] = 0.0
     if guided is not None and ns:
-        from worker.guide import reweigh_light_samples
-
-        guide, group_probe_of_guide, n = guided
-        reweigh_light_samples(value, s_index[:ns], dirs, mp_light, n_pdf, n, m, group_probe_of_guide, guide.row_cdf,
-                              guide.col_cdf)
+        guide, guide_probe, n = guided
+        guiding.reweigh_light_samples(value, s_index[:ns], dirs, mp_light, n_pdf, n, m, guide_probe, guide.row_cdf,
+                                      guide.col_cdf)
     # Samples are grouped (q, m): a reshape and sum projects them, no scatter needed.
     return project_groups(dirs, value, q, m)
 
@@ -534,16 +520,19 @@ def _probe_punctual(ctx, positions, group_probe, group_round, group_key):
     return out
 
 
-def _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, camera, m_sky):
+def _probe_sky_samples(ctx, positions, group_probe, group_round, group_key, n_pdf, m_sky, guided=None):
     """The sky-sampling technique at the probe (equirect skies): m_sky directions per (probe, round)
     group from the sky's luminance table on a randomised lattice, balance-weighted against the camera
-    rays that escape (`camera(group, dirs)`: their n p_dir). → (q, 9, 3)"""
+    rays that escape (n_pdf = their n p_dir; `guided` as `_probe_light_samples` takes it). → (q, 9, 3)"""
     q = len(group_probe)
     u = lattice_uniforms(group_key, group_round, _S_PROBE_SKY, m_sky, permute=False).reshape(-1, 2)
     w, p_sky = sample_sky(ctx.sky_dist, u)
     origin = positions[np.repeat(group_probe, m_sky)]
     escaped = ~ctx.tracer.occluded(origin, w, np.inf)
-    value = ctx.sky(w) * (escaped / (camera(np.repeat(np.arange(q), m_sky), w) + m_sky * p_sky))[:, None]
+    if guided is not None:
+        guide, guide_probe, n = guided
+        n_pdf = n * guiding.density(np.repeat(guide_probe, m_sky), w, guide.row_cdf, guide.col_cdf)
+    value = ctx.sky(w) * (escaped / (n_pdf + m_sky * p_sky))[:, None]
     return project_groups(np.ascontiguousarray(w), np.ascontiguousarray(value), q, m_sky)
 
 
