@@ -253,7 +253,7 @@ def test_cell_moments_and_lookup_match_a_plain_reduction_and_survive_pickling():
     assert (want >= 0).any() and (want < 0).any()
     assert np.array_equal(cache.find(queries, qn), want)
     again = pickle.loads(pickle.dumps(cache))  # the lookup table is not carried, and is rebuilt
-    assert "_table" not in again.__dict__ and np.array_equal(again.find(queries, qn), want)
+    assert not any(k.startswith("_") for k in again.__dict__) and np.array_equal(again.find(queries, qn), want)
 
 
 def test_error_propagation_matches_its_written_out_sums():
@@ -274,7 +274,7 @@ def test_error_propagation_matches_its_written_out_sums():
     want = np.zeros(b)
     for i in range(k):  # Σ_ab LUM_a LUM_b Cov_ab (gᵀ S g)_ab
         want[probe[i]] += np.sum(np.outer(lum, lum) * cov[cell[i]] * (g[i].T @ s @ g[i]))
-    np.testing.assert_allclose(_propagated(probe, cell, g, s, cov, b), want, rtol=1e-12)
+    np.testing.assert_allclose(_propagated(types.SimpleNamespace(cov=cov), probe, cell, g, s, b), want, rtol=1e-12)
     draws = rng.normal(size=(cells, 16, 3)).astype(np.float32)
     shift = np.zeros((b, 9, 16))
     for i in range(k):
@@ -284,9 +284,9 @@ def test_error_propagation_matches_its_written_out_sums():
     np.testing.assert_allclose(got, want, rtol=1e-10)
 
 
-def test_sensitivities_are_summed_per_probe_and_cell_as_written_out_and_merged_across_traces():
+def test_sensitivities_are_summed_per_probe_and_cell_as_written_out_and_across_traces():
     from lightprobes.sh import sh_basis
-    from worker.cache import _merge_pairs, cache_sensitivity
+    from worker.cache import cache_sensitivity, group_sensitivities
 
     rng = np.random.default_rng(8)
     rays, probes, cells = 3000, 7, 40
@@ -300,12 +300,18 @@ def test_sensitivities_are_summed_per_probe_and_cell_as_written_out_and_merged_a
     for r, c, w in zip(hit, cell, weight, strict=True):
         key = (int(ray_probe[r]), int(c))
         want[key] = want.get(key, 0.0) + sh_basis(dirs[r])[:, None] * w[None, :] / n_pdf[r]
-    probe, got_cell, g = cache_sensitivity(dirs, ray_probe, [(hit, cell, weight)], n_pdf, cells)
+    part = cache_sensitivity(dirs, ray_probe, [(hit, cell, weight.copy())], n_pdf)
+    probe, got_cell, g = group_sensitivities([part], probes, cells)
     assert len(probe) == len(want) and np.all(np.diff(probe) >= 0)  # distinct pairs, grouped by probe
     for p, c, gk in zip(probe, got_cell, g, strict=True):
         np.testing.assert_allclose(gk, want[(int(p), int(c))], rtol=1e-12)
-    # two traces of the same probes (pilot and guided rounds) merge into the sum of both
-    merged_probe, merged_cell, merged = _merge_pairs(np.concatenate([probe, probe]), np.concatenate([got_cell, got_cell]),
-                                                     np.concatenate([g, 2 * g]), probes, cells)
+    # two traces of the same probes (pilot and guided rounds) add into the same pairs
+    twice = cache_sensitivity(dirs, ray_probe, [(hit, cell, 2 * weight)], n_pdf)
+    merged_probe, merged_cell, merged = group_sensitivities([part, twice], probes, cells)
     assert np.array_equal(merged_probe, probe) and np.array_equal(merged_cell, got_cell)
     np.testing.assert_allclose(merged, 3 * g, rtol=1e-12)
+    # one n p_dir for every ray (unguided rounds) is the same as that value a ray
+    flat = cache_sensitivity(dirs, ray_probe, [(hit, cell, weight.copy())], np.full(1, 1.5))
+    each = cache_sensitivity(dirs, ray_probe, [(hit, cell, weight.copy())], np.full(rays, 1.5))
+    np.testing.assert_array_equal(group_sensitivities([flat], probes, cells)[2],
+                                  group_sensitivities([each], probes, cells)[2])

@@ -186,9 +186,8 @@ class SurfaceCache:
         return table
 
     def __getstate__(self):
-        state = dict(self.__dict__)
-        state.pop("_table", None)
-        return state
+        # what `_usable_table` and `_per_process` derive is made again where the cache lands
+        return {k: v for k, v in self.__dict__.items() if not k.startswith("_")}
 
     @property
     def total_rays(self) -> int:
@@ -449,34 +448,73 @@ def final_gather(ctx, cache: SurfaceCache, state, radiance, ray_key, ray_counter
     returns the state of the others, which go on as traced paths."""
     ray, point, shade_n, geo_n, face, beta = state
     cell = cache.find(point, shade_n)
-    use = np.flatnonzero(cell >= 0)
-    if len(use):
-        f, r, c = face[use], ray[use], cell[use]
-        per_vertex = ctx.surface is not None or ctx.punctual.count + ctx.directional.count  # ρ as rows
-        albedo = ctx.face_albedo[f] if per_vertex else None
-        if ctx.surface is not None:
-            albedo = ctx.surface.modulate(f, point[use], albedo)
-        weight = np.empty((len(use), 3))
-        _add_cached(use, r, c, f, beta, ctx.face_albedo if albedo is None else albedo, albedo is None,
-                    cache.mean, radiance, weight)
-        if ctx.punctual.count + ctx.directional.count:
-            _delta_lights(ctx, radiance, r, point[use], shade_n[use], geo_n[use], f, albedo, beta[use], ray_key,
+    k = len(ray)
+    delta = ctx.punctual.count + ctx.directional.count
+    textured = ctx.surface is not None
+    # the used vertices' state, copied in one pass (numpy's fancy indexing of each array cost more than
+    # the lookups); the weight and the cached light are added there too where ρ is the face's
+    u_ray, u_cell, u_face, weight = np.empty(k, np.int64), np.empty(k, np.int64), np.empty(k, np.int64), np.empty((k, 3))
+    keep = textured or delta > 0  # the vertices' own state is needed after the split
+    rows = k if keep else 0
+    u_point, u_shade, u_geo = np.empty((rows, 3)), np.empty((rows, 3)), np.empty((rows, 3))
+    u_albedo, u_beta = np.empty((rows, 3)), np.empty((rows, 3))
+    rest = np.empty(k, np.int64)
+    nu, nr = _split_cached(cell, ray, point, shade_n, geo_n, face, beta, ctx.face_albedo, cache.mean, radiance,
+                           not textured, keep, u_ray, u_cell, u_face, u_point, u_shade, u_geo, u_albedo, u_beta,
+                           weight, rest)  # fmt: skip
+    if nu:
+        r, c, f, weight = u_ray[:nu], u_cell[:nu], u_face[:nu], weight[:nu]
+        albedo = u_albedo[:nu] if keep else None
+        if textured:
+            albedo = ctx.surface.modulate(f, u_point[:nu], albedo)
+            _add_cached(r, c, u_beta[:nu], albedo, cache.mean, radiance, weight)
+        if delta:
+            _delta_lights(ctx, radiance, r, u_point[:nu], u_shade[:nu], u_geo[:nu], f, albedo, u_beta[:nu], ray_key,
                           ray_counter, bounce)
         cached.append((r, c, weight))
-    if len(use) == len(ray):
+    if nr == 0:
         return tuple(a[:0] for a in state)
-    rest = np.flatnonzero(cell < 0)
+    rest = rest[:nr]
     return tuple(a[rest] for a in state)
 
 
 @njit(cache=True, error_model="numpy")
-def _add_cached(use, ray, cell, face, beta, albedo, per_face, mean, radiance, weight):
-    """weight = β ρ of each cached vertex and radiance[ray] += weight · C[cell] (one vertex per ray); ρ is
-    albedo[face] where `per_face`, else albedo's row of the vertex."""
-    for k in range(use.shape[0]):
-        row = face[k] if per_face else k
+def _split_cached(cell, ray, point, shade_n, geo_n, face, beta, face_albedo, mean, radiance, add, keep,
+                  u_ray, u_cell, u_face, u_point, u_shade, u_geo, u_albedo, u_beta, weight, rest):
+    """Splits vertices into those in a usable cell (cell ≥ 0; their ray, cell, face, and where `keep` their
+    point, normals, face albedo and β, in order) and the rest (their indices). Where `add`, ρ is the face
+    albedo, and weight = β ρ and radiance[ray] += weight · C[cell] are done here. → (used, rest)"""
+    nu, nr = 0, 0
+    for i in range(cell.shape[0]):
+        c = cell[i]
+        if c < 0:
+            rest[nr] = i
+            nr += 1
+            continue
+        f = face[i]
+        u_ray[nu], u_cell[nu], u_face[nu] = ray[i], c, f
+        if keep:
+            for ch in range(3):
+                u_point[nu, ch] = point[i, ch]
+                u_shade[nu, ch] = shade_n[i, ch]
+                u_geo[nu, ch] = geo_n[i, ch]
+                u_albedo[nu, ch] = face_albedo[f, ch]
+                u_beta[nu, ch] = beta[i, ch]
+        if add:
+            for ch in range(3):
+                w = beta[i, ch] * face_albedo[f, ch]
+                weight[nu, ch] = w
+                radiance[ray[i], ch] += w * mean[c, ch]
+        nu += 1
+    return nu, nr
+
+
+@njit(cache=True, error_model="numpy")
+def _add_cached(ray, cell, beta, albedo, mean, radiance, weight):
+    """weight = β ρ of each cached vertex (ρ its row of albedo) and radiance[ray] += weight · C[cell]."""
+    for k in range(ray.shape[0]):
         for ch in range(3):
-            w = beta[use[k], ch] * albedo[row, ch]
+            w = beta[k, ch] * albedo[k, ch]
             weight[k, ch] = w
             radiance[ray[k], ch] += w * mean[cell[k], ch]
 
@@ -508,20 +546,29 @@ def _delta_lights(ctx, radiance, ray, point, shade_n, geo_n, face, albedo, beta,
             add_unoccluded(radiance, s_ray[:ns], s_c[:ns], tracer.occluded_prepared(s_o[:ns], s_d[:ns], s_t[:ns]))
 
 
-def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_pdf: np.ndarray, cells: int):
-    """∂sh/∂C summed per (probe, cell) over the cached hits of one trace: (probe (k,), cell (k,),
-    g (k, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir), pairs grouped by probe, each probe's in the order its
-    rays first met them. `ray_probe` maps each camera ray to its probe; `n_pdf` is n p_dir, (1,) for every
-    ray or (N,) one a ray (guided rays), as the path kernels take it; `cells` the cache's cell count."""
+def cache_sensitivity(dirs: np.ndarray, ray_probe: np.ndarray, cached: list, n_pdf: np.ndarray):
+    """The cached hits of one trace, for `group_sensitivities`: (probe (k,), cell (k,), direction (k, 3),
+    β ρ / (n p_dir) (k, 3)), in hit order. `ray_probe` maps each camera ray to its probe; `n_pdf` is
+    n p_dir, (1,) for every ray or (N,) one a ray (guided rays), as the path kernels take it."""
     if not cached:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 9, 3))
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
     ray = np.concatenate([c[0] for c in cached])
-    cell = np.concatenate([c[1] for c in cached])
-    weight = np.ascontiguousarray(np.concatenate([c[2] for c in cached]))
-    n_pdf_ray = np.ascontiguousarray(np.atleast_1d(n_pdf), np.float64)
-    probe = np.ascontiguousarray(ray_probe[ray], np.int64)
-    return _group_hits(probe, cell.astype(np.int64), ray, np.ascontiguousarray(dirs), weight, n_pdf_ray,
-                       int(probe.max()) + 1, cells)
+    cell = np.concatenate([c[1] for c in cached]).astype(np.int64)
+    weight = np.concatenate([c[2] for c in cached])
+    inv = 1.0 / np.atleast_1d(np.asarray(n_pdf, np.float64))
+    weight *= (inv[ray] if len(inv) > 1 else inv)[:, None]
+    return np.asarray(ray_probe[ray], np.int64), cell, np.asarray(dirs, np.float64)[ray], weight
+
+
+def group_sensitivities(parts: list, b: int, cells: int):
+    """∂sh/∂C summed per (probe, cell) over the hits of every trace (`cache_sensitivity`'s, in trace
+    order): (probe (m,), cell (m,), g (m, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir), pairs grouped by probe,
+    each probe's in the order its rays first met them; b probes, `cells` the cache's cell count. Rounds
+    of the same probes traced in separate calls (pilot and guided, adaptive) add into the same pair."""
+    hits = [np.concatenate([p[j] for p in parts]) if parts else None for j in range(4)]
+    if not parts or len(hits[0]) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 9, 3))
+    return _group_hits(hits[0], hits[1], np.ascontiguousarray(hits[2]), np.ascontiguousarray(hits[3]), b, cells)
 
 
 @njit(cache=True, inline="always")
@@ -563,22 +610,19 @@ def _first_pairs(probe, cell, order, start, b, cells, out_probe, out_cell, pair)
 
 
 @njit(cache=True, error_model="numpy")
-def _group_hits(probe, cell, ray, dirs, weight, n_pdf_ray, b, cells):
-    """Per (probe, cell) pair Σ Y(dir) · weight / n_pdf over the hits, the basis inline
+def _group_hits(probe, cell, dirs, weight, b, cells):
+    """Per (probe, cell) pair Σ Y(dir) · weight over the hits, the basis inline
     (pathkernels.project_groups), summed in hit order."""
     n = probe.shape[0]
     order, start = _by_probe(probe, b)
     out_probe, out_cell, pair = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
     m = _first_pairs(probe, cell, order, start, b, cells, out_probe, out_cell, pair)
     g = np.zeros((m, 9, 3))
-    per_ray = n_pdf_ray.shape[0] > 1
     for i in range(n):
-        r = ray[i]
-        inv = 1.0 / (n_pdf_ray[r] if per_ray else n_pdf_ray[0])
-        x, y, z = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+        x, y, z = dirs[i, 0], dirs[i, 1], dirs[i, 2]
         basis = (Y00, -Y1 * y, Y1 * z, -Y1 * x, Y2_ABS * x * y, -Y2_ABS * y * z, Y20 * (3.0 * z * z - 1.0),
                  -Y2_ABS * x * z, Y22 * (x * x - y * y))
-        w0, w1, w2 = weight[i, 0] * inv, weight[i, 1] * inv, weight[i, 2] * inv
+        w0, w1, w2 = weight[i, 0], weight[i, 1], weight[i, 2]
         s = pair[i]
         for j in range(9):
             g[s, j, 0] += basis[j] * w0
@@ -587,61 +631,41 @@ def _group_hits(probe, cell, ray, dirs, weight, n_pdf_ray, b, cells):
     return out_probe[:m], out_cell[:m], g
 
 
-@njit(cache=True, error_model="numpy")
-def _merge_pairs(probe, cell, g, b, cells):
-    """Pairs of several traces (rounds traced in separate calls) summed into one per (probe, cell), grouped
-    by probe, each probe's in the order the traces gave them."""
-    n = probe.shape[0]
-    order, start = _by_probe(probe, b)
-    out_probe, out_cell, pair = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
-    m = _first_pairs(probe, cell, order, start, b, cells, out_probe, out_cell, pair)
-    out = np.zeros((m, 9, 3))
-    for t in range(n):  # in each probe's order, so a pair's terms add in trace order
-        i = order[t]
-        s = pair[i]
-        for j in range(9):
-            for ch in range(3):
-                out[s, j, ch] += g[i, j, ch]
-    return out_probe[:m], out_cell[:m], out
-
-
 def cache_error_sq(cache: SurfaceCache, parts: list, done: np.ndarray, error_matrix: np.ndarray) -> np.ndarray:
     """Each probe's squared cache error, as the integrator's round error measures it: the mean over the
     error normals of Var E_lum(n) = Σ_cells dᵀ Cov(C) d, d_c = LUM_c Σ_i M[i, n] ∂sh_ic/∂C_c, with the
     sensitivities of every round (`cache_sensitivity`) summed and divided by the rounds done. → (B,)"""
     b = len(done)
-    out = np.zeros(b)
-    if not parts:
-        return out
-    probe = np.concatenate([p[0] for p in parts])
-    cell = np.concatenate([p[1] for p in parts])
-    g = np.concatenate([p[2] for p in parts])
+    probe, cell, g = group_sensitivities(parts, b, len(cache.mean))
     if len(probe) == 0:
-        return out
-    # each part's pairs are distinct and grouped by probe; parts over slices of the probes just join,
-    # while rounds of the same probes traced in separate calls (pilot and guided, adaptive) are summed
-    spans = sorted((int(p[0][0]), int(p[0][-1])) for p in parts if len(p[0]))
-    if any(lo <= prev_hi for (_, prev_hi), (lo, _) in zip(spans, spans[1:], strict=False)):
-        probe, cell, g = _merge_pairs(probe, cell, np.ascontiguousarray(g), b, len(cache.mean))
-    g = g / done[probe][:, None, None]
+        return np.zeros(b)
     s = error_matrix @ error_matrix.T / error_matrix.shape[1]  # (9, 9): mean over the normals
-    out = _propagated(probe, cell, g, s, cache.cov, b)
+    out = _propagated(cache, probe, cell, g, s, b)
     if cache.seed_draws is not None:
         out += _seed_error_sq(cache, probe, cell, g, s, b)
-    return out
+    return out / np.asarray(done, np.float64) ** 2  # both are quadratic in g: g / done per round, squared
 
 
-def _propagated(probe, cell, g, s, cov, b):
+def _per_process(cache, name: str, make):
+    """An array derived from the cache once per process, not pickled (as `_usable_table`)."""
+    value = cache.__dict__.get(name)
+    if value is None:
+        value = cache.__dict__[name] = make()
+    return value
+
+
+def _propagated(cache, probe, cell, g, s, b):
     """Σ over (probe, cell) pairs of the luminance variance gᵀ S g under Cov(C[cell]), per probe. → (b,)"""
     out = np.zeros(b)
-    _propagated_loop(probe, cell, np.ascontiguousarray(g), np.ascontiguousarray(s), cov,
-                     np.asarray(LUMINANCE, np.float64), out)
+    lum = np.asarray(LUMINANCE, np.float64)
+    cov_lum = _per_process(cache, "_cov_lum", lambda: cache.cov * (lum[:, None] * lum[None, :]))
+    _propagated_loop(probe, cell, np.ascontiguousarray(g), np.ascontiguousarray(s), cov_lum, out)
     return out
 
 
 @njit(cache=True, error_model="numpy")
-def _propagated_loop(probe, cell, g, s, cov, lum, out):
-    """Per pair k: Σ_ab LUM_a LUM_b Cov_ab Σ_ij g_ia S_ij g_jb, added to its probe (pairs in order)."""
+def _propagated_loop(probe, cell, g, s, cov_lum, out):
+    """Per pair k: Σ_ab (LUM_a LUM_b Cov_ab) Σ_ij g_ia S_ij g_jb, added to its probe (pairs in order)."""
     sg = np.empty((9, 3))
     for k in range(probe.shape[0]):
         for i in range(9):
@@ -656,25 +680,26 @@ def _propagated_loop(probe, cell, g, s, cov, lum, out):
                 m = 0.0
                 for i in range(9):
                     m += g[k, i, a] * sg[i, c]
-                var += m * cov[cell[k], a, c] * lum[a] * lum[c]
+                var += m * cov_lum[cell[k], a, c]
         out[probe[k]] += var
 
 
 def _seed_error_sq(cache, probe, cell, g, s, b):
     """The seed's share, from its draws: each draw's change of the luminance sh, Σ_pairs ∂sh/∂C[cell] δC[cell],
     as the variance over the error normals, averaged over the draws. → (b,)"""
-    draws = cache.seed_draws
+    lum = np.asarray(LUMINANCE, np.float64)
+    draws = _per_process(cache, "_draws_lum", lambda: cache.seed_draws.astype(np.float64) * lum)
     per_probe = np.zeros((b, 9, draws.shape[1]))
-    _seed_shift(probe, cell, np.ascontiguousarray(g), draws, np.asarray(LUMINANCE, np.float64), per_probe)
+    _seed_shift(probe, cell, np.ascontiguousarray(g), draws, per_probe)
     return (per_probe * (s @ per_probe)).sum(axis=(1, 2)) / draws.shape[1]  # two plain products, not one einsum
 
 
 @njit(cache=True, error_model="numpy")
-def _seed_shift(probe, cell, g, draws, lum, out):
-    """out[probe, i, d] += Σ_c LUM_c g[k, i, c] draws[cell, d, c] over the pairs k, in order."""
+def _seed_shift(probe, cell, g, draws_lum, out):
+    """out[probe, i, d] += Σ_c g[k, i, c] LUM_c draws[cell, d, c] over the pairs k, in order."""
     for k in range(probe.shape[0]):
         p, q = probe[k], cell[k]
         for i in range(9):
-            g0, g1, g2 = lum[0] * g[k, i, 0], lum[1] * g[k, i, 1], lum[2] * g[k, i, 2]
-            for d in range(draws.shape[1]):
-                out[p, i, d] += g0 * draws[q, d, 0] + g1 * draws[q, d, 1] + g2 * draws[q, d, 2]
+            g0, g1, g2 = g[k, i, 0], g[k, i, 1], g[k, i, 2]
+            for d in range(draws_lum.shape[1]):
+                out[p, i, d] += g0 * draws_lum[q, d, 0] + g1 * draws_lum[q, d, 1] + g2 * draws_lum[q, d, 2]

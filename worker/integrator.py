@@ -435,7 +435,7 @@ def _trace_rounds(
     if cache is not None:
         from worker.cache import cache_sensitivity
 
-        sens.append(cache_sensitivity(dirs, ray_probe, cached, ray_n_pdf, len(cache.mean)))
+        sens.append(cache_sensitivity(dirs, ray_probe, cached, ray_n_pdf))
     if guided:
         sh += project_groups(dirs, radiance * (1.0 / ray_n_pdf)[:, None], q, n)
     else:
