@@ -157,6 +157,12 @@ def echo(ctx, value):
     return {"pid": os.getpid(), "builds": ctx["builds"], "context_pid": ctx["pid"], "value": value}
 
 
+def shared_identity(ctx, seconds, obj):
+    """An executor task taking a `Shared` argument: the object's id in its worker, and what it holds."""
+    time.sleep(seconds)
+    return {"pid": os.getpid(), "object": id(obj), "sum": float(obj["values"].sum()), "label": obj["label"]}
+
+
 def _announce(started: str | None) -> None:
     """Create the file `started` (when given): the test's sign that the task is running."""
     if started:

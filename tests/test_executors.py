@@ -10,7 +10,7 @@ from concurrent.futures import wait
 import graph_tasks
 import pytest
 
-from worker.executors import ContextSpec, TaskAborted, TaskFailed, WorkerLost, make_executor
+from worker.executors import ContextSpec, Shared, TaskAborted, TaskFailed, WorkerLost, make_executor
 from worker.executors.local import LocalExecutor
 
 pytestmark = pytest.mark.timeout(60)
@@ -124,6 +124,30 @@ def test_a_payload_whose_content_hash_differs_from_its_key_is_refused(pool, tmp_
     forged = ContextSpec("0" * 64, spec.path, spec.build)
     with pytest.raises(TaskFailed, match="does not match"):
         pool.submit(forged, graph_tasks.echo, 5).result()
+
+
+def test_a_shared_argument_reaches_each_worker_once_and_equals_what_was_written(pool, tmp_path):
+    import numpy as np
+
+    obj = {"values": np.arange(100_000, dtype=np.float64), "label": "cache"}
+    ref = Shared.write(obj, tmp_path)
+    assert Shared.write(obj, tmp_path) == ref  # named by content: the same object, the same file
+    assert ref.path.stat().st_size > obj["values"].nbytes
+    outcomes = [f.result().value for f in [pool.submit(_spec(tmp_path), graph_tasks.shared_identity, 0.05, ref)
+                                            for _ in range(10)]]
+    assert all(o["sum"] == float(obj["values"].sum()) and o["label"] == "cache" for o in outcomes)
+    assert len({o["pid"] for o in outcomes}) == 2
+    # one object per worker, unpickled at its first task and kept for the others
+    assert len({(o["pid"], o["object"]) for o in outcomes}) == 2
+
+
+def test_a_shared_argument_whose_file_no_longer_matches_its_key_is_refused(pool, tmp_path):
+    import numpy as np
+
+    ref = Shared.write({"values": np.ones(8), "label": "old"}, tmp_path / "a")
+    forged = Shared(ref.key.replace(ref.key[-4:], "0000"), ref.path)
+    with pytest.raises(TaskFailed, match="shared argument: content hash"):
+        pool.submit(_spec(tmp_path), graph_tasks.shared_identity, 0.0, forged).result()
 
 
 def test_make_executor_names_the_bad_field():

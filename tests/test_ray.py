@@ -82,6 +82,22 @@ def test_actors_keep_their_context_and_the_payload_is_put_once(ray_executor, tmp
     assert sum(key == spec.key for key in ray_executor._payloads) == 1
 
 
+def test_a_shared_argument_is_put_once_and_each_actor_unpickles_it_once(ray_executor, tmp_path):
+    import numpy as np
+
+    from worker.executors import Shared
+
+    path = graph_tasks.write_scene(tmp_path / "scene.json", tag="shared")
+    spec = ContextSpec(hashlib.sha256(path.read_bytes()).hexdigest(), path, graph_tasks.build_context)
+    obj = {"values": np.arange(50_000, dtype=np.float64), "label": "seed"}
+    ref = Shared.write(obj, tmp_path)
+    values = [f.result().value for f in [ray_executor.submit(spec, graph_tasks.shared_identity, 0.05, ref)
+                                         for _ in range(8)]]
+    assert all(v["sum"] == float(obj["values"].sum()) and v["label"] == "seed" for v in values)
+    assert len({(v["pid"], v["object"]) for v in values}) == len({v["pid"] for v in values})
+    assert list(ray_executor._shared).count(ref.key) == 1
+
+
 def test_a_killed_actor_has_its_batch_retried_and_the_volume_is_bit_identical(ray_executor, local_reference,
                                                                              tmp_path):
     marker = tmp_path / "killed-once"

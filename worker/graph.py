@@ -40,6 +40,7 @@ from lightprobes.volume import FLAG_INSIDE, FLAG_RELOCATED, FLAG_VALID, write_vo
 from worker.executors import (
     ContextSpec,
     ExecutorClosed,
+    Shared,
     TaskAborted,
     TaskFailed,
     TaskStopped,
@@ -398,11 +399,13 @@ class _Bake:
         depth_max = np.asarray(setup.depth_max, np.float64)
         quality = self.request.quality
 
+        shared_cache = None
         if quality.estimator == "cache":
             self.cache = self.surface_cache(setup, timings)
+            shared_cache = Shared.write(self.cache, self.store.root)  # sent once to each worker, not with each task
 
         def irradiance_args(a, b):
-            extra = () if self.cache is None else (self.cache,)
+            extra = () if shared_cache is None else (shared_cache,)
             return (_irradiance_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, *extra)
 
         def depth_args(a, b):
@@ -497,9 +500,11 @@ class _Bake:
         self.enter(stage, int(valid.sum()))
         t0 = time.perf_counter()
 
+        shared_seed = None if seed is None else Shared.write(seed, self.store.root)
+
         def cache_args(a, b):
-            return (_cache_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, grid, seed,
-                    seed_pass)
+            return (_cache_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, grid,
+                    shared_seed, seed_pass)
 
         ran = self.batched(stage, cache_args, ~valid)
         cache = self.store.get_object(stage)

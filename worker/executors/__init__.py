@@ -101,6 +101,36 @@ class ContextSpec:
 
 
 @dataclass(frozen=True)
+class Shared:
+    """A large read-only argument that many tasks take (the surface cache): its pickle lies in a file
+    named by its content hash, tasks carry only this reference, and each worker unpickles it once and
+    keeps it (`worker.executors._context.KEEP_SHARED`), as it keeps contexts. Sent with every task, a
+    real interior's cache (40 MB) held the pool's dispatch thread longer than the workers' batches.
+
+    key  : content hash of the pickle ("sha256:…")
+    path : the file, readable where the executor runs (local workers read it; Ray puts it once)
+    """
+
+    key: str
+    path: Path
+
+    @classmethod
+    def write(cls, obj, folder: Path) -> Shared:
+        """Pickle `obj` into `folder` under its content hash (once: an equal file is kept)."""
+        import hashlib
+        import pickle
+
+        from lightprobes.atomic import write_atomic
+
+        data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+        digest = hashlib.sha256(data).hexdigest()
+        path = Path(folder) / f"shared-{digest}.pkl"
+        if not path.exists():
+            write_atomic(path, data)
+        return cls(f"sha256:{digest}", path)
+
+
+@dataclass(frozen=True)
 class Outcome:
     """A task's return value and the seconds `fn` itself ran (context building excluded).
 
@@ -146,6 +176,7 @@ def make_executor(kind: str = "local", workers: int | None = None, address: str 
 __all__ = [
     "ClusterAuthError",
     "ContextSpec",
+    "Shared",
     "ExecutorClosed",
     "ExecutorError",
     "Outcome",

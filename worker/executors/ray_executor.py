@@ -18,6 +18,7 @@ import itertools
 import os
 import sys
 import threading
+from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,11 +28,15 @@ from worker.executors import (
     ClusterAuthError,
     ContextSpec,
     ExecutorClosed,
+    Shared,
     TaskAborted,
     TaskFailed,
     WorkerLost,
 )
 from worker.executors._context import ContextCache, run_task
+
+#: `Shared` arguments the driver keeps in the object store (a bake's seed and cache, and the next bake's).
+KEEP_PUT_SHARED = 4
 
 TOKEN_ENV = "RAY_AUTH_TOKEN"
 TOKEN_PATH_ENV = "RAY_AUTH_TOKEN_PATH"
@@ -99,14 +104,15 @@ class _BakeActor:
             if self._running == task_id:  # not a later task that took its place
                 self._stop.set()
 
-    def run(self, task_id: int, spec: ContextSpec, payload_ref: list, fn, args):
+    def run(self, task_id: int, spec: ContextSpec, payload_ref: list, fn, args, shared: dict | None = None):
         import ray
 
         with self._lock:
             self._running = task_id
             self._stop.clear()
         try:
-            return run_task(self._cache, spec, lambda: ray.get(payload_ref[0]), fn, args)
+            return run_task(self._cache, spec, lambda: ray.get(payload_ref[0]), fn, args,
+                            lambda ref: ray.get(shared[ref.key][0]))
         finally:
             with self._lock:
                 self._running = None
@@ -169,6 +175,7 @@ class RayExecutor:
         # which takes `_lock`, would deadlock with a submit waiting for that thread. They settle here.
         self._settler = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ray-settle")
         self._payloads: dict[str, object] = {}
+        self._shared: OrderedDict[str, object] = OrderedDict()
         self._actors = [self._new_actor() for _ in range(self.workers)]
         self._running: dict[int, list[_RayTask]] = {i: [] for i in range(self.workers)}
 
@@ -182,6 +189,18 @@ class RayExecutor:
             ref = self._payloads[spec.key] = self._ray.put(Path(spec.path).read_bytes())
         return ref
 
+    def _shared_refs(self, args) -> dict:
+        """{key: [object ref]} of the `Shared` arguments, each put in the object store once (the last
+        KEEP_PUT_SHARED kept)."""
+        out = {}
+        for a in args:
+            if isinstance(a, Shared):
+                ref = self._shared.pop(a.key, None) or self._ray.put(Path(a.path).read_bytes())
+                self._shared[a.key] = out[a.key] = ref
+                while len(self._shared) > KEEP_PUT_SHARED:
+                    self._shared.popitem(last=False)
+        return {k: [v] for k, v in out.items()}  # in a list: Ray leaves a nested ref for the actor to get
+
     def submit(self, spec: ContextSpec, fn, *args) -> Future:
         outer: Future = Future()
         outer.set_running_or_notify_cancel()
@@ -191,7 +210,7 @@ class RayExecutor:
             slot = min(self._running, key=lambda i: len(self._running[i]))
             actor, _pid = self._actors[slot]
             task_id = next(self._ids)
-            ref = actor.run.remote(task_id, spec, [self._payload(spec)], fn, args)
+            ref = actor.run.remote(task_id, spec, [self._payload(spec)], fn, args, self._shared_refs(args))
             task = _RayTask(task_id, actor, outer, ref.future())
             self._running[slot].append(task)
         task.inner.add_done_callback(lambda _inner: self._hand_over(slot, task))
