@@ -218,7 +218,7 @@ def reduce_cache(grid: CacheGrid, parts: list[dict[str, np.ndarray]], seed: Surf
     cache = SurfaceCache(grid, uniq, mean, cov, count, int(len(keys)), rays)
     if seed is not None:
         cache.seed = seed.summary()
-        cache.seed_draws = _seed_draws(seed, *_links(joined, inv, count), k, draws_seed)
+        cache.seed_draws = _seed_draws(seed, joined, inv, count, draws_seed)
     return cache
 
 
@@ -297,53 +297,57 @@ def _cell_moments(inv, values, count, mean, cov):
 SEED_DRAWS = 16
 
 
-def _seed_draws(seed: SurfaceCache, cell, seed_cell, weight, k, draws_seed: int) -> np.ndarray:
-    """(k, SEED_DRAWS, 3) float32: Σ_links weight · δ[seed cell] for δ ~ N(0, Cov(seed mean)) per seed
-    cell, drawn from a generator keyed by the bake seed (deterministic: links are summed in their order)."""
+def _seed_draws(seed: SurfaceCache, joined: dict, inv: np.ndarray, count: np.ndarray, draws_seed: int) -> np.ndarray:
+    """(k, SEED_DRAWS, 3) float32: Σ_links ∂mean/∂seed · δ[seed cell] for δ ~ N(0, Cov(seed mean)) per seed
+    cell, drawn from a generator keyed by the bake seed (deterministic: links are summed in their order).
+    A point's path that ended on seed cell s with weight w moves its cell's mean by w / count[cell] · δ[s]."""
     rng = np.random.default_rng([int(draws_seed), 0x5EED])
     w, v = np.linalg.eigh(seed.cov)
     root = v * np.sqrt(np.maximum(w, 0.0))[:, None, :]  # (S, 3, 3): root rootᵀ = Cov, also where Cov is singular
     delta = np.matmul(rng.standard_normal((len(seed.keys), SEED_DRAWS, 3)), root.transpose(0, 2, 1))
-    out = np.zeros((k, SEED_DRAWS, 3))
-    _carry_draws(np.ascontiguousarray(cell, np.int64), np.ascontiguousarray(seed_cell, np.int64),
-                 np.ascontiguousarray(weight), delta, out)
+    out = np.zeros((len(count), SEED_DRAWS, 3))
+    _carry_draws(np.ascontiguousarray(joined["link_point"]), np.ascontiguousarray(joined["link_seed"]),
+                 np.ascontiguousarray(joined["link_weight"]), inv, count, delta, out)
     return out.astype(np.float32)
 
 
 @njit(cache=True, error_model="numpy")
-def _carry_draws(cell, seed_cell, weight, delta, out):
-    """out[cell] += weight · delta[seed cell] per link, in link order (points in probe order)."""
-    for i in range(cell.shape[0]):
-        a, b = cell[i], seed_cell[i]
+def _carry_draws(link_point, seed_cell, link_weight, inv, count, delta, out):
+    """out[cell] += link_weight / count[cell] · delta[seed cell] per link, in link order (points in probe
+    order); the weights are read as stored (float32) and widened exactly."""
+    for i in range(link_point.shape[0]):
+        a, b = inv[link_point[i]], seed_cell[i]
+        w0 = np.float64(link_weight[i, 0]) / count[a]
+        w1 = np.float64(link_weight[i, 1]) / count[a]
+        w2 = np.float64(link_weight[i, 2]) / count[a]
         for d in range(delta.shape[1]):
-            for c in range(3):
-                out[a, d, c] += weight[i, c] * delta[b, d, c]
+            out[a, d, 0] += w0 * delta[b, d, 0]
+            out[a, d, 1] += w1 * delta[b, d, 1]
+            out[a, d, 2] += w2 * delta[b, d, 2]
 
 
 def join_points(parts: list[dict]) -> dict[str, np.ndarray]:
     """Batches (or pieces of one) as one batch: points and rays in order, and where they ended on a
-    seed their links, link_point offset by the points before."""
+    seed their links, link_point offset by the points before. Values keep the dtype they came in
+    (float32 from `cache_points`): the reduction widens them as it sums, exactly."""
+    def joined(name, dtype, width=0):
+        arrays = [np.asarray(p[name]).reshape((-1, width) if width else -1) for p in parts]
+        return np.concatenate(arrays) if arrays else np.zeros((0, width) if width else 0, dtype)
+
     out = {
-        "keys": np.concatenate([np.asarray(p["keys"], np.int64) for p in parts] + [np.zeros(0, np.int64)]),
-        "radiance": np.concatenate([np.asarray(p["radiance"], np.float64).reshape(-1, 3) for p in parts]
-                                   + [np.zeros((0, 3))]),
+        "keys": joined("keys", np.int64).astype(np.int64, copy=False),
+        "radiance": joined("radiance", np.float32, 3),
         "rays_traced": np.int64(sum(int(p["rays_traced"]) for p in parts)),
     }
     if parts and "link_point" in parts[0]:
         offsets = np.cumsum([0] + [len(p["keys"]) for p in parts])[:-1]
+        points = int(sum(len(p["keys"]) for p in parts))
+        index = np.int32 if points < 2**31 else np.int64  # a batch's links stay int32
         out["link_point"] = np.concatenate([np.asarray(p["link_point"], np.int64) + o
-                                            for p, o in zip(parts, offsets, strict=True)])
-        out["link_seed"] = np.concatenate([np.asarray(p["link_seed"], np.int64) for p in parts])
-        out["link_weight"] = np.concatenate([np.asarray(p["link_weight"], np.float64).reshape(-1, 3) for p in parts])
+                                            for p, o in zip(parts, offsets, strict=True)]).astype(index)
+        out["link_seed"] = joined("link_seed", np.int32)
+        out["link_weight"] = joined("link_weight", np.float32, 3)
     return out
-
-
-def _links(joined, inv, count):
-    """(cell, seed cell, ∂mean[cell]/∂seed.mean[seed cell] contribution (l, 3)) per path that ended on the
-    seed: a point's path that ended on seed cell s with weight w adds w / count[cell] (repeats are summed
-    where they are used)."""
-    cell = inv[joined["link_point"]]
-    return cell, joined["link_seed"], joined["link_weight"] / count[cell][:, None]
 
 
 def _tables(ctx) -> dict:
