@@ -98,6 +98,11 @@ def configs() -> dict[str, Quality]:
                                                    cache_points_per_probe=2560, rays_per_probe=10240, rounds=20,
                                                    guiding=True),
         "path-production-guided": replace(PRODUCTION, guiding=True),
+        # at about production's cost on Sponza through the service (issue 11's "at production cost")
+        "seed1024-p2048-r7168-16-guided": replace(seeded, cache_seed_points_per_probe=1024, cache_points_per_probe=2048,
+                                                  rays_per_probe=7168, guiding=True),
+        "seed768-p1536-r6144-16-guided": replace(seeded, cache_seed_points_per_probe=768, cache_points_per_probe=1536,
+                                                 rays_per_probe=6144, guiding=True),
     }
 
 

@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 .venv/bin/python bench/service_throughput.py
         [--probes-per-axis 10] [--workers 2] [--skip-lazy] [--preset production|interior]
+        [--scene cornell|sponza] [--quality '{"field": value, ...}' --label NAME]
 
 What a user waits for: a real service (`InProcessServer`, as the CLI starts it) with `--workers` local
 workers, the Cornell box uploaded through the SDK, a 10³ grid, a production bake followed to the end
@@ -27,7 +28,11 @@ wall-clock ratios compare like with like; on a quiet one the two agree). Printed
 
 With `--preset interior` (the surface cache on a seed) the bakes use that preset; its rays/s ratio is the
 figure to read (the tracer's bench rate and the irradiance stage's ideal stay the path tracer's).
-Writes bench/results/service_throughput.json and .png (`service_throughput_interior.*` for interior).
+`--scene sponza` bakes the real interior of examples/sponza instead (converted there first; its
+settings.json, the 1.5 m grid of bench/estimator_cache.py, 3168 probes), raw embree measured on it.
+`--quality` overrides fields of the preset (a configuration being weighed for one), `--label` names
+its files. Writes bench/results/service_throughput.json and .png (`service_throughput_interior.*` for
+interior, `service_throughput_sponza[_interior].*` on Sponza, `_<label>` after a `--label`).
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ def load_average() -> float:
     return os.getloadavg()[0]
 
 
-def bake_once(pb, scene, layout: dict, label: str, volume_dir: Path, preset: str = "production") -> dict:
+def bake_once(pb, scene, layout: dict, label: str, volume_dir: Path, preset: str | dict = "production") -> dict:
     """One bake of `preset` through the SDK: the client's wall time, the report, the volume's SH."""
     from client import Volume
 
@@ -72,8 +77,38 @@ def bake_once(pb, scene, layout: dict, label: str, volume_dir: Path, preset: str
             "sh": np.asarray(volume.sh)}
 
 
+def scene_files(name: str) -> tuple[Path, Path | None]:
+    """The scene file the bench uploads, and its settings."""
+    if name == "cornell":
+        return cornell_obj_path(), None
+    folder = Path(__file__).resolve().parents[1] / "examples" / "sponza"
+    obj = folder / "model" / "sponza.obj"
+    if not obj.exists():
+        sys.exit(f"{obj} is missing: run examples/sponza/convert.py on a downloaded copy first")
+    return obj, folder / "settings.json"
+
+
+def bench_layout(name: str, probes_per_axis: int) -> dict:
+    if name == "cornell":
+        n = probes_per_axis - 1
+        return {"grid": {"min": [-0.9, 0.1, -0.9], "max": [0.9, 1.9, 0.9], "resolution": [n, n, n]}}
+    from reference_scene import sponza_scene
+
+    lo, hi = (np.asarray(b, np.float64) for b in sponza_scene()[0].bounds)
+    margin = 0.01 * (hi - lo)
+    return {"grid": {"min": (lo + margin).tolist(), "max": (hi - margin).tolist(), "spacing": 1.5}}
+
+
+def bench_scene(name: str):
+    if name == "cornell":
+        return cornell_scene()
+    from reference_scene import sponza_scene
+
+    return sponza_scene()[0]
+
+
 def run_service(workers: int, warm_workers: bool, labels: list[str], tmp: Path, layout: dict,
-                preset: str = "production") -> list[dict]:
+                preset: str | dict = "production", scene_name: str = "cornell") -> list[dict]:
     from client import Client
     from service.config import Settings
     from service.main import InProcessServer
@@ -83,7 +118,7 @@ def run_service(workers: int, warm_workers: bool, labels: list[str], tmp: Path, 
     with InProcessServer(settings=settings) as url, Client(url) as pb:
         started = time.perf_counter() - t0
         t1 = time.perf_counter()
-        scene = pb.upload_scene(cornell_obj_path())
+        scene = pb.upload_scene(*scene_files(scene_name))
         upload = time.perf_counter() - t1
         bakes = [bake_once(pb, scene, layout, label, tmp, preset) for label in labels]
     bakes[0]["service_start_seconds"], bakes[0]["upload_seconds"] = started, upload
@@ -104,14 +139,14 @@ def raw_wall_rate(ctx, positions: np.ndarray, rays: int, repeats: int = 5) -> fl
     return len(o) / float(np.median(times))
 
 
-def single_core_rates(positions: np.ndarray, batch: int = 64) -> dict:
+def single_core_rates(positions: np.ndarray, batch: int = 64, scene=None) -> dict:
     """Raw embree closest-hit rays/s and the tracer's probes/s on one core (this process): by CPU time
     (what a core gives) and by the wall clock (what it gives under the present load)."""
     from worker.integrator import BakeContext, trace_probes
     from worker.quality import PRESETS
 
     quality = PRESETS["production"]
-    ctx = BakeContext.from_scene(cornell_scene())
+    ctx = BakeContext.from_scene(scene if scene is not None else cornell_scene())
     raw = raw_closest_hit_rate(ctx, positions[:batch], batch * quality.rays_per_probe)
     raw_wall = raw_wall_rate(ctx, positions[:batch], batch * quality.rays_per_probe)
     trace_probes(ctx, positions[:2], np.arange(2), quality)  # kernels loaded, allocators warm
@@ -208,13 +243,14 @@ def plot(results: dict, path: Path) -> None:
 
     labels = list(results["bakes"])
     workers = results["workers"]
-    parts = {"prepare": [], "irradiance tracing": [], "irradiance idle + load": [], "depth": [], "assemble": [],
-             "outside stages": []}
+    parts = {"prepare": [], "cache stages (interior)": [], "irradiance tracing": [], "irradiance idle + load": [],
+             "depth": [], "assemble": [], "outside stages": []}
     for label in labels:
         f = results["bakes"][label]
         s, b = f["stage_seconds"], f["time_breakdown"].get("irradiance", {})
         tracing = b.get("task_seconds", s["irradiance"] * workers) / workers
         parts["prepare"].append(s["prepare"])
+        parts["cache stages (interior)"].append(s.get("cache_seed", 0.0) + s.get("cache", 0.0))
         parts["irradiance tracing"].append(min(tracing, s["irradiance"]))
         parts["irradiance idle + load"].append(max(0.0, s["irradiance"] - tracing))
         parts["depth"].append(s["depth"])
@@ -230,7 +266,7 @@ def plot(results: dict, path: Path) -> None:
                         (last["irradiance_ideal_seconds_wall"], "--", "ideal at this load (wall rate)")):
         ax.axvline(x, color="k", ls=ls, lw=1, label=text)
     ax.set_xlabel("seconds the client waited")
-    ax.set_title(f"{results['probes']}-probe Cornell {results.get('preset', 'production')} bake through the service, {workers} workers"
+    ax.set_title(f"{results['probes']}-probe {results.get('scene', 'cornell')} {results.get('preset', 'production')} bake through the service, {workers} workers"
                  f" (load {results['load']:.1f})", fontsize=9)
     ax.invert_yaxis()
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -243,27 +279,34 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--skip-lazy", action="store_true", help="leave out the bake on a lazily started pool")
     parser.add_argument("--preset", default="production", choices=["production", "interior"])
+    parser.add_argument("--scene", default="cornell", choices=["cornell", "sponza"])
+    parser.add_argument("--quality", type=json.loads, default=None, help="fields overriding the preset's")
+    parser.add_argument("--label", default=None, help="names the files of a --quality run")
     args = parser.parse_args()
-    n = args.probes_per_axis - 1
-    layout = {"grid": {"min": [-0.9, 0.1, -0.9], "max": [0.9, 1.9, 0.9], "resolution": [n, n, n]}}
+    if args.quality and not args.label:
+        parser.error("--quality: name the run with --label")
+    layout = bench_layout(args.scene, args.probes_per_axis)
+    quality = {"preset": args.preset, **args.quality} if args.quality else args.preset
 
     bakes = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         if not args.skip_lazy:
-            bakes += run_service(args.workers, False, ["lazy"], tmp, layout, args.preset)
-        bakes += run_service(args.workers, True, ["cold", "warm"], tmp, layout, args.preset)
-    rates = single_core_rates(bakes[-1]["positions"])
+            bakes += run_service(args.workers, False, ["lazy"], tmp, layout, quality, args.scene)
+        bakes += run_service(args.workers, True, ["cold", "warm"], tmp, layout, quality, args.scene)
+    rates = single_core_rates(bakes[-1]["positions"], scene=bench_scene(args.scene))
     same = all(np.array_equal(b["sh"], bakes[0]["sh"]) for b in bakes)
 
-    print(f"Cornell box, {args.probes_per_axis ** 3} probes, {args.preset} (path tracer bench rate at "
+    probes = len(bakes[-1]["positions"])
+    print(f"{args.scene}, {probes} probes, {args.preset} (path tracer bench rate at "
           f"{rates['rays_per_probe']} rays), {args.workers} workers")
     print(f"raw embree closest-hit, one core : {rates['raw_closest_hit_rays_per_s'] / 1e6:.2f} M rays/s CPU "
           f"({rates['raw_closest_hit_rays_per_s_wall'] / 1e6:.2f} wall)")
     print(f"tracer bench rate, one core      : {rates['probes_per_s']:.1f} probes/s CPU "
           f"({rates['probes_per_s_wall']:.1f} wall), {rates['camera_rays_per_s'] / 1e6:.2f} M camera rays/s")
     print(f"load average {load_average():.1f} on {os.cpu_count()} cores")
-    results = {"probes": args.probes_per_axis ** 3, "workers": args.workers, "preset": args.preset, "load": load_average(),
+    results = {"scene": args.scene, "probes": probes, "workers": args.workers, "preset": args.preset,
+               "quality_overrides": args.quality, "load": load_average(),
                "cores": os.cpu_count(), "single_core": rates,
                "same_sh_in_every_bake": bool(same), "bakes": {}}
     for bake in bakes:
@@ -273,7 +316,8 @@ def main() -> None:
     print(f"\nevery bake's SH bit-identical: {same}")
 
     RESULTS.mkdir(exist_ok=True)
-    name = "service_throughput" + ("" if args.preset == "production" else f"_{args.preset}")
+    name = "service_throughput" + ("" if args.scene == "cornell" else f"_{args.scene}") \
+        + ("" if args.preset == "production" else f"_{args.preset}") + (f"_{args.label}" if args.label else "")
     (RESULTS / f"{name}.json").write_text(json.dumps(results, indent=2) + "\n")
     plot(results, RESULTS / f"{name}.png")
     print(f"wrote {RESULTS / name}.json and .png")
