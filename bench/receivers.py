@@ -242,8 +242,9 @@ def figures(e: np.ndarray, ref: np.ndarray, parts: np.ndarray, part_names: list[
 #: The sampler variants measured on every volume. "before" is what `/sample` did before issue 10,
 #: "default" what it does now (`DEFAULT_BLEND`: on a volume that names its grid, the lattice with two
 #: taps), "mesh_default" what it does on a volume that names none (the file's mesh, one tap: the default
-#: of the first round); each default_* undoes or changes one part of the default.
-MESH_DEFAULT = Blend(normal_bias=0.5, depth_filter="bilinear")
+#: of the first round, with the directional gain since round 3); each default_* undoes or changes one
+#: part of the default ("default_no_gain" is round 2's default).
+MESH_DEFAULT = Blend(normal_bias=0.5, depth_filter="bilinear", directional_gain=DEFAULT_BLEND.directional_gain)
 VARIANTS = {
     "mesh": dict(use_depth=False, blend=Blend.plain()),
     "before": dict(use_depth=True, blend=Blend.plain()),
@@ -259,6 +260,9 @@ VARIANTS = {
     "default_backface": dict(use_depth=True, blend=replace(DEFAULT_BLEND, backface=True)),
     "ddgi": dict(use_depth=True, blend=replace(DEFAULT_BLEND, backface=True, chebyshev_power=3.0, crush=0.2)),
     "default_relocated_zero": dict(use_depth=True, blend=replace(DEFAULT_BLEND, relocated_weight=0.0)),
+    "default_no_gain": dict(use_depth=True, blend=replace(DEFAULT_BLEND, directional_gain=1.0)),
+    "default_gain_0.9": dict(use_depth=True, blend=replace(DEFAULT_BLEND, directional_gain=0.9)),
+    "mesh_default_no_gain": dict(use_depth=True, blend=replace(MESH_DEFAULT, directional_gain=1.0)),
 }
 
 

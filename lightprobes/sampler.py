@@ -71,6 +71,10 @@ class Blend:
                    towards the surface (α = 1 reaches p itself, ½ a quarter spacing off it), as the
                    light 0.1 m off a wall is not the light on it; needs a normal bias, and with `lattice`
                    applies only where the volume names its grid (the lattice's taps)
+    directional_gain : the blended SH's bands 1 and 2 are scaled by this before the irradiance is
+                   evaluated: a point's light is interpolated (and extrapolated) from probes away from it,
+                   and shrinking the directional part of that estimate toward its mean lowers its error on
+                   surfaces (docs/interpolation.md §7); 1 leaves the SH as blended
     """
 
     normal_bias: float = 0.0
@@ -83,6 +87,7 @@ class Blend:
     extrapolate: float = 0.0
     relocated_weight: float = 1.0
     normal_extrapolate: float = 0.0
+    directional_gain: float = 1.0
 
     @classmethod
     def plain(cls) -> Blend:
@@ -120,7 +125,8 @@ class Sample:
 #: 10³: 14.6% → 8.1%; Sponza 1.5 m 16.5% → 15.0%); a volume that names no grid takes the file's mesh,
 #: one tap (the second made the mesh's holes over relocated probes worse). DDGI's backface weight,
 #: cubed bound and crush measured no better.
-DEFAULT_BLEND = Blend(normal_bias=0.5, depth_filter="bilinear", lattice=True, extrapolate=0.5, normal_extrapolate=0.5)
+DEFAULT_BLEND = Blend(normal_bias=0.5, depth_filter="bilinear", lattice=True, extrapolate=0.5, normal_extrapolate=0.5,
+                      directional_gain=0.95)
 
 _MESHES: dict[int, tuple[weakref.ref, TetMesh]] = {}
 
@@ -293,6 +299,8 @@ def sample(volume: Volume, points, normals, use_depth: bool = True, intensity: f
         alpha = blend.normal_extrapolate
         sh = (1.0 + alpha) * sh - alpha * _blend_at(volume, grid, p, n, p + 2.0 * offset * n, use_depth, blend)[4]
     sh = sh * intensity
+    if blend.directional_gain != 1.0:
+        sh[:, 1:, :] *= blend.directional_gain
     # L2 rings, and the second tap extrapolates: irradiance below 0 is no light, not negative light
     return Sample(np.maximum(irradiance_paired(sh, n), 0.0), sh, tet, probes, weights, inside)
 

@@ -114,6 +114,7 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_grid_res": f"ivec3({int(gres[0])}, {int(gres[1])}, {int(gres[2])})",
         "lpv_grid_reach": _f(DEFAULT_BLEND.extrapolate),
         "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
+        "lpv_directional_gain": _f(DEFAULT_BLEND.directional_gain),
     }
 
 
@@ -124,7 +125,7 @@ _CONST_TYPES = {
     "lpv_variance_floor": "float", "lpv_use_depth": "bool", "lpv_walk_steps": "int",
     "lpv_inside_tolerance": "float", "lpv_normal_bias": "float", "lpv_has_grid": "bool",
     "lpv_grid_min": "vec3", "lpv_grid_size": "vec3", "lpv_grid_res": "ivec3", "lpv_grid_reach": "float",
-    "lpv_normal_extrapolate": "float",
+    "lpv_normal_extrapolate": "float", "lpv_directional_gain": "float",
 }
 
 
@@ -400,7 +401,8 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
 // Irradiance (linear RGB, W/m^2) at a world position for a world normal (any length), as
 // sampler.sample with its DEFAULT_BLEND: the point biased along the normal (lpv_normal_bias), the SH
 // blended there and, with lpv_normal_extrapolate = a > 0, also at twice the bias and extrapolated
-// back towards the surface, (1 + a) c(q) - a c(q2); evaluated for n, times lpv_intensity, at least 0.
+// back towards the surface, (1 + a) c(q) - a c(q2); bands 1 and 2 times lpv_directional_gain;
+// evaluated for n, times lpv_intensity, at least 0.
 vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
     vec3 n = normalize(world_normal);
     vec3 c[9];
@@ -410,6 +412,7 @@ vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
         lpv_blend_sh(world_position + 2.0 * lpv_normal_bias * n, c2);
         for (int i = 0; i < 9; ++i) c[i] = (1.0 + lpv_normal_extrapolate) * c[i] - lpv_normal_extrapolate * c2[i];
     }}
+    for (int i = 1; i < 9; ++i) c[i] *= lpv_directional_gain;
     return max(lpv_intensity * lpv_sh_irradiance(c, n), vec3(0.0));  // L2 rings: no negative light
 }}
 """

@@ -39,9 +39,17 @@ def linear_sh(positions, a=(1.0, -2.0, 0.5), b=3.0):
 
 
 GRID = layout.grid([0, 0, 0], [2, 1, 1], resolution=(4, 2, 2))
-#: The default blend without its normal bias: the invariants of location and blending hold at the point itself.
-UNBIASED = replace(DEFAULT_BLEND, normal_bias=0.0)
+#: The default blend without its normal bias and directional gain: the invariants of location and
+#: blending hold at the point itself.
+UNBIASED = replace(DEFAULT_BLEND, normal_bias=0.0, directional_gain=1.0)
 UP = np.array([[0.0, 1.0, 0.0]])
+
+
+def gained(sh) -> np.ndarray:
+    """SH as the default blend returns them: bands 1 and 2 times its directional gain."""
+    out = np.array(sh, dtype=np.float64)
+    out[..., 1:, :] *= DEFAULT_BLEND.directional_gain
+    return out
 
 
 def random_volume(seed=0, n=60):
@@ -145,7 +153,7 @@ def test_coplanar_volume_has_no_tets_and_samples_the_triangulated_floor():
     q = np.column_stack([rng.uniform(0.4, 0.6, 20), rng.uniform(-1, 1, 20), rng.uniform(0.4, 0.6, 20)])
     s = sample(vol, q, np.repeat(UP, 20, axis=0), use_depth=False)
     on_floor = q * [1, 0, 1]
-    np.testing.assert_allclose(s.sh, linear_sh(on_floor), rtol=1e-5)
+    np.testing.assert_allclose(s.sh, gained(linear_sh(on_floor)), rtol=1e-5)
 
 
 def test_invalid_probes_are_never_blended():
@@ -161,7 +169,7 @@ def test_invalid_probes_are_never_blended():
 def test_single_probe_volume_is_constant():
     vol = make_volume([[1.0, 2.0, 3.0]], linear_sh(np.array([[1.0, 2.0, 3.0]])))
     s = sample(vol, np.array([[0.0, 0.0, 0.0], [9.0, 9.0, 9.0]]), np.repeat(UP, 2, axis=0))
-    np.testing.assert_allclose(s.sh, np.repeat(vol.probe_sh.astype(np.float64), 2, axis=0))
+    np.testing.assert_allclose(s.sh, gained(np.repeat(vol.probe_sh.astype(np.float64), 2, axis=0)))
 
 
 @pytest.mark.parametrize(("field", "points", "normals"), [
@@ -300,8 +308,8 @@ def test_the_default_normal_bias_samples_the_point_moved_along_its_normal():
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     biased = sample(volume, pts, normals)
     moved = sample(volume, pts + DEFAULT_BLEND.normal_bias * 0.5 * normals, normals, blend=UNBIASED)
-    np.testing.assert_allclose(biased.sh, moved.sh, rtol=1e-12)
-    np.testing.assert_allclose(biased.sh, linear_sh(pts + DEFAULT_BLEND.normal_bias * 0.5 * normals), rtol=1e-5)
+    np.testing.assert_allclose(biased.sh, gained(moved.sh), rtol=1e-12)
+    np.testing.assert_allclose(biased.sh, gained(linear_sh(pts + DEFAULT_BLEND.normal_bias * 0.5 * normals)), rtol=1e-5)
 
 
 def test_normal_extrapolation_blends_two_taps_and_reproduces_a_linear_field_at_the_surface():
@@ -327,4 +335,25 @@ def test_the_default_on_a_named_grid_extrapolates_a_linear_field_to_a_quarter_sp
     pts = rng.random((30, 3)) * [1.6, 0.0, 0.6] + [0.2, 0.0, 0.2]  # on the box's floor, y = 0
     got = sample(volume, pts, np.tile(UP, (30, 1)), use_depth=False)
     # taps at ½ and 1 spacing (0.5) above, extrapolated half-way back: the field 0.125 above the floor
-    np.testing.assert_allclose(got.sh, linear_sh(pts + [0.0, 0.125, 0.0]), rtol=1e-5)
+    np.testing.assert_allclose(got.sh, gained(linear_sh(pts + [0.0, 0.125, 0.0])), rtol=1e-5)
+
+
+def test_the_directional_gain_scales_bands_1_and_2_and_leaves_the_mean_and_a_uniform_sky_alone():
+    from lightprobes.sh import A_HAT, irradiance_paired
+
+    volume = _grid_volume_with_layout()
+    rng = np.random.default_rng(13)
+    pts = rng.random((25, 3)) * [1.6, 0.6, 0.6] + [0.2, 0.2, 0.2]
+    normals = rng.normal(size=(25, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    plain = sample(volume, pts, normals, use_depth=False, blend=replace(DEFAULT_BLEND, directional_gain=1.0))
+    got = sample(volume, pts, normals, use_depth=False)
+    assert 0 < DEFAULT_BLEND.directional_gain < 1
+    np.testing.assert_allclose(got.sh, gained(plain.sh), rtol=1e-12)
+    np.testing.assert_allclose(got.irradiance, np.maximum(irradiance_paired(gained(plain.sh), normals), 0), rtol=1e-12)
+    # a uniform sky of radiance L (c_0 = 2√π L, the other coefficients 0): E = π L whatever the gain
+    sh = np.zeros((GRID.probe_count, 9, 3))
+    sh[:, 0, :] = 2.0 * np.sqrt(np.pi) * 0.7
+    sky = make_volume(GRID.positions, sh, grid_shape=GRID.grid_shape)
+    np.testing.assert_allclose(sample(sky, pts, normals, use_depth=False).irradiance, np.pi * 0.7, rtol=1e-6)
+    assert A_HAT[0] == pytest.approx(np.pi)

@@ -211,3 +211,7 @@ def test_the_chunk_inlines_the_default_blend_normal_bias_and_its_lattice_choice(
     # the lattice is the sampler's option, off in DEFAULT_BLEND (docs/interpolation.md §7 has why)
     assert ("const bool lpv_has_grid = true;" in text) == DEFAULT_BLEND.lattice
     assert bias(text) == pytest.approx(DEFAULT_BLEND.normal_bias * volume_spacing(volume), rel=1e-6)
+    # bands 1 and 2 of the blend scaled as the sampler scales them, on either path
+    gain = float(re.search(r"lpv_directional_gain = ([^;]*);", text).group(1))
+    assert gain == pytest.approx(DEFAULT_BLEND.directional_gain, rel=1e-7) and gain < 1
+    assert "c[i] *= lpv_directional_gain" in text
