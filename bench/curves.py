@@ -108,7 +108,9 @@ def sweep() -> list[tuple[str, str, Quality]]:
     ]
     if has_estimator_option():  # the surface-cache estimator, where this checkout has it
         points += [("cache", f"{r}", _quality(rays_per_probe=r, estimator="cache")) for r in RAYS[2:6]]
-    points += [("preset", name, q) for name, q in PRESETS.items()]
+    # `interior` is measured by bench/estimator_cache.py, whose cache is built over a whole grid as a
+    # bake builds it; here it would be built from the benchmark's few probes alone
+    points += [("preset", name, q) for name, q in PRESETS.items() if q.estimator != "cache"]
     return points
 
 
