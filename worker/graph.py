@@ -401,8 +401,7 @@ class _Bake:
 
         shared_cache = None
         if quality.estimator == "cache":
-            self.cache = self.surface_cache(setup, timings)
-            shared_cache = Shared.write(self.cache, self.store.root)  # sent once to each worker, not with each task
+            self.cache, shared_cache = self.surface_cache(setup, timings)
 
         def irradiance_args(a, b):
             extra = () if shared_cache is None else (shared_cache,)
@@ -480,18 +479,21 @@ class _Bake:
     def surface_cache(self, setup, timings: dict):
         """The cache stages: the seed (where there is one), then the cache, each in batches by probe over
         the valid probes and one reduction in probe order (the same bits for any split), stored so a
-        resume reads them back."""
+        resume reads them back. → (cache, its `Shared` reference for the irradiance batches)"""
         from worker.cache import cache_grid
 
         quality = self.request.quality
         positions = np.asarray(setup.positions, np.float64)
         valid = (np.asarray(setup.flags) & FLAG_VALID) != 0
         grid = cache_grid(positions[valid], quality.cache_cell)
-        seed = self.cache_pass(SEED_STAGE, positions, valid, grid, None, timings) \
-            if SEED_STAGE in cache_stages(quality) else None
+        seed = self.cache_pass(SEED_STAGE, positions, valid, grid, (None, None), timings) \
+            if SEED_STAGE in cache_stages(quality) else (None, None)
         return self.cache_pass(CACHE_STAGE, positions, valid, grid, seed, timings)
 
     def cache_pass(self, stage: str, positions, valid, grid, seed, timings: dict):
+        """One cache stage; `seed` is (the seed's cache, its `Shared` reference) or (None, None). The
+        batches take the seed by reference: pickled into every task, a real interior's (40 MB) held the
+        pool's dispatch thread. → (cache, its reference: the stored stage object itself)"""
         from worker.cache import reduce_cache
 
         quality = self.request.quality
@@ -500,7 +502,7 @@ class _Bake:
         self.enter(stage, int(valid.sum()))
         t0 = time.perf_counter()
 
-        shared_seed = None if seed is None else Shared.write(seed, self.store.root)
+        seed, shared_seed = seed
 
         def cache_args(a, b):
             return (_cache_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, grid,
@@ -514,11 +516,12 @@ class _Bake:
             cache = reduce_cache(grid, parts, seed, quality.seed)
             self.store.put_object(stage, cache)
             ran = True
+        shared = Shared.of_file(self.store.object_path(stage))
         if ran:  # the reduction is the stage's too: it runs here, while the workers wait
             timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
             self.store.put_object("timings", timings)
         self.finish_stage()
-        return cache
+        return cache, shared
 
     # -- running tasks ---------------------------------------------------------------------------------
 

@@ -100,15 +100,15 @@ class BatchStore:
             chosen.append(b)
         return mask, chosen
 
-    def _object_path(self, name: str) -> Path:
+    def object_path(self, name: str) -> Path:
         return self.root / f"{name}-{self._digest(name, 0, 0)}.pkl"
 
     def put_object(self, name: str, obj) -> None:
         """Store a picklable object (the prepared probe setup, stage timings) under `name`."""
-        write_atomic(self._object_path(name), pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+        write_atomic(self.object_path(name), pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
 
     def get_object(self, name: str, default=None):
-        path = self._object_path(name)
+        path = self.object_path(name)
         try:
             return pickle.loads(path.read_bytes())
         except FileNotFoundError:

@@ -129,6 +129,13 @@ class Shared:
             write_atomic(path, data)
         return cls(f"sha256:{digest}", path)
 
+    @classmethod
+    def of_file(cls, path: Path) -> Shared:
+        """A reference to a pickle already written (a bake's stored stage object), by its bytes' hash."""
+        import hashlib
+
+        return cls(f"sha256:{hashlib.sha256(Path(path).read_bytes()).hexdigest()}", Path(path))
+
 
 @dataclass(frozen=True)
 class Outcome:
