@@ -123,8 +123,9 @@ class Sample:
 #: and, where the volume names the grid it was laid out on, that grid's lattice with half a cell of
 #: extrapolation and a second tap at twice the bias extrapolated half-way back to the surface (Cornell
 #: 10³: 14.6% → 8.1%; Sponza 1.5 m 16.5% → 15.0%); a volume that names no grid takes the file's mesh,
-#: one tap (the second made the mesh's holes over relocated probes worse). DDGI's backface weight,
-#: cubed bound and crush measured no better.
+#: one tap (the second made the mesh's holes over relocated probes worse). On either path bands 1 and 2
+#: are scaled by 0.95 (Cornell 10³ 8.1% → 6.5%, better on every grid of the three scenes). DDGI's
+#: backface weight, cubed bound and crush measured no better.
 DEFAULT_BLEND = Blend(normal_bias=0.5, depth_filter="bilinear", lattice=True, extrapolate=0.5, normal_extrapolate=0.5,
                       directional_gain=0.95)
 

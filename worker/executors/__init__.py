@@ -102,12 +102,12 @@ class ContextSpec:
 
 @dataclass(frozen=True)
 class Shared:
-    """A large read-only argument that many tasks take (the surface cache): its pickle lies in a file
-    named by its content hash, tasks carry only this reference, and each worker unpickles it once and
+    """A large read-only argument that many tasks take (the surface cache): its pickle lies in a file,
+    tasks carry only this reference, and each worker unpickles it once, checked against `key`, and
     keeps it (`worker.executors._context.KEEP_SHARED`), as it keeps contexts. Sent with every task, a
     real interior's cache (40 MB) held the pool's dispatch thread longer than the workers' batches.
 
-    key  : content hash of the pickle ("sha256:…")
+    key  : content hash of the pickle's bytes ("sha256:…")
     path : the file, readable where the executor runs (local workers read it; Ray puts it once)
     """
 
@@ -183,10 +183,10 @@ def make_executor(kind: str = "local", workers: int | None = None, address: str 
 __all__ = [
     "ClusterAuthError",
     "ContextSpec",
-    "Shared",
     "ExecutorClosed",
     "ExecutorError",
     "Outcome",
+    "Shared",
     "TaskAborted",
     "TaskFailed",
     "TaskStopped",

@@ -195,7 +195,9 @@ class RayExecutor:
         out = {}
         for a in args:
             if isinstance(a, Shared):
-                ref = self._shared.pop(a.key, None) or self._ray.put(Path(a.path).read_bytes())
+                ref = self._shared.pop(a.key, None)
+                if ref is None:
+                    ref = self._ray.put(Path(a.path).read_bytes())
                 self._shared[a.key] = out[a.key] = ref
                 while len(self._shared) > KEEP_PUT_SHARED:
                     self._shared.popitem(last=False)
