@@ -88,23 +88,22 @@ def scene_files(name: str) -> tuple[Path, Path | None]:
     return obj, folder / "settings.json"
 
 
-def bench_layout(name: str, probes_per_axis: int) -> dict:
-    if name == "cornell":
-        n = probes_per_axis - 1
-        return {"grid": {"min": [-0.9, 0.1, -0.9], "max": [0.9, 1.9, 0.9], "resolution": [n, n, n]}}
-    from reference_scene import sponza_scene
-
-    lo, hi = (np.asarray(b, np.float64) for b in sponza_scene()[0].bounds)
-    margin = 0.01 * (hi - lo)
-    return {"grid": {"min": (lo + margin).tolist(), "max": (hi - margin).tolist(), "spacing": 1.5}}
-
-
 def bench_scene(name: str):
     if name == "cornell":
         return cornell_scene()
     from reference_scene import sponza_scene
 
     return sponza_scene()[0]
+
+
+def bench_layout(name: str, scene, probes_per_axis: int) -> dict:
+    """The layout baked: the Cornell box's n³ grid, or Sponza's 1.5 m grid over `scene`'s bounds."""
+    if name == "cornell":
+        n = probes_per_axis - 1
+        return {"grid": {"min": [-0.9, 0.1, -0.9], "max": [0.9, 1.9, 0.9], "resolution": [n, n, n]}}
+    lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
+    margin = 0.01 * (hi - lo)
+    return {"grid": {"min": (lo + margin).tolist(), "max": (hi - margin).tolist(), "spacing": 1.5}}
 
 
 def run_service(workers: int, warm_workers: bool, labels: list[str], tmp: Path, layout: dict,
@@ -285,7 +284,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.quality and not args.label:
         parser.error("--quality: name the run with --label")
-    layout = bench_layout(args.scene, args.probes_per_axis)
+    scene = bench_scene(args.scene)  # loaded once: the layout's bounds and the single-core rates
+    layout = bench_layout(args.scene, scene, args.probes_per_axis)
     quality = {"preset": args.preset, **args.quality} if args.quality else args.preset
 
     bakes = []
@@ -294,7 +294,7 @@ def main() -> None:
         if not args.skip_lazy:
             bakes += run_service(args.workers, False, ["lazy"], tmp, layout, quality, args.scene)
         bakes += run_service(args.workers, True, ["cold", "warm"], tmp, layout, quality, args.scene)
-    rates = single_core_rates(bakes[-1]["positions"], scene=bench_scene(args.scene))
+    rates = single_core_rates(bakes[-1]["positions"], scene=scene)
     same = all(np.array_equal(b["sh"], bakes[0]["sh"]) for b in bakes)
 
     probes = len(bakes[-1]["positions"])

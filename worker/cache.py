@@ -569,10 +569,10 @@ def group_sensitivities(parts: list, b: int, cells: int):
     order): (probe (m,), cell (m,), g (m, 9, 3)) with g = Σ Y(ω) β ρ / (n p_dir), pairs grouped by probe,
     each probe's in the order its rays first met them; b probes, `cells` the cache's cell count. Rounds
     of the same probes traced in separate calls (pilot and guided, adaptive) add into the same pair."""
-    hits = [np.concatenate([p[j] for p in parts]) if parts else None for j in range(4)]
-    if not parts or len(hits[0]) == 0:
+    if sum(len(p[0]) for p in parts) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 9, 3))
-    return _group_hits(hits[0], hits[1], np.ascontiguousarray(hits[2]), np.ascontiguousarray(hits[3]), b, cells)
+    probe, cell, dirs, weight = (np.concatenate([p[j] for p in parts]) for j in range(4))
+    return _group_hits(probe, cell, np.ascontiguousarray(dirs), np.ascontiguousarray(weight), b, cells)
 
 
 @njit(cache=True, inline="always")
