@@ -7,6 +7,7 @@ import threading
 from pathlib import Path
 
 import graph_tasks
+import numpy as np
 import pytest
 
 from worker.executors.local import LocalExecutor
@@ -247,3 +248,39 @@ def test_cancelling_a_real_bake_stops_its_workers_without_killing_them(cornell, 
         assert result.status == "cancelled"
         assert len(busy) == 2 and set(busy) <= set(executor.worker_pids())
     assert not (tmp_path / "bake" / "batches").exists()
+
+
+def test_invalid_probes_cost_no_ray_and_progress_counts_the_traced_ones(pool, tmp_path):
+    """Probes left invalid by classification are stored as zeros: the irradiance and depth stages trace
+    only the valid ones, so the report's rays are classification's plus what the valid probes alone cast."""
+    from probe_scenes import room_scene
+
+    from lightprobes.layout import layout_from_spec
+    from lightprobes.volume import FLAG_VALID, read_volume
+    from worker.integrator import BakeContext
+    from worker.tasks import depth_batch, irradiance_batch, prepare_probes
+
+    scene = room_scene(sky_radiance=None, emission_top=[2.0, 2.0, 2.0])
+    # a 3-unit grid with a slot deep in the block (5, 2, 5): too far inside to move, left invalid
+    layout = layout_from_spec({"grid": {"min": [2] * 3, "max": [8] * 3, "resolution": 2}})
+    path = tmp_path / "room.scene"
+    path.write_bytes(scene.to_bytes())
+    quality = Quality(rays_per_probe=256, rounds=8, max_bounces=4, depth_resolution=4)
+    events = []
+    result = run_bake(BakeRequest(path, layout, quality), tmp_path / "bake", pool, events.append, threading.Event())
+    assert result.status == "succeeded", result.error
+
+    ctx = BakeContext.from_scene(scene)
+    setup = prepare_probes(ctx, layout, quality)
+    valid = np.flatnonzero((setup.flags & FLAG_VALID) != 0)
+    assert 0 < len(valid) < layout.probe_count
+    own = irradiance_batch(ctx, setup.positions[valid], valid, quality).rays_traced + depth_batch(
+        ctx, setup.positions[valid], valid, setup.depth_max[valid], quality).rays_traced
+    assert result.report["rays_traced"] == setup.rays_traced + own
+    volume = read_volume(result.volume_path)
+    invalid = (volume.probe_flags & FLAG_VALID) == 0
+    assert np.all(volume.probe_sh[invalid] == 0) and np.all(volume.probe_sh[~invalid][:, 0] > 0)
+    for stage in ("irradiance", "depth"):
+        totals = {e.total for e in events if e.stage == stage}
+        done = [e.done for e in events if e.stage == stage and e.kind == "progress"]
+        assert totals == {len(valid)} and done[-1] == len(valid)

@@ -17,7 +17,7 @@ import numpy as np
 
 from lightprobes.layout import Layout
 from lightprobes.sampler import layout_grid_metadata
-from lightprobes.volume import Volume, write_volume
+from lightprobes.volume import FLAG_VALID, Volume, write_volume
 from worker.quality import Quality
 from worker.scene import Scene
 from worker.tasks import assemble_volume, bake_metadata, depth_batch, irradiance_batch, prepare_probes
@@ -75,31 +75,29 @@ def bake(
     setup = prepare_probes(ctx, layout, quality)
     progress("prepare", n, n)
 
+    # invalid probes are stored as zeros (`assemble_volume`): nothing is traced for them
+    valid = np.flatnonzero((setup.flags & FLAG_VALID) != 0)
     cache = None
     if quality.estimator == "cache":  # the graph's cache stages, in one call (worker.cache)
-        from lightprobes.volume import FLAG_VALID
         from worker.cache import build_cache
 
-        valid = (setup.flags & FLAG_VALID) != 0
-        cache = build_cache(ctx, setup.positions, valid, quality, batch_probes, progress)
+        cache = build_cache(ctx, setup.positions, (setup.flags & FLAG_VALID) != 0, quality, batch_probes, progress)
 
     sh, error = np.zeros((n, 9, 3)), np.zeros(n)
-    progress("irradiance", 0, n)
-    for a in range(0, n, batch_probes):
-        b = min(n, a + batch_probes)
-        irr = irradiance_batch(ctx, setup.positions[a:b], np.arange(a, b), quality, cache)
-        sh[a:b], error[a:b] = irr.sh, irr.error
-        progress("irradiance", b, n)
+    progress("irradiance", 0, len(valid))
+    for a in range(0, len(valid), batch_probes):
+        sel = valid[a : a + batch_probes]
+        irr = irradiance_batch(ctx, setup.positions[sel], sel, quality, cache)
+        sh[sel], error[sel] = irr.sh, irr.error
+        progress("irradiance", a + len(sel), len(valid))
 
     r = quality.depth_resolution
     depth = np.zeros((n, r, r, 2), dtype=np.float32)
-    progress("depth", 0, n)
-    for a in range(0, n, batch_probes):
-        b = min(n, a + batch_probes)
-        depth[a:b] = depth_batch(
-            ctx, setup.positions[a:b], np.arange(a, b), setup.depth_max[a:b], quality
-        ).depth
-        progress("depth", b, n)
+    progress("depth", 0, len(valid))
+    for a in range(0, len(valid), batch_probes):
+        sel = valid[a : a + batch_probes]
+        depth[sel] = depth_batch(ctx, setup.positions[sel], sel, setup.depth_max[sel], quality).depth
+        progress("depth", a + len(sel), len(valid))
 
     progress("assemble", 0, n)
     metadata = {**bake_metadata(scene.sha256, quality, created), **layout_grid_metadata(layout)}

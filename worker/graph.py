@@ -58,7 +58,8 @@ SEED_STAGE = "cache_seed"
 EVENT_KINDS = ("stage_started", "progress", "stage_done", "succeeded", "failed", "cancelled")
 
 #: Bumped when stored batch results change meaning, so older ones are not resumed from.
-STORE_VERSION = 1
+#: 2: batches of invalid probes hold zeros (nothing traced), and the seed's paths play roulette sooner.
+STORE_VERSION = 2
 #: How often (seconds) the graph looks at the cancel flag while tasks run.
 _POLL_S = 0.05
 
@@ -241,16 +242,20 @@ def _pieces(n: int, step: int):
         yield slice(a, min(n, a + step))
 
 
-def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, quality, cache=None) -> dict[str, np.ndarray]:
-    sh, error, rays = [], [], 0
+def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, traced, quality,
+                     cache=None) -> dict[str, np.ndarray]:
+    """The batch's probes where `traced` (B,) holds; the others (invalid: the volume stores them as zeros)
+    get zeros without a ray."""
+    rows = np.flatnonzero(traced)
+    sh, error, rays = np.zeros((len(probe_indices), 9, 3)), np.zeros(len(probe_indices)), 0
     extra = () if cache is None else (cache,)  # only the cache estimator passes one
     least = STOP_CHECK_CACHE_PROBES if cache is not None else 1
-    for piece in _pieces(len(probe_indices), max(least, STOP_CHECK_RAYS // quality.rays_per_probe)):
-        r = tasks.irradiance(context, positions[piece], probe_indices[piece], quality, *extra)
-        sh.append(np.asarray(r.sh, np.float64))
-        error.append(np.asarray(r.error, np.float64))
+    for piece in _pieces(len(rows), max(least, STOP_CHECK_RAYS // quality.rays_per_probe)):
+        sel = rows[piece]
+        r = tasks.irradiance(context, positions[sel], probe_indices[sel], quality, *extra)
+        sh[sel], error[sel] = r.sh, r.error
         rays += int(r.rays_traced)
-    return {"sh": np.concatenate(sh), "error": np.concatenate(error), "rays_traced": np.int64(rays)}
+    return {"sh": sh, "error": error, "rays_traced": np.int64(rays)}
 
 
 def _cache_task(context, tasks: BakeTasks, positions, probe_indices, quality, grid, seed=None,
@@ -258,18 +263,25 @@ def _cache_task(context, tasks: BakeTasks, positions, probe_indices, quality, gr
     from worker.cache import join_points
 
     n = quality.cache_seed_points_per_probe if seed_pass else quality.cache_points_per_probe
+    # a batch of invalid probes alone still returns a (empty) batch of the stage's shape
+    pieces = list(_pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // n))) or [slice(0, 0)]
     parts = [tasks.cache(context, positions[piece], probe_indices[piece], quality, grid, seed, seed_pass)
-             for piece in _pieces(len(probe_indices), max(1, STOP_CHECK_RAYS // n))]
+             for piece in pieces]
     return join_points(parts)
 
 
-def _depth_task(context, tasks: BakeTasks, positions, probe_indices, depth_max, quality) -> dict[str, np.ndarray]:
-    depth, rays = [], 0
-    for piece in _pieces(len(probe_indices), STOP_CHECK_DEPTH_PROBES):
-        r = tasks.depth(context, positions[piece], probe_indices[piece], depth_max[piece], quality)
-        depth.append(np.asarray(r.depth, np.float32))
+def _depth_task(context, tasks: BakeTasks, positions, probe_indices, traced, depth_max,
+                quality) -> dict[str, np.ndarray]:
+    """Depth maps of the batch's probes where `traced` holds, zeros for the others (as `_irradiance_task`)."""
+    rows = np.flatnonzero(traced)
+    r_ = quality.depth_resolution
+    depth, rays = np.zeros((len(probe_indices), r_, r_, 2), np.float32), 0
+    for piece in _pieces(len(rows), STOP_CHECK_DEPTH_PROBES):
+        sel = rows[piece]
+        r = tasks.depth(context, positions[sel], probe_indices[sel], depth_max[sel], quality)
+        depth[sel] = r.depth
         rays += int(r.rays_traced)
-    return {"depth": np.concatenate(depth), "rays_traced": np.int64(rays)}
+    return {"depth": depth, "rays_traced": np.int64(rays)}
 
 
 def bake_key(scene_sha256: str, layout: Layout, quality: Quality) -> str:
@@ -403,18 +415,22 @@ class _Bake:
         if quality.estimator == "cache":
             self.cache, shared_cache = self.surface_cache(setup, timings)
 
+        # invalid probes are stored as zeros (`assemble_volume`): no stage traces them
+        valid = (np.asarray(setup.flags) & FLAG_VALID) != 0
+
         def irradiance_args(a, b):
             extra = () if shared_cache is None else (shared_cache,)
-            return (_irradiance_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, *extra)
+            return (_irradiance_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), valid[a:b],
+                    quality, *extra)
 
         def depth_args(a, b):
-            return (_depth_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), depth_max[a:b],
-                    quality)
+            return (_depth_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), valid[a:b],
+                    depth_max[a:b], quality)
 
         for stage, args in (("irradiance", irradiance_args), ("depth", depth_args)):
-            self.enter(stage, int((~skip[stage]).sum()))
+            self.enter(stage, int((~skip[stage] & valid).sum()))
             t0 = time.perf_counter()
-            ran = self.batched(stage, args, skip[stage])
+            ran = self.batched(stage, args, skip[stage], counted=valid)
             if ran:
                 timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
                 self.store.put_object("timings", timings)
@@ -505,10 +521,13 @@ class _Bake:
         seed, shared_seed = seed
 
         def cache_args(a, b):
-            return (_cache_task, self.tasks, positions[a:b], np.arange(a, b, dtype=np.int64), quality, grid,
-                    shared_seed, seed_pass)
+            # batches span invalid probes (not split at each: Sponza's 336 would make 127 pieces of its
+            # grid) and pass the valid ones alone
+            sel = a + np.flatnonzero(valid[a:b])
+            return (_cache_task, self.tasks, positions[sel], sel.astype(np.int64), quality, grid, shared_seed,
+                    seed_pass)
 
-        ran = self.batched(stage, cache_args, ~valid)
+        ran = self.batched(stage, cache_args, np.zeros(self.total, bool), counted=valid)
         cache = self.store.get_object(stage)
         if cache is None:
             _, batches = self.store.covered(stage, self.total)
@@ -577,11 +596,14 @@ class _Bake:
             self.executor.abort(list(self.in_flight), grace_s)
             self.in_flight.clear()
 
-    def batched(self, stage: str, make_args, skip: np.ndarray) -> bool:
+    def batched(self, stage: str, make_args, skip: np.ndarray, counted: np.ndarray | None = None) -> bool:
         """Run `stage` over every probe without a stored result and not in `skip` (kept from a base);
-        False when all were stored already."""
+        False when all were stored already. Progress counts the probes in `counted` (default all): those
+        a batch traces."""
         mask, _ = self.store.covered(stage, self.total)
-        self.done = int((mask & ~skip).sum())
+        counted = np.ones(self.total, bool) if counted is None else counted
+        counts = np.concatenate([[0], np.cumsum(counted)])
+        self.done = int((mask & ~skip & counted).sum())
         mask = mask | skip
         if self.done:
             self.emit("progress", f"resumed: {self.done} probes already stored")
@@ -644,7 +666,7 @@ class _Bake:
                 self.store.put_batch(stage, a, b, outcome.value)
                 self.task_seconds[stage] += outcome.seconds
                 flow.record(b - a, outcome)
-                self.done += b - a
+                self.done += int(counts[b] - counts[a])
                 self.emit("progress")
         flow.finish()
         return True
