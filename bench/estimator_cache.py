@@ -53,6 +53,7 @@ from reference_scene import (  # noqa: E402
 )
 from sponza_presets import summarise  # noqa: E402
 
+import worker.cache  # noqa: E402
 from lightprobes.layout import combine, grid, points  # noqa: E402
 from lightprobes.volume import FLAG_VALID  # noqa: E402
 from worker.cache import build_cache  # noqa: E402
@@ -60,6 +61,9 @@ from worker.integrator import BakeContext, trace_probes  # noqa: E402
 from worker.quality import PRESETS, Quality  # noqa: E402
 
 PRODUCTION = PRESETS["production"]
+#: round 3's `interior`, spelled out
+INTERIOR_R3 = Quality(rays_per_probe=10240, rounds=20, max_bounces=64, estimator="cache", cache_points_per_probe=2560,
+                      cache_cell=1 / 3, cache_seed_points_per_probe=1536, guiding=True)
 
 
 def configs() -> dict[str, Quality]:
@@ -103,7 +107,18 @@ def configs() -> dict[str, Quality]:
                                                   rays_per_probe=7168, guiding=True),
         "seed768-p1536-r6144-16-guided": replace(seeded, cache_seed_points_per_probe=768, cache_points_per_probe=1536,
                                                  rays_per_probe=6144, guiding=True),
+        # round 5: the seed's paths on roulette from their first bounce ("-srr1", see seed_rr), and camera
+        # rounds that stop once a probe's own estimate is under the target ("-tX": target_error X%)
+        "seed1536-p2560-r10240-20-guided-srr1": INTERIOR_R3,
+        "seed1536-p2560-r10240-20-guided-srr1-t0.5": replace(INTERIOR_R3, target_error=0.005),
+        "seed1536-p2560-r10240-20-guided-srr1-t0.7": replace(INTERIOR_R3, target_error=0.007),
     }
+
+
+def seed_rr(name: str) -> int:
+    """`worker.cache.SEED_MIN_BOUNCES_RR` a configuration was measured with: rows before round 5 played
+    roulette in the seed's paths from the camera paths' fifth bounce, as every path did."""
+    return 1 if "-srr1" in name else 5
 
 
 def atrium_scene():
@@ -247,7 +262,7 @@ def plot(rows: list[dict], presets: list[dict], path: Path) -> None:
             cache = [r for r in rows if r["config"].startswith(prefix)]
             ax.loglog([r["rays_per_probe_cast"] for r in cache], [r["regions"][region]["rms"] * 100 for r in cache],
                       marker, color=colour, ms=8 if marker == "*" else 5, label=f"{region}: {what}")
-    interior = [name for name, q in configs().items() if q == PRESETS["interior"]]
+    interior = [name for name, q in configs().items() if q == PRESETS["interior"] and seed_rr(name) == 1]
     for r in rows:
         # the one-pass rows are spread out; the seeded ones crowd near 1%, so only the preset is named
         if r["config"].startswith("cache"):
@@ -289,6 +304,7 @@ def main() -> None:
         trace_probes(ctx, positions[:1], indices[:1], replace(PRODUCTION, rays_per_probe=64, rounds=2))  # compile
         for name in names:
             print(name, flush=True)
+            worker.cache.SEED_MIN_BOUNCES_RR = seed_rr(name)
             raw = run(ctx, setup, positions, indices, table[name], args.seeds)
             np.savez(kept / f"{name.replace('/', '_')}.npz", sh=raw["sh"], est=raw["est"], rays=raw["rays"],
                      cpu=raw["cpu"], cache=json.dumps(raw["cache"]), valid=raw["valid"], seeds=args.seeds)

@@ -34,7 +34,7 @@ the cache's links to its seed (∂C/∂C_seed) the seed's as well.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -51,6 +51,11 @@ MIN_CELL_POINTS = 4
 CACHE_COUNTER_BASE = 1 << 40
 #: The seed pass counts from here (cache points per probe stay below 2^16, far from it).
 SEED_COUNTER_BASE = CACHE_COUNTER_BASE + (1 << 32)
+#: The seed's full paths play Russian roulette from their first bounce, not from the camera paths'
+#: `min_bounces_rr`: under Sponza's 0.8 albedo every path otherwise runs to its fifth bounce, and the
+#: seed is a third of an interior bake's rays. Unbiased; 9.2 → 7.8 rays a seed point there, its noise
+#: lost in the probes' (docs/estimators.md, round 5).
+SEED_MIN_BOUNCES_RR = 1
 #: Hash stream of the cache rays' rotation (the integrator's streams are 1-3, 16+, 2^19+, 2^20+).
 _S_CACHE_ROTATION = 7
 _UNIT = np.ones(1)  # n p_dir of a cache point's first ray (no light samples at a cache point to weigh it against)
@@ -377,6 +382,8 @@ def cache_points(ctx, positions: np.ndarray, probe_indices: np.ndarray, quality,
     start = tracer.rays_traced
     n = int(quality.cache_seed_points_per_probe if seed_pass else quality.cache_points_per_probe)
     base = SEED_COUNTER_BASE if seed_pass else CACHE_COUNTER_BASE
+    if seed_pass:
+        quality = replace(quality, min_bounces_rr=min(quality.min_bounces_rr, SEED_MIN_BOUNCES_RR))
     keys_out, values_out, links = [], [], []
     done = 0
     per_chunk = max(1, MAX_WAVEFRONT_RAYS // n)

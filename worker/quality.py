@@ -143,9 +143,10 @@ PRESETS: dict[str, Quality] = {
     "draft": Quality(rays_per_probe=1024, rounds=8),
     "production": Quality(),
     "reference": Quality(rays_per_probe=65536, rounds=64),
-    # the surface cache on a seed (worker.cache, docs/estimators.md) with guided camera rays (worker.guide):
-    # a real interior lit through openings (Sponza) within 1% RMS in every region at fewer rays than
-    # production casts there; not the default, as a rebake that names a base rebuilds the whole cache
+    # the surface cache on a seed (worker.cache, docs/estimators.md) with guided camera rays (worker.guide),
+    # each probe's rounds stopping at 0.5% (its own camera noise; the cache's is shared): a real interior
+    # lit through openings (Sponza) within 1% RMS in every region at fewer rays than production casts
+    # there; not the default, as a rebake that names a base rebuilds the whole cache
     "interior": Quality(rays_per_probe=10240, rounds=20, estimator="cache", cache_points_per_probe=2560,
-                        cache_seed_points_per_probe=1536, guiding=True),
+                        cache_seed_points_per_probe=1536, guiding=True, target_error=0.005),
 }
