@@ -229,8 +229,10 @@ def _load_context_task(context) -> None:
 #: randomness is per probe, so the pieces give the same bits as one call.
 STOP_CHECK_RAYS = 1 << 15
 #: The cache estimator's gathers do per-call numpy work that 2 probes a call do not amortise (measured
-#: on the Cornell box's interior bake: 17 ms a probe in calls of 2, 11 ms in calls of 16).
-STOP_CHECK_CACHE_PROBES = 16
+#: on the Cornell box's interior bake: 17 ms a probe in calls of 2, 11 ms in calls of 16). Where rounds
+#: stop at a target, later steps trace only a call's live probes: on Sponza's interior bake 48 a call
+#: cost 8.4 ms a probe against 9.2 for 16 (96: 9.8, its wavefronts outgrow the caches).
+STOP_CHECK_CACHE_PROBES = 48
 #: Depth maps are cheaper per probe (R² texels of a few rays): this many probes per piece.
 STOP_CHECK_DEPTH_PROBES = 256
 
