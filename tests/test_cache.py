@@ -167,8 +167,11 @@ def test_a_cache_bake_is_bit_identical_for_one_or_two_workers_and_any_batch_size
     scene_path = Path(tmp_path / "scene.bin")
     scene_path.write_bytes(room_scene(sky_radiance=[0.2, 0.3, 0.4], emission_top=[4.0, 4.0, 4.0]).to_bytes())
     layout = grid([1, 1, 1], [9, 9, 9], resolution=(3, 3, 3))
-    # guided too: the pilot's bins and the guided rounds are the probe's own, whatever its batch
-    request = BakeRequest(scene_path, layout, replace(CACHE, seed=3, guiding=True), {"created": "2026-01-01T00:00:00Z"})
+    # guided and stopping at a target (0.015 stops some of these probes), as `interior` does: the pilot's bins,
+    # the guided rounds and where a probe stops are its own, whatever its batch
+    request = BakeRequest(scene_path, layout, replace(CACHE, seed=3, guiding=True, rays_per_probe=1024, rounds=16,
+                                                      target_error=0.015),
+                          {"created": "2026-01-01T00:00:00Z"})
     results = {}
     for workers, sizing in ((1, BatchSizing(fixed=64)), (2, BatchSizing(fixed=3))):
         events = []
