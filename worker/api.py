@@ -76,12 +76,13 @@ def bake(
     progress("prepare", n, n)
 
     # invalid probes are stored as zeros (`assemble_volume`): nothing is traced for them
-    valid = np.flatnonzero((setup.flags & FLAG_VALID) != 0)
+    is_valid = (setup.flags & FLAG_VALID) != 0
+    valid = np.flatnonzero(is_valid)
     cache = None
     if quality.estimator == "cache":  # the graph's cache stages, in one call (worker.cache)
         from worker.cache import build_cache
 
-        cache = build_cache(ctx, setup.positions, (setup.flags & FLAG_VALID) != 0, quality, batch_probes, progress)
+        cache = build_cache(ctx, setup.positions, is_valid, quality, batch_probes, progress)
 
     sh, error = np.zeros((n, 9, 3)), np.zeros(n)
     progress("irradiance", 0, len(valid))

@@ -276,8 +276,8 @@ def _depth_task(context, tasks: BakeTasks, positions, probe_indices, traced, dep
                 quality) -> dict[str, np.ndarray]:
     """Depth maps of the batch's probes where `traced` holds, zeros for the others (as `_irradiance_task`)."""
     rows = np.flatnonzero(traced)
-    r_ = quality.depth_resolution
-    depth, rays = np.zeros((len(probe_indices), r_, r_, 2), np.float32), 0
+    res = quality.depth_resolution
+    depth, rays = np.zeros((len(probe_indices), res, res, 2), np.float32), 0
     for piece in _pieces(len(rows), STOP_CHECK_DEPTH_PROBES):
         sel = rows[piece]
         r = tasks.depth(context, positions[sel], probe_indices[sel], depth_max[sel], quality)
