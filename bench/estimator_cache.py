@@ -20,7 +20,9 @@ Scenes and references:
            reference reproduces), 1.5 spacing, 16 probes against the path tracer at 8 × 32768 rays
            (unbiased, kept in bench/out)
 Configurations: `path-*` are the path tracer at the same probes (for the scenes without a presets
-table), `cache-*` the estimator; names list rays per probe, points per probe and the cell fraction.
+table), `cache-*` the estimator; names list rays per probe, points per probe and the cell fraction;
+`-srr1` marks the seed's paths on roulette from their first bounce (worker.cache.SEED_MIN_BOUNCES_RR;
+the rows without it are run as they were measured, from the fifth) and `-tX` a target_error of X%.
 --path-truth S also scores each row's bias against our own path tracer at 65536 rays per probe over S
 seeds (unbiased, kept in bench/out): the cache's own bias, apart from how Mitsuba and we differ.
 
