@@ -244,16 +244,21 @@ def _pieces(n: int, step: int):
         yield slice(a, min(n, a + step))
 
 
+def _traced_pieces(traced: np.ndarray, step: int):
+    """`_pieces` over the rows where `traced` holds: their indices into the batch, `step` at a time."""
+    rows = np.flatnonzero(traced)
+    for piece in _pieces(len(rows), step):
+        yield rows[piece]
+
+
 def _irradiance_task(context, tasks: BakeTasks, positions, probe_indices, traced, quality,
                      cache=None) -> dict[str, np.ndarray]:
     """The batch's probes where `traced` (B,) holds; the others (invalid: the volume stores them as zeros)
     get zeros without a ray."""
-    rows = np.flatnonzero(traced)
     sh, error, rays = np.zeros((len(probe_indices), 9, 3)), np.zeros(len(probe_indices)), 0
     extra = () if cache is None else (cache,)  # only the cache estimator passes one
     least = STOP_CHECK_CACHE_PROBES if cache is not None else 1
-    for piece in _pieces(len(rows), max(least, STOP_CHECK_RAYS // quality.rays_per_probe)):
-        sel = rows[piece]
+    for sel in _traced_pieces(traced, max(least, STOP_CHECK_RAYS // quality.rays_per_probe)):
         r = tasks.irradiance(context, positions[sel], probe_indices[sel], quality, *extra)
         sh[sel], error[sel] = r.sh, r.error
         rays += int(r.rays_traced)
@@ -275,11 +280,9 @@ def _cache_task(context, tasks: BakeTasks, positions, probe_indices, quality, gr
 def _depth_task(context, tasks: BakeTasks, positions, probe_indices, traced, depth_max,
                 quality) -> dict[str, np.ndarray]:
     """Depth maps of the batch's probes where `traced` holds, zeros for the others (as `_irradiance_task`)."""
-    rows = np.flatnonzero(traced)
     res = quality.depth_resolution
     depth, rays = np.zeros((len(probe_indices), res, res, 2), np.float32), 0
-    for piece in _pieces(len(rows), STOP_CHECK_DEPTH_PROBES):
-        sel = rows[piece]
+    for sel in _traced_pieces(traced, STOP_CHECK_DEPTH_PROBES):
         r = tasks.depth(context, positions[sel], probe_indices[sel], depth_max[sel], quality)
         depth[sel] = r.depth
         rays += int(r.rays_traced)
@@ -413,12 +416,11 @@ class _Bake:
         depth_max = np.asarray(setup.depth_max, np.float64)
         quality = self.request.quality
 
-        shared_cache = None
-        if quality.estimator == "cache":
-            self.cache, shared_cache = self.surface_cache(setup, timings)
-
         # invalid probes are stored as zeros (`assemble_volume`): no stage traces them
         valid = (np.asarray(setup.flags) & FLAG_VALID) != 0
+        shared_cache = None
+        if quality.estimator == "cache":
+            self.cache, shared_cache = self.surface_cache(setup, valid, timings)
 
         def irradiance_args(a, b):
             extra = () if shared_cache is None else (shared_cache,)
@@ -494,7 +496,7 @@ class _Bake:
 
     # -- the surface cache (estimator "cache", worker.cache) ----------------------------------------------
 
-    def surface_cache(self, setup, timings: dict):
+    def surface_cache(self, setup, valid: np.ndarray, timings: dict):
         """The cache stages: the seed (where there is one), then the cache, each in batches by probe over
         the valid probes and one reduction in probe order (the same bits for any split), stored so a
         resume reads them back. → (cache, its `Shared` reference for the irradiance batches)"""
@@ -502,7 +504,6 @@ class _Bake:
 
         quality = self.request.quality
         positions = np.asarray(setup.positions, np.float64)
-        valid = (np.asarray(setup.flags) & FLAG_VALID) != 0
         grid = cache_grid(positions[valid], quality.cache_cell)
         seed = self.cache_pass(SEED_STAGE, positions, valid, grid, (None, None), timings) \
             if SEED_STAGE in cache_stages(quality) else (None, None)
