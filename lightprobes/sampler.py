@@ -9,8 +9,9 @@ why each step is there; `Blend` names the steps, `DEFAULT_BLEND` is what `sample
    point of the last tet nearest (for a grid, the nearest hull point); lower-dimensional volumes use
    ``locate`` (the triangle / segment / single probe). With `Blend.lattice`, a volume that names the
    grid it was laid out on (metadata ``layout_grid``) takes its weights from that grid's Kuhn
-   lattice instead (`lattice_weights`): invalid probes keep their place with weight 0, and points up
-   to `Blend.extrapolate` cells beyond the box extrapolate the boundary cell.
+   lattice instead (`lattice_weights`): invalid probes keep their place with weight 0, points up
+   to `Blend.extrapolate` cells beyond the box extrapolate the boundary cell, and corners within
+   `Blend.moved_corners` of a cell of their slots are taken where they are (`moved_weights`).
 2. With ``use_depth``, each probe's weight is scaled by its visibility of q, a Chebyshev test on the
    probe's octahedral depth moments in the direction from the probe to q (as in DDGI), filtered
    bilinearly over the tile with its edges folded (`depth_moments`): r = |q − x_k|, (μ, μ2) the
@@ -42,6 +43,9 @@ from lightprobes.volume import FLAG_RELOCATED, FLAG_VALID, NO_NEIGHBOUR, Volume
 #: Variance floor of the Chebyshev test, relative to the squared extent of the volume: keeps a probe
 #: whose depth texel saw a flat wall at a single distance from flipping between 0 and 1.
 VARIANCE_FLOOR = 1e-6
+#: A cell tet moved by `Blend.moved_corners` keeps its own weights only while its signed volume is at
+#: least this share of its slot tet's: a flattened tet would turn small moves into large weights.
+MOVED_MIN_VOLUME = 0.25
 #: A point is inside the hull when its nearest hull point is this close (relative to the volume's extent).
 INSIDE_DISTANCE = 1e-9
 
@@ -66,6 +70,12 @@ class Blend:
                    negative, and still sum to 1): a wall a fraction of a cell outside the probes gets the
                    field's trend, not the last layer's value
     relocated_weight : with `lattice`, relocated probes' weights are scaled by this (1: kept as they are)
+    moved_corners : with `lattice`, a cell tet's corners within this × the cell's largest edge of their
+                   slots are taken where they are (0: every corner at its slot): the tet's weights are then
+                   the point's barycentric coordinates among the probes' own positions, so a probe that
+                   classification nudged off a surface is read where it was baked, and a linear field
+                   stays exact; a corner moved farther (out of a solid) keeps its slot, and a tet the
+                   moves would flatten below `MOVED_MIN_VOLUME` of its slot's keeps the slots' weights
     normal_extrapolate : α > 0 blends a second tap at twice the bias, q2 = p + 2 · normal_bias · s · n,
                    and returns (1 + α) c(q) − α c(q2): the field extrapolated linearly from q back
                    towards the surface (α = 1 reaches p itself, ½ a quarter spacing off it), as the
@@ -86,6 +96,7 @@ class Blend:
     lattice: bool = False
     extrapolate: float = 0.0
     relocated_weight: float = 1.0
+    moved_corners: float = 0.0
     normal_extrapolate: float = 0.0
     directional_gain: float = 1.0
 
@@ -125,9 +136,11 @@ class Sample:
 #: 10³: 14.6% → 8.1%; Sponza 1.5 m 16.5% → 15.0%); a volume that names no grid takes the file's mesh,
 #: one tap (the second made the mesh's holes over relocated probes worse). On either path bands 1 and 2
 #: are scaled by 0.95 (Cornell 10³ 8.1% → 6.5%, better on every grid of the three scenes). DDGI's
-#: backface weight, cubed bound and crush measured no better.
+#: backface weight, cubed bound and crush measured no better. On the lattice, corners within 0.15 of a
+#: cell of their slots (classification's nudges off a surface, twice its clearance of 0.05 and up to three
+#: of them) are read where they are (Cornell 14³ 7.7% → 7.3%; farther moves made Sponza's 3 m grid worse).
 DEFAULT_BLEND = Blend(normal_bias=0.5, depth_filter="bilinear", lattice=True, extrapolate=0.5, normal_extrapolate=0.5,
-                      directional_gain=0.95)
+                      directional_gain=0.95, moved_corners=0.15)
 
 _MESHES: dict[int, tuple[weakref.ref, TetMesh]] = {}
 
@@ -200,6 +213,35 @@ def lattice_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.
     ijk = cell[:, None, :] + corner
     probes = ijk[..., 0] + (res[0] + 1) * (ijk[..., 1] + (res[1] + 1) * ijk[..., 2])
     return probes, weights
+
+
+def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np.ndarray, probes: np.ndarray,
+                  weights: np.ndarray, reach: float) -> np.ndarray:
+    """Weights float64 (M, 4) of the lattice tets of `lattice_weights` (probes, weights) with their
+    corners within `reach` × the cell's largest edge of their slots taken where they are (positions
+    (N, 3)): the clamped point's barycentric coordinates in that tet. Rows whose corners all sit at their
+    slots (to float32 rounding), or whose tet the moves flatten or flip (under `MOVED_MIN_VOLUME` of the
+    slot tet's signed volume), keep their weights."""
+    lo, hi, res = grid
+    cell = (hi - lo) / res
+    nx, ny = res[0] + 1, res[1] + 1
+    slots = lo + np.stack([probes % nx, (probes // nx) % ny, probes // (nx * ny)], axis=-1) * cell
+    moved = np.linalg.norm(positions[probes] - slots, axis=-1)
+    near = moved <= reach * cell.max()
+    # positions are stored as float32: a probe within their rounding of its slot has not moved
+    still = 1e-6 * cell.max() + 4.0 * np.spacing(np.float32(np.abs(positions).max())).item()
+    rows = np.flatnonzero(np.any(near & (moved > still), axis=1))
+    if not len(rows):
+        return weights
+    s, x = slots[rows], np.where(near[rows, :, None], positions[probes[rows]], slots[rows])
+    target = np.einsum("mk,mkj->mj", weights[rows], s)  # the point as `lattice_weights` clamped it
+    edges = np.swapaxes(x[:, 1:] - x[:, :1], 1, 2)  # columns x_k − x_0
+    ok = np.linalg.det(edges) / np.linalg.det(np.swapaxes(s[:, 1:] - s[:, :1], 1, 2)) >= MOVED_MIN_VOLUME
+    out = weights.copy()
+    if ok.any():
+        b = np.linalg.solve(edges[ok], (target[ok] - x[ok, 0])[..., None])[..., 0]
+        out[rows[ok]] = np.concatenate([1.0 - b.sum(axis=1, keepdims=True), b], axis=1)
+    return out
 
 
 def volume_spacing(volume: Volume) -> float:
@@ -325,6 +367,8 @@ def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray,
     valid = np.ones_like(weights)
     if grid is not None:
         probes, weights = lattice_weights(grid, q, blend.extrapolate)
+        if blend.moved_corners > 0:
+            weights = moved_weights(grid, pos, probes, weights, blend.moved_corners)
         flags = np.asarray(volume.probe_flags)[probes]
         valid = ((flags & FLAG_VALID) != 0) * np.where((flags & FLAG_RELOCATED) != 0, blend.relocated_weight, 1.0)
     if blend.backface:

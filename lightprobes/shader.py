@@ -17,6 +17,7 @@ one must be made to the other (tests/test_shader_browser.py holds them together)
 | lpv_walk                | lightprobes.lookup.walk                  |
 | lpv_locate_by_walk      | lightprobes.lookup.locate_by_walk        |
 | lpv_lattice_weights     | lightprobes.sampler.lattice_weights      |
+| lpv_moved_weights       | lightprobes.sampler.moved_weights        |
 | lpv_probe_valid         | probe_flags & FLAG_VALID (textures: w)   |
 | lpv_oct_encode          | lightprobes.octahedral.encode            |
 | lpv_fold                | lightprobes.sampler._fold                |
@@ -35,7 +36,7 @@ import math
 import numpy as np
 
 from lightprobes.lookup import WALK_STEPS
-from lightprobes.sampler import DEFAULT_BLEND, VARIANCE_FLOOR, layout_grid, volume_spacing
+from lightprobes.sampler import DEFAULT_BLEND, MOVED_MIN_VOLUME, VARIANCE_FLOOR, layout_grid, volume_spacing
 from lightprobes.sh import A_HAT, Y00, Y1, Y2_ABS, Y20, Y22
 from lightprobes.textures import MAX_WIDTH, PROBE_DATA_TEXELS, PROBES_PER_ROW, row_layout
 from lightprobes.volume import Volume
@@ -113,6 +114,9 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_grid_size": _vec3(ghi - glo),
         "lpv_grid_res": f"ivec3({int(gres[0])}, {int(gres[1])}, {int(gres[2])})",
         "lpv_grid_reach": _f(DEFAULT_BLEND.extrapolate),
+        # the reach in scene units: `moved_corners` × the grid cell's largest edge
+        "lpv_moved_reach": _f(DEFAULT_BLEND.moved_corners * float(np.max((ghi - glo) / gres)) if grid is not None else 0.0),
+        "lpv_moved_min_volume": _f(MOVED_MIN_VOLUME),
         "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
         "lpv_directional_gain": _f(DEFAULT_BLEND.directional_gain),
     }
@@ -125,6 +129,7 @@ _CONST_TYPES = {
     "lpv_variance_floor": "float", "lpv_use_depth": "bool", "lpv_walk_steps": "int",
     "lpv_inside_tolerance": "float", "lpv_normal_bias": "float", "lpv_has_grid": "bool",
     "lpv_grid_min": "vec3", "lpv_grid_size": "vec3", "lpv_grid_res": "ivec3", "lpv_grid_reach": "float",
+    "lpv_moved_reach": "float", "lpv_moved_min_volume": "float",
     "lpv_normal_extrapolate": "float", "lpv_directional_gain": "float",
 }
 
@@ -297,6 +302,32 @@ void lpv_lattice_weights(vec3 p, out ivec4 probes, out vec4 weights) {{
     weights = vec4(1.0 - fa, fa - fb, fb - fc, fc);
 }}
 
+// World position of a grid probe's slot (its layout position).
+vec3 lpv_grid_slot(int probe) {{
+    int nx = lpv_grid_res.x + 1, ny = lpv_grid_res.y + 1;
+    ivec3 c = ivec3(probe % nx, (probe / nx) % ny, probe / (nx * ny));
+    return lpv_grid_min + vec3(c) * lpv_grid_size / vec3(lpv_grid_res);
+}}
+
+// The lattice tet's corners within lpv_moved_reach of their slots taken where they are: the clamped
+// point's barycentric weights among them, unless the moves flatten the tet below lpv_moved_min_volume
+// of its slot tet (sampler.moved_weights).
+void lpv_moved_weights(ivec4 probes, inout vec4 w) {{
+    vec3 s0 = lpv_grid_slot(probes.x), s1 = lpv_grid_slot(probes.y);
+    vec3 s2 = lpv_grid_slot(probes.z), s3 = lpv_grid_slot(probes.w);
+    vec3 x0 = lpv_probe_position(probes.x), x1 = lpv_probe_position(probes.y);
+    vec3 x2 = lpv_probe_position(probes.z), x3 = lpv_probe_position(probes.w);
+    x0 = distance(x0, s0) <= lpv_moved_reach ? x0 : s0;
+    x1 = distance(x1, s1) <= lpv_moved_reach ? x1 : s1;
+    x2 = distance(x2, s2) <= lpv_moved_reach ? x2 : s2;
+    x3 = distance(x3, s3) <= lpv_moved_reach ? x3 : s3;
+    float slot_volume = dot(s1 - s0, cross(s2 - s0, s3 - s0));
+    float volume = dot(x1 - x0, cross(x2 - x0, x3 - x0));
+    if (volume / slot_volume >= lpv_moved_min_volume) {{
+        w = lpv_barycentric(w.x * s0 + w.y * s1 + w.z * s2 + w.w * s3, x0, x1, x2, x3);
+    }}
+}}
+
 // Octahedral coordinates p in [-1, 1]^2 of direction d, y up (docs/volume-format.md 5).
 vec2 lpv_oct_encode(vec3 d) {{
     vec2 p = d.xz / (abs(d.x) + abs(d.y) + abs(d.z));
@@ -371,6 +402,7 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
     vec4 valid = vec4(1.0);
     if (lpv_has_grid) {{
         lpv_lattice_weights(q, probes, w);
+        if (lpv_moved_reach > 0.0) lpv_moved_weights(probes, w);
         valid = vec4(lpv_probe_valid(probes.x), lpv_probe_valid(probes.y), lpv_probe_valid(probes.z),
                      lpv_probe_valid(probes.w));
     }} else {{

@@ -8,10 +8,10 @@ import pytest
 
 from lightprobes import layout
 from lightprobes.lookup import build_lookup
-from lightprobes.sampler import DEFAULT_BLEND, Blend, lattice_weights, layout_grid, sample
+from lightprobes.sampler import DEFAULT_BLEND, Blend, lattice_weights, layout_grid, moved_weights, sample
 from lightprobes.sh import A_HAT, Y00, Y1, Y2_ABS, Y20, Y22
 from lightprobes.tetmesh import build_mesh
-from lightprobes.volume import FLAG_VALID, Volume
+from lightprobes.volume import FLAG_RELOCATED, FLAG_VALID, Volume
 
 R = 4
 
@@ -271,6 +271,55 @@ def test_lattice_gives_an_invalid_probe_zero_weight_and_the_rest_their_ratios():
         keep = plain[0][m] != 7
         assert not np.any(got.weights[m][~keep] != 0)
         np.testing.assert_allclose(got.weights[m][keep], plain[1][m][keep] / plain[1][m][keep].sum())
+
+
+def _nudged_grid_volume(offset, index=7):
+    """The layout-grid volume with probe `index` baked `offset` away from its slot (a linear field
+    sampled where the probe is), flagged relocated as classification would."""
+    pos = GRID.positions.copy()
+    pos[index] += offset
+    volume = make_volume(pos, linear_sh(pos))
+    volume.probe_flags[index] |= FLAG_RELOCATED
+    volume.metadata["layout_grid"] = json.dumps({"min": [0, 0, 0], "max": [2, 1, 1], "resolution": [4, 2, 2]})
+    return volume
+
+
+def test_the_lattice_reads_a_probe_nudged_off_its_slot_where_it_is_and_stays_exact_for_a_linear_field():
+    # a cell is 0.5: the probe moved 0.05 (a tenth of it), within the default reach of 0.15 cells
+    volume = _nudged_grid_volume([0.03, -0.02, 0.0346])
+    rng = np.random.default_rng(9)
+    pts = GRID.positions[7] + rng.uniform(-0.45, 0.45, (200, 3))
+    pts = np.clip(pts, [0, 0, 0], [2, 1, 1])
+    normals = np.tile(UP, (len(pts), 1))
+    moved = sample(volume, pts, normals, use_depth=False, blend=replace(Blend(lattice=True), moved_corners=0.15))
+    np.testing.assert_allclose(moved.sh, linear_sh(pts), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(moved.weights.sum(1), 1.0)
+    # at its slots the lattice reads the probe's value as if it were baked there: not exact
+    slots = sample(volume, pts, normals, use_depth=False, blend=Blend(lattice=True))
+    assert np.abs(slots.sh - linear_sh(pts)).max() > 100 * np.abs(moved.sh - linear_sh(pts)).max()
+    assert DEFAULT_BLEND.moved_corners == 0.15
+
+
+def test_a_probe_moved_farther_than_the_reach_keeps_its_slot_in_the_lattice():
+    volume = _nudged_grid_volume([0.2, 0.1, 0.0])  # 0.45 of a cell: out of a solid, not a nudge
+    pts = GRID.positions[7] + np.random.default_rng(10).uniform(-0.3, 0.3, (50, 3))
+    normals = np.tile(UP, (len(pts), 1))
+    a = sample(volume, pts, normals, use_depth=False, blend=replace(Blend(lattice=True), moved_corners=0.15))
+    b = sample(volume, pts, normals, use_depth=False, blend=Blend(lattice=True))
+    np.testing.assert_array_equal(a.weights, b.weights)
+
+
+def test_moved_corners_leave_a_tet_they_would_flatten_on_its_slot_weights():
+    grid = (np.zeros(3), np.array([2.0, 1.0, 1.0]), np.array([4, 2, 2]))
+    pos = GRID.positions.copy()
+    pts = np.array([[0.6, 0.3, 0.2]])
+    probes, weights = lattice_weights(grid, pts)
+    a, b = probes[0, 0], probes[0, 3]
+    pos[a] = pos[a] + 0.8 * (pos[b] - pos[a])  # toward its last corner: a fifth of its volume is left
+    out = moved_weights(grid, pos, probes, weights, reach=2.0)
+    np.testing.assert_array_equal(out, weights)
+    pos[a] = GRID.positions[a] + [0.01, 0.0, 0.0]  # a small move is taken
+    assert not np.array_equal(moved_weights(grid, pos, probes, weights, reach=2.0), weights)
 
 
 def test_a_volume_without_layout_grid_samples_as_its_mesh_with_one_tap_even_with_the_lattice_asked_for():

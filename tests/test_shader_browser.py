@@ -380,7 +380,8 @@ def serve_volume(page, name: str, volume) -> None:
 
 def grid_naming_volume():
     """A 4x3x3-probe grid that names its layout grid (so /sample blends on its lattice, with the normal
-    bias and extrapolation), three probes invalid, one relocated, probes seeing walls at 0.6-3 units."""
+    bias and extrapolation), three probes invalid, one relocated, one nudged within the lattice's reach
+    of moved corners, probes seeing walls at 0.6-3 units."""
     from test_sampler import linear_sh, make_volume
 
     grid = {"min": [-1.0, 0.0, -1.0], "max": [2.0, 2.0, 1.0], "resolution": [3, 2, 2]}
@@ -389,6 +390,7 @@ def grid_naming_volume():
     z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
     positions = np.stack([x, y, z], axis=-1).reshape(-1, 3)
     positions[13] += [0.2, -0.1, 0.15]  # relocated: keeps its lattice place, moves for the depth test
+    positions[22] += [0.06, -0.05, 0.08]  # nudged off a surface: the lattice reads it where it is
     valid = np.ones(len(positions), bool)
     valid[[5, 17, 30]] = False
     rng = np.random.default_rng(21)
