@@ -229,7 +229,7 @@ def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np
     moved = np.linalg.norm(positions[probes] - slots, axis=-1)
     near = moved <= reach * cell.max()
     # positions are stored as float32: a probe within their rounding of its slot has not moved
-    still = 1e-6 * cell.max() + 4.0 * np.spacing(np.float32(np.abs(positions).max())).item()
+    still = 1e-6 * cell.max() + _float32_rounding(positions)
     rows = np.flatnonzero(np.any(near & (moved > still), axis=1))
     if not len(rows):
         return weights
@@ -242,6 +242,12 @@ def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np
         b = np.linalg.solve(edges[ok], (target[ok] - x[ok, 0])[..., None])[..., 0]
         out[rows[ok]] = np.concatenate([1.0 - b.sum(axis=1, keepdims=True), b], axis=1)
     return out
+
+
+def _float32_rounding(positions: np.ndarray) -> float:
+    """A few float32 steps at the largest coordinate: how far stored positions may sit from where they
+    were meant to be."""
+    return 4.0 * np.spacing(np.float32(np.abs(positions).max())).item()
 
 
 def volume_spacing(volume: Volume) -> float:
@@ -361,7 +367,7 @@ def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray,
     nearest = np.einsum("mk,mkj->mj", weights, pos[probes])
     extent = float(np.ptp(pos, axis=0).max())
     # float32 positions far from the origin: allow their own rounding too
-    slack = INSIDE_DISTANCE * extent + 4.0 * np.spacing(np.float32(np.abs(pos).max())).item()
+    slack = INSIDE_DISTANCE * extent + _float32_rounding(pos)
     inside = np.linalg.norm(nearest - q, axis=1) <= slack
     shaping = np.ones_like(weights)
     valid = np.ones_like(weights)

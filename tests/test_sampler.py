@@ -39,6 +39,8 @@ def linear_sh(positions, a=(1.0, -2.0, 0.5), b=3.0):
 
 
 GRID = layout.grid([0, 0, 0], [2, 1, 1], resolution=(4, 2, 2))
+#: GRID as a volume names it (metadata ``layout_grid``)
+GRID_SPEC = {"min": [0, 0, 0], "max": [2, 1, 1], "resolution": [4, 2, 2]}
 #: The default blend without its normal bias and directional gain: the invariants of location and
 #: blending hold at the point itself.
 UNBIASED = replace(DEFAULT_BLEND, normal_bias=0.0, directional_gain=1.0)
@@ -238,7 +240,7 @@ def test_bilinear_depth_follows_a_smooth_depth_field_across_the_octahedral_edges
 def _grid_volume_with_layout(valid=None):
     pos = GRID.positions
     volume = make_volume(pos, linear_sh(pos), valid=valid, grid_shape=GRID.grid_shape if valid is None else None)
-    volume.metadata["layout_grid"] = json.dumps({"min": [0, 0, 0], "max": [2, 1, 1], "resolution": [4, 2, 2]})
+    volume.metadata["layout_grid"] = json.dumps(GRID_SPEC)
     return volume
 
 
@@ -280,7 +282,7 @@ def _nudged_grid_volume(offset, index=7):
     pos[index] += offset
     volume = make_volume(pos, linear_sh(pos))
     volume.probe_flags[index] |= FLAG_RELOCATED
-    volume.metadata["layout_grid"] = json.dumps({"min": [0, 0, 0], "max": [2, 1, 1], "resolution": [4, 2, 2]})
+    volume.metadata["layout_grid"] = json.dumps(GRID_SPEC)
     return volume
 
 
