@@ -30,6 +30,18 @@ SMALL_GRID = {"grid": {"min": [-0.5, 0.1, -0.5], "max": [0.5, 0.6, 0.5], "resolu
 FAST_QUALITY = {"preset": "preview", "rays_per_probe": 64, "depth_resolution": 4}
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Under .ci/run (which installs Ray, Chromium and glslang first) a test skipped for want of a tool
+    fails instead: a skip there means an install step broke, and it would otherwise pass unseen."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and os.environ.get("PROBEBAKE_CI_ALONE") and not hasattr(report, "wasxfail"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = f"skipped under .ci/run, where nothing may be: {reason}"
+
+
 def service_settings(data_dir: Path, **overrides):
     from service.config import Settings
 
