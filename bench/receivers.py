@@ -243,7 +243,8 @@ def figures(e: np.ndarray, ref: np.ndarray, parts: np.ndarray, part_names: list[
 #: "default" what it does now (`DEFAULT_BLEND`: on a volume that names its grid, the lattice with two
 #: taps), "mesh_default" what it does on a volume that names none (the file's mesh, one tap: the default
 #: of the first round, with the directional gain since round 3); each default_* undoes or changes one
-#: part of the default ("default_slots" is round 3's default; the others carry round 4's moved corners).
+#: part of the default ("default_slots" without round 4's moved corners, "default_unlimited" without
+#: round 5's limit on the second tap's darkening: round 4's default).
 MESH_DEFAULT = Blend(normal_bias=0.5, depth_filter="bilinear", directional_gain=DEFAULT_BLEND.directional_gain)
 VARIANTS = {
     "mesh": dict(use_depth=False, blend=Blend.plain()),
@@ -264,6 +265,7 @@ VARIANTS = {
     "default_gain_0.9": dict(use_depth=True, blend=replace(DEFAULT_BLEND, directional_gain=0.9)),
     "mesh_default_no_gain": dict(use_depth=True, blend=replace(MESH_DEFAULT, directional_gain=1.0)),
     "default_slots": dict(use_depth=True, blend=replace(DEFAULT_BLEND, moved_corners=0.0)),
+    "default_unlimited": dict(use_depth=True, blend=replace(DEFAULT_BLEND, max_darkening=float("inf"))),
 }
 
 

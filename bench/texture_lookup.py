@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightprobes.sh import fibonacci_sphere, irradiance
+from lightprobes.sh import LUMINANCE, fibonacci_sphere, irradiance
 from worker.integrator import BakeContext, trace_probes
 from worker.loaders import albedo_texture
 from worker.quality import Quality
@@ -114,9 +114,6 @@ def bake(scene: Scene, positions: np.ndarray, quality: Quality) -> np.ndarray:
     ctx = BakeContext.from_scene(scene)
     sh, _ = trace_probes(ctx, positions, np.arange(len(positions)), quality)
     return sh
-
-
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 def rel_rms(a: np.ndarray, b: np.ndarray) -> float:

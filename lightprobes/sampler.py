@@ -22,7 +22,9 @@ why each step is there; `Blend` names the steps, `DEFAULT_BLEND` is what `sample
 3. SH: c(p) = Σ_k w_k c_k (radiance SH, (9, 3)); E(p, n) = max(0, intensity · Σ_i Â_i c_i(p) Y_i(n)).
 4. With `Blend.normal_extrapolate` α (the default's ½, on a volume that names its grid), steps 1–3
    run again at q2 = p + 2 · normal_bias · s · n and c = (1 + α) c(q) − α c(q2): the field carried
-   back from q towards the surface. `Sample.weights` and `probes` are those of the first tap.
+   back from q towards the surface, the step limited by `Blend.max_darkening`: it may take at most that
+   share off the first tap's luminance at n (a slope limiter). `Sample.weights` and `probes` are those
+   of the first tap.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from scipy.spatial import cKDTree
 
 from lightprobes.lookup import locate_by_walk
 from lightprobes.octahedral import encode, texel_of
-from lightprobes.sh import irradiance_paired
+from lightprobes.sh import LUMINANCE, irradiance_paired
 from lightprobes.tetmesh import TetMesh, build_mesh, check_points, locate
 from lightprobes.volume import FLAG_RELOCATED, FLAG_VALID, NO_NEIGHBOUR, Volume
 
@@ -81,6 +83,11 @@ class Blend:
                    towards the surface (α = 1 reaches p itself, ½ a quarter spacing off it), as the
                    light 0.1 m off a wall is not the light on it; needs a normal bias, and with `lattice`
                    applies only where the volume names its grid (the lattice's taps)
+    max_darkening : with `normal_extrapolate`, the step α (c(q) − c(q2)) is scaled down where it would
+                   take more than this share off the first tap's luminance at n (bands 1 and 2 with the
+                   gain; no light where the first tap has none): a limiter, as a line through two taps
+                   that straddle a shadow's edge, or the L2 ringing beside a light, overshoots into
+                   the dark; it never brightens
     directional_gain : the blended SH's bands 1 and 2 are scaled by this before the irradiance is
                    evaluated: a point's light is interpolated (and extrapolated) from probes away from it,
                    and shrinking the directional part of that estimate toward its mean lowers its error on
@@ -98,6 +105,7 @@ class Blend:
     relocated_weight: float = 1.0
     moved_corners: float = 0.0
     normal_extrapolate: float = 0.0
+    max_darkening: float = float("inf")
     directional_gain: float = 1.0
 
     @classmethod
@@ -139,8 +147,10 @@ class Sample:
 #: backface weight, cubed bound and crush measured no better. On the lattice, corners within 0.15 of a
 #: cell of their slots (classification's nudges off a surface, twice its clearance of 0.05 and up to three
 #: of them) are read where they are (Cornell 14³ 7.7% → 7.3%; farther moves made Sponza's 3 m grid worse).
+#: The second tap may take at most 30% off the first tap's light (Cornell 10³ leaks 0.98% → 0.49%, 5³
+#: 41.5% → 18.2%; the atriums level or better).
 DEFAULT_BLEND = Blend(normal_bias=0.5, depth_filter="bilinear", lattice=True, extrapolate=0.5, normal_extrapolate=0.5,
-                      directional_gain=0.95, moved_corners=0.15)
+                      max_darkening=0.3, directional_gain=0.95, moved_corners=0.15)
 
 _MESHES: dict[int, tuple[weakref.ref, TetMesh]] = {}
 
@@ -344,14 +354,35 @@ def sample(volume: Volume, points, normals, use_depth: bool = True, intensity: f
     offset = bias * volume_spacing(volume)
     tet, probes, weights, inside, sh = _blend_at(volume, grid, p, n, p + offset * n if bias else p, use_depth, blend)
     # With `lattice`, a volume that names no grid goes through its mesh with one tap, as the chunk does.
+    sh = _gained(sh, blend.directional_gain)
     if bias and blend.normal_extrapolate > 0 and (grid is not None or not blend.lattice):
-        alpha = blend.normal_extrapolate
-        sh = (1.0 + alpha) * sh - alpha * _blend_at(volume, grid, p, n, p + 2.0 * offset * n, use_depth, blend)[4]
+        far = _gained(_blend_at(volume, grid, p, n, p + 2.0 * offset * n, use_depth, blend)[4], blend.directional_gain)
+        sh = sh + _limited_step(blend.normal_extrapolate * (sh - far), sh, n, blend.max_darkening)
     sh = sh * intensity
-    if blend.directional_gain != 1.0:
-        sh[:, 1:, :] *= blend.directional_gain
     # L2 rings, and the second tap extrapolates: irradiance below 0 is no light, not negative light
     return Sample(np.maximum(irradiance_paired(sh, n), 0.0), sh, tet, probes, weights, inside)
+
+
+def _gained(sh: np.ndarray, gain: float) -> np.ndarray:
+    """SH (M, 9, 3) with bands 1 and 2 scaled by `gain` (`Blend.directional_gain`)."""
+    if gain != 1.0:
+        sh = sh.copy()
+        sh[:, 1:, :] *= gain
+    return sh
+
+
+def _limited_step(step: np.ndarray, near: np.ndarray, n: np.ndarray, max_darkening: float) -> np.ndarray:
+    """The second tap's step (M, 9, 3), scaled where it would take more than `max_darkening` of the
+    first tap's luminance at n (no light where the first tap's is not positive)."""
+    if not np.isfinite(max_darkening):
+        return step
+    e = irradiance_paired(near, n) @ LUMINANCE
+    d = irradiance_paired(step, n) @ LUMINANCE
+    allowed = max_darkening * np.maximum(e, 0.0)
+    over = d < -allowed
+    scale = np.ones_like(d)
+    scale[over] = allowed[over] / -d[over]
+    return step * scale[:, None, None]
 
 
 def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray, use_depth: bool, blend: Blend):

@@ -21,6 +21,8 @@ BAND = np.array([0, 1, 1, 1, 2, 2, 2, 2, 2])
 A_HAT_BAND = np.array([np.pi, 2.0 * np.pi / 3.0, np.pi / 4.0])
 #: Â per coefficient index, so irradiance is ``sum_i A_HAT[i] * c_i * Y_i(n)``.
 A_HAT = A_HAT_BAND[BAND]
+#: Rec. 709 luminance weights, to rank RGB light with one number.
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 def sh_basis(directions: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ import numpy as np
 
 from lightprobes.lookup import WALK_STEPS
 from lightprobes.sampler import DEFAULT_BLEND, MOVED_MIN_VOLUME, VARIANCE_FLOOR, layout_grid, volume_spacing
-from lightprobes.sh import A_HAT, Y00, Y1, Y2_ABS, Y20, Y22
+from lightprobes.sh import A_HAT, LUMINANCE, Y00, Y1, Y2_ABS, Y20, Y22
 from lightprobes.textures import MAX_WIDTH, PROBE_DATA_TEXELS, PROBES_PER_ROW, row_layout
 from lightprobes.volume import Volume
 
@@ -118,6 +118,8 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_moved_reach": _f(DEFAULT_BLEND.moved_corners * float(np.max((ghi - glo) / gres)) if grid is not None else 0.0),
         "lpv_moved_min_volume": _f(MOVED_MIN_VOLUME),
         "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
+        "lpv_max_darkening": _f(DEFAULT_BLEND.max_darkening),
+        "lpv_luminance": _vec3(LUMINANCE),
         "lpv_directional_gain": _f(DEFAULT_BLEND.directional_gain),
     }
 
@@ -130,7 +132,8 @@ _CONST_TYPES = {
     "lpv_inside_tolerance": "float", "lpv_normal_bias": "float", "lpv_has_grid": "bool",
     "lpv_grid_min": "vec3", "lpv_grid_size": "vec3", "lpv_grid_res": "ivec3", "lpv_grid_reach": "float",
     "lpv_moved_reach": "float", "lpv_moved_min_volume": "float",
-    "lpv_normal_extrapolate": "float", "lpv_directional_gain": "float",
+    "lpv_normal_extrapolate": "float", "lpv_max_darkening": "float", "lpv_luminance": "vec3",
+    "lpv_directional_gain": "float",
 }
 
 
@@ -432,19 +435,26 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
 
 // Irradiance (linear RGB, W/m^2) at a world position for a world normal (any length), as
 // sampler.sample with its DEFAULT_BLEND: the point biased along the normal (lpv_normal_bias), the SH
-// blended there and, with lpv_normal_extrapolate = a > 0, also at twice the bias and extrapolated
-// back towards the surface, (1 + a) c(q) - a c(q2); bands 1 and 2 times lpv_directional_gain;
-// evaluated for n, times lpv_intensity, at least 0.
+// blended there, bands 1 and 2 times lpv_directional_gain, and, with lpv_normal_extrapolate = a > 0,
+// also at twice the bias and extrapolated back towards the surface, c(q) + a (c(q) - c(q2)), the step
+// scaled down where it would take more than lpv_max_darkening of c(q)'s luminance at n (a limiter:
+// a line through taps either side of a shadow's edge overshoots); evaluated for n, times
+// lpv_intensity, at least 0.
 vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
     vec3 n = normalize(world_normal);
     vec3 c[9];
     lpv_blend_sh(world_position + lpv_normal_bias * n, c);
-    if (lpv_normal_extrapolate > 0.0) {{
-        vec3 c2[9];
-        lpv_blend_sh(world_position + 2.0 * lpv_normal_bias * n, c2);
-        for (int i = 0; i < 9; ++i) c[i] = (1.0 + lpv_normal_extrapolate) * c[i] - lpv_normal_extrapolate * c2[i];
-    }}
     for (int i = 1; i < 9; ++i) c[i] *= lpv_directional_gain;
+    if (lpv_normal_extrapolate > 0.0) {{
+        vec3 step[9];
+        lpv_blend_sh(world_position + 2.0 * lpv_normal_bias * n, step);
+        for (int i = 1; i < 9; ++i) step[i] *= lpv_directional_gain;
+        for (int i = 0; i < 9; ++i) step[i] = lpv_normal_extrapolate * (c[i] - step[i]);
+        float allowed = lpv_max_darkening * max(dot(lpv_luminance, lpv_sh_irradiance(c, n)), 0.0);
+        float d = dot(lpv_luminance, lpv_sh_irradiance(step, n));
+        float s = d < -allowed ? allowed / -d : 1.0;
+        for (int i = 0; i < 9; ++i) c[i] += s * step[i];
+    }}
     return max(lpv_intensity * lpv_sh_irradiance(c, n), vec3(0.0));  // L2 rings: no negative light
 }}
 """

@@ -384,9 +384,34 @@ def test_the_default_on_a_named_grid_extrapolates_a_linear_field_to_a_quarter_sp
     volume = _grid_volume_with_layout()
     rng = np.random.default_rng(12)
     pts = rng.random((30, 3)) * [1.6, 0.0, 0.6] + [0.2, 0.0, 0.2]  # on the box's floor, y = 0
-    got = sample(volume, pts, np.tile(UP, (30, 1)), use_depth=False)
+    # this field's irradiance at UP is below 0, where the limiter (tested below) keeps the first tap
+    unlimited = replace(DEFAULT_BLEND, max_darkening=float("inf"))
+    got = sample(volume, pts, np.tile(UP, (30, 1)), use_depth=False, blend=unlimited)
     # taps at ½ and 1 spacing (0.5) above, extrapolated half-way back: the field 0.125 above the floor
     np.testing.assert_allclose(got.sh, gained(linear_sh(pts + [0.0, 0.125, 0.0])), rtol=1e-5)
+
+
+def test_the_second_tap_may_darken_the_first_by_at_most_max_darkening_and_may_brighten_freely():
+    rng = np.random.default_rng(14)
+    pts = rng.random((20, 3)) * [1.6, 0.0, 0.6] + [0.2, 0.0, 0.2]  # on the box's floor, y = 0
+    up = np.tile(UP, (20, 1))
+
+    def floor_irradiance(c0_at):  # a band-0 field c_0(y); the default's taps at y = 0.25 and 0.5
+        sh = np.zeros((GRID.probe_count, 9, 3))
+        sh[:, 0, :] = c0_at(GRID.positions[:, 1])[:, None]
+        volume = make_volume(GRID.positions, sh, grid_shape=GRID.grid_shape)
+        volume.metadata["layout_grid"] = json.dumps(GRID_SPEC)
+        return sample(volume, pts, up, use_depth=False).irradiance[:, 1] / (A_HAT[0] * Y00)
+
+    limit = DEFAULT_BLEND.max_darkening
+    assert 0 < limit < 1
+    # light rising steeply off the floor: the line through 3 and 5 would take a third off the first
+    # tap's 3; the limiter stops it at (1 - limit) × 3
+    np.testing.assert_allclose(floor_irradiance(lambda y: 1.0 + 8.0 * y), (1.0 - limit) * 3.0, rtol=1e-5)
+    # gently rising (1.2 and 1.4, a twelfth off): the field itself 0.125 above the floor
+    np.testing.assert_allclose(floor_irradiance(lambda y: 1.0 + 0.8 * y), 1.1, rtol=1e-5)
+    # falling: the extrapolation brightens, unlimited (3 and 1 give the field's 4)
+    np.testing.assert_allclose(floor_irradiance(lambda y: 5.0 - 8.0 * y), 4.0, rtol=1e-5)
 
 
 def test_the_directional_gain_scales_bands_1_and_2_and_leaves_the_mean_and_a_uniform_sky_alone():

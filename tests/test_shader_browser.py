@@ -7,6 +7,7 @@ import io
 import json
 import shutil
 import zipfile
+from dataclasses import replace
 from pathlib import Path
 
 import httpx
@@ -421,5 +422,9 @@ def test_chunk_matches_the_sampler_on_a_volume_that_names_its_grid(page):
     mesh = sample(volume, points.astype(np.float64), normals.astype(np.float64),
                   blend=Blend(depth_filter=DEFAULT_BLEND.depth_filter)).irradiance
     assert np.mean(np.abs(mesh - cpu).max(axis=1) > 0.01 * np.abs(cpu).max(axis=1)) > 0.5
+    # and the second tap's limiter acts on some of the points
+    unlimited = sample(volume, points.astype(np.float64), normals.astype(np.float64),
+                       blend=replace(DEFAULT_BLEND, max_darkening=float("inf"))).irradiance
+    assert np.mean(np.abs(unlimited - cpu).max(axis=1) > 0.01 * np.abs(cpu).max(axis=1)) > 0.03
     for stage in ("fragment", "vertex"):
         assert_close(evaluate_chunk(page, "grid-naming", points, normals, stage), cpu)

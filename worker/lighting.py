@@ -14,11 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lightprobes.sh import LUMINANCE
 from worker.sampling import discrete_cdf
 from worker.scene import DirectionalLight, PointLight, Scene, SpotLight
-
-#: Rec. 709 luminance weights, to rank RGB powers with one number.
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lightprobes.sh import LUMINANCE
 from worker.scene import SceneError, Sky
 
 SKY_TYPES = ("black", "uniform", "gradient", "equirect")
@@ -280,7 +281,6 @@ def read_exr(data: bytes, field: str = "image", max_pixels: int | None = None) -
 #: Every texel keeps at least this share of the mean weight, so the pdf is positive in every direction
 #: (a multiple-importance estimator may then weight any direction against it).
 SKY_PDF_FLOOR = 1e-3
-_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass
@@ -307,7 +307,7 @@ def sky_distribution(sky: Sky) -> SkyDistribution | None:
     h, w = image.shape[:2]
     edges = np.cos(np.pi * np.arange(h + 1) / h)
     texel_solid_angle = (2.0 * np.pi / w) * (edges[:-1] - edges[1:])
-    lum = np.maximum(image @ _LUMINANCE, 0.0)
+    lum = np.maximum(image @ LUMINANCE, 0.0)
     # bilinear lookup spreads a texel over its neighbours' area: take the 3 × 3 maximum so that the
     # pdf is never small where the radiance is large (wrapping in longitude, clamped at the poles)
     padded = np.pad(lum, ((1, 1), (0, 0)), mode="edge")
