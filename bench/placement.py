@@ -62,13 +62,15 @@ def auto_volume(name, scene, budget, quality, target=None):
     place_s = time.perf_counter() - t0
     # cached by the positions themselves: a change of the placement rules bakes again
     digest = hashlib.sha256(placement.positions.tobytes()).hexdigest()[:12]
-    kind = "auto" if target is None else "light"
+    kind = "auto" if target is None else ("lightgrid" if placement.grid else "light")
     path = OUT / f"placement_{name}_{kind}{budget}_{digest}.lpv"
     seconds = path.with_suffix(".seconds")
     if path.exists() and seconds.exists():
         return read_volume(path), placement, place_s, float(seconds.read_text())
     t0 = time.perf_counter()
-    volume = bake(scene, points(placement.positions), quality, created="2026-01-01T00:00:00Z")
+    # a kept budget grid is baked as the whole grid it is, which names it (read on its lattice)
+    layout = grid(**placement.grid) if placement.grid else points(placement.positions)
+    volume = bake(scene, layout, quality, created="2026-01-01T00:00:00Z")
     bake_s = time.perf_counter() - t0
     OUT.mkdir(parents=True, exist_ok=True)
     write_volume(path, volume)
@@ -164,6 +166,8 @@ def markdown_table(result: dict) -> str:
     for r in result["rows"]:
         light = r.get("lighting")
         own = f"{light['error_before']} → {light['error_after']}" if light and light["error_before"] is not None else ""
+        if light and light.get("kept", "lighting") != "lighting":
+            own += f" (kept {light['kept']})"
         rows.append(f"| {r['layout']} | {r['probes']} | " + " | ".join(
             f"{r['figures'][v]['nrms']:.3f} / {r['figures'][v]['leaks']:.3f}" for v in MEASURED)
             + f" | {own} | {r.get('place_seconds', '')} | {r.get('bake_seconds') or ''} |")

@@ -342,8 +342,10 @@ def _bake(args: argparse.Namespace) -> int:
                                                 "seed": args.seed if args.placement_error is not None else None},
                                           scene=scene)
             if layout.placement is not None:
+                kept = layout.placement.get("kept", "lighting")
                 _say(args, f"placement by lighting: estimated surface error {layout.placement['error_before']} -> "
-                           f"{layout.placement['error_after']}, {layout.placement['inserted']} probes inserted")
+                           f"{layout.placement['error_after']}, {layout.placement['inserted']} probes inserted"
+                           + ("" if kept == "lighting" else f", kept {kept}"))
         elif args.spacing is not None:
             layout = client.create_layout(grid=_grid_over(scene.bounds, args.spacing))
         else:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import builtins
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -284,9 +284,11 @@ def layout_from_spec(spec: dict, max_probes: int = MAX_PROBES, place=None) -> La
     """A Layout from the HTTP body ``{grid: {min, max, resolution | spacing}, auto, scene, points, remove}``.
 
     Every part is optional, but the result needs at least one probe. Unknown keys are refused.
-    `auto` needs `place(auto: dict, hand_points (P, 3)) -> (positions (M, 3), warnings)`, which knows the
-    scene (`worker.placement`); its probes follow the grid's and precede the points, and `remove`
-    indexes the whole list, as with grids. `scene` names the scene `place` reads; it is not read here.
+    `auto` needs `place(auto: dict, hand_points (P, 3)) -> (positions (M, 3), warnings[, grid])`, which
+    knows the scene (`worker.placement`); its probes follow the grid's and precede the points, and
+    `remove` indexes the whole list, as with grids. Where `place` also returns a grid (`grid`'s min,
+    max and resolution: the positions are that whole grid), the part is that grid, so that a layout of
+    it alone is a whole grid. `scene` names the scene `place` reads; it is not read here.
     """
     if not isinstance(spec, dict):
         raise LayoutError("layout", f"expected an object, got {type(spec).__name__}")
@@ -311,10 +313,15 @@ def layout_from_spec(spec: dict, max_probes: int = MAX_PROBES, place=None) -> La
         if place is None:
             raise LayoutError("auto", "automatic placement needs the scene: give `scene` with the layout, "
                                       "or post the layout inline with a bake")
-        generated, notes = place(spec["auto"], hand.positions if hand is not None else np.zeros((0, 3)))
+        generated, notes, *whole = place(spec["auto"], hand.positions if hand is not None else np.zeros((0, 3)))
         if len(generated):
             _check_count(len(generated), max_probes, "auto.max_probes")
-            parts.append(Layout(np.asarray(generated, np.float64).reshape(-1, 3), warnings=list(notes)))
+            generated = np.asarray(generated, np.float64).reshape(-1, 3)
+            if whole and whole[0] is not None:
+                part = grid(whole[0]["min"], whole[0]["max"], whole[0]["resolution"], max_probes=max_probes)
+                parts.append(replace(part, warnings=list(notes)))
+            else:
+                parts.append(Layout(generated, warnings=list(notes)))
         elif hand is None and not parts:
             raise LayoutError("auto", "placed no probes: no geometry within the bounds")
     if hand is not None:

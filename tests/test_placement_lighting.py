@@ -10,7 +10,7 @@ from lightprobes.layout import LayoutError
 from lightprobes.volume import FLAG_VALID
 from worker.classify import classify_probes
 from worker.loaders import load_scene_file
-from worker.placement import SEPARATION, AutoParams, params_from_spec, place_by_lighting
+from worker.placement import SEPARATION, AutoParams, budget_grid, params_from_spec, place_by_lighting, placer
 from worker.scene import Material, Scene, Sky
 from worker.tracer import Tracer
 
@@ -54,6 +54,7 @@ def test_inserted_probes_lower_the_estimated_error_within_the_budget_and_the_rep
     assert report["error_before"] == report["passes"][0]["error"]
     assert report["error_after"] == min(p["error"] for p in report["passes"]) < report["error_before"]
     assert report["error_after"] <= report.get("geometry_only_error", report["error_after"])
+    assert report["error_after"] <= report["grid_error"] and lit.grid is None  # the budget's grid was tried
     assert any("by lighting error" in w for w in lit.warnings)
 
 
@@ -105,3 +106,51 @@ def test_auto_seed_and_target_error_are_read_and_bad_ones_refused_naming_the_fie
         with pytest.raises(LayoutError) as e:
             params_from_spec(auto)
         assert e.value.field == field
+
+
+def test_the_budget_grid_is_cell_centres_within_the_budget_and_no_finer_than_min_spacing():
+    lo, hi = np.array([0.0, 0.0, 0.0]), np.array([4.0, 2.0, 1.0])
+    for budget in (8, 30, 343, 5000):
+        g = budget_grid(lo, hi, budget, min_spacing=0.05)
+        n = np.asarray(g.grid_shape) + 1  # probes per axis
+        assert g.is_grid and g.probe_count == np.prod(n) <= budget and n.min() >= 2
+        cell = (hi - lo) / n
+        np.testing.assert_allclose(g.grid_min, lo + cell / 2)  # half a cell off each wall
+        np.testing.assert_allclose(g.grid_max, hi - cell / 2)
+        assert budget == 8 or cell.max() / cell.min() < 2  # near cubes, where two probes an axis allow it
+    assert budget_grid(lo, hi, 5000, min_spacing=0.5).grid_shape == (7, 3, 1)  # 8 x 4 x 2 cells of 0.5
+    assert budget_grid(lo, hi, 7, min_spacing=0.05) is None  # not two probes an axis
+
+
+def plain_room():
+    """The Cornell box without its two blocks: light that changes smoothly across the room."""
+    box = load_scene_file(CORNELL)
+    names = [m.name for m in box.materials]
+    keep = ~np.isin(np.asarray(box.face_material), [names.index("shortBox"), names.index("tallBox")])
+    return Scene(box.vertices, box.faces[keep], np.asarray(box.face_material)[keep], box.materials, sky=box.sky)
+
+
+def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_lattice():
+    from lightprobes.layout import grid, layout_from_spec
+    from lightprobes.sampler import layout_grid
+    from worker.api import bake
+    from worker.quality import Quality
+
+    room = plain_room()
+    auto = {"max_probes": 343, "target_error": 1e-3}
+    placed = place_by_lighting(room, params_from_spec(auto))
+    report = placed.lighting
+    # the lattice of the 7 x 7 x 7 cell centres estimates lower than every insertion pass measured
+    assert report["kept"] == "grid" and report["grid_resolution"] == [6, 6, 6]
+    assert report["error_after"] == report["grid_error"] < min(p["error"] for p in report["passes"])
+    assert report["error_after"] < report["geometry_only_error"] and report["inserted"] == 0
+    spec = placed.grid
+    np.testing.assert_array_equal(placed.positions, grid(spec["min"], spec["max"], spec["resolution"]).positions)
+    # through a layout body: a whole grid, whose bake names it, so /sample blends on its lattice
+    layout = layout_from_spec({"auto": auto}, place=placer(room))
+    assert layout.grid_shape == (6, 6, 6) and any("uniform 7x7x7 grid" in w for w in layout.warnings)
+    volume = bake(room, layout, Quality(rays_per_probe=32, depth_resolution=8))
+    assert layout_grid(volume) is not None
+    # with a hand-placed point the grid is not tried: the layout would not be a whole grid
+    hand = place_by_lighting(room, params_from_spec(auto), hand_points=np.array([[0.0, 1.0, 0.0]]))
+    assert "grid_error" not in hand.lighting and hand.grid is None

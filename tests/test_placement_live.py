@@ -87,7 +87,7 @@ def test_the_cli_bakes_with_auto_and_a_probe_budget(service, tmp_path):
     assert misuse.returncode == 2 and "--max-probes" in misuse.stderr
 
 
-LIGHTING = {"max_probes": 150, "target_error": 0.001}
+LIGHTING = {"max_probes": 300, "target_error": 0.001}  # insertions beat the 300-probe grid here
 
 
 def test_a_layout_placed_by_lighting_reports_its_error_and_matches_the_engine(service):
@@ -101,7 +101,7 @@ def test_a_layout_placed_by_lighting_reports_its_error_and_matches_the_engine(se
     assert report == local.lighting and report["inserted"] > 0
     assert report["error_after"] < report["error_before"] and len(report["passes"]) >= 2
     assert any("by lighting error" in w for w in layout.warnings)
-    geometric = place(load_scene_file(CORNELL), params_from_spec({"max_probes": 150}))
+    geometric = place(load_scene_file(CORNELL), params_from_spec({"max_probes": LIGHTING["max_probes"]}))
     assert geometric.lighting is None and len(geometric.positions) != len(local.positions)
 
 

@@ -22,7 +22,10 @@ the budget, is baked cheaply; validation points on (and just off) the visible su
 traced directly by the bake's integrator; where the volume's E(x, n) (`lightprobes.sampler.sample`)
 disagrees with it by more than both estimates' Monte-Carlo noise, probes are inserted just off the
 surface, pass by pass, until the estimated surface error is under the target or the budget is spent.
-Its random numbers come from `seed` (the bake's), so the same inputs give the same positions.
+Two layouts on the whole budget are then measured on the same held-out points: geometry alone, and
+the uniform grid of cell centres the budget allows (`budget_grid`, which `/sample` reads on its
+lattice); the one estimated lowest is kept. Its random numbers come from `seed` (the bake's), so the
+same inputs give the same positions.
 """
 
 from __future__ import annotations
@@ -96,13 +99,16 @@ class AutoParams:
 @dataclass
 class Placement:
     """positions float64 (P, 3) generated probes in lattice order; cell float64 (P,) the size of the
-    smallest leaf cell each is a corner of; counts and warnings for the layout's answer."""
+    smallest leaf cell each is a corner of; counts and warnings for the layout's answer; grid the
+    `lightprobes.layout.grid` arguments (min, max, resolution) when the positions are that whole grid
+    (placement by lighting kept `budget_grid`), else None."""
 
     positions: np.ndarray
     cell: np.ndarray
     counts: dict[str, int]
     warnings: list[str]
     lighting: dict | None = field(default=None)
+    grid: dict | None = field(default=None)
 
 
 def params_from_spec(auto: dict) -> AutoParams:
@@ -475,12 +481,54 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
         if error < after:
             report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="geometry")
             result = Placement(whole.positions, whole.cell, {**whole.counts, "inserted": 0}, whole.warnings, report)
+    uniform = budget_grid(lo, hi, budget, min_spacing) if not len(hand) else None
+    if uniform is not None:
+        # a whole grid gets the lattice's blend (docs/interpolation.md §5), which an irregular layout
+        # cannot: in a plain room it can beat any insertions on the same budget
+        d2, noise = _disagreement(baker.volume(uniform), points, normals, truth)
+        error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
+        report["grid_error"] = round(error, 5)
+        report["grid_resolution"] = [int(c) for c in uniform.grid_shape]
+        if error < report["error_after"]:
+            report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="grid",
+                          met=error <= params.target_error)
+            spec = {"min": uniform.grid_min.tolist(), "max": uniform.grid_max.tolist(),
+                    "resolution": report["grid_resolution"]}
+            cell = float(np.max((uniform.grid_max - uniform.grid_min) / np.asarray(uniform.grid_shape)))
+            counts = {"generated": len(uniform.positions), "placed": len(uniform.positions), "inserted": 0,
+                      "levels": 0}
+            result = Placement(uniform.positions, np.full(len(uniform.positions), cell), counts, [], report, spec)
     why = "met" if report["met"] else ("budget spent" if len(result.positions) >= budget else "no more places it helps")
-    kept = "" if report["kept"] == "lighting" else ", kept geometry alone on the whole budget: it estimated lower"
+    shape = "x".join(str(c + 1) for c in report.get("grid_resolution", []))
+    kept = {"lighting": "", "geometry": ", kept geometry alone on the whole budget: it estimated lower",
+            "grid": f", kept a uniform {shape} grid on the whole budget: its lattice estimated lower"}[report["kept"]]
     note = (f"auto: by lighting error, estimated surface error {before:.3g} -> {report['error_after']:.3g} (target "
             f"{params.target_error:.3g}, {why}{kept}), {report['inserted']} probes inserted in "
             f"{sum(1 for s in report['passes'] if s['inserted'])} passes over {len(points)} validation points")
     return replace(result, warnings=[note, *result.warnings])
+
+
+def budget_grid(lo: np.ndarray, hi: np.ndarray, budget: int, min_spacing: float):
+    """The uniform grid of cell centres over [lo, hi] with the most probes within `budget`, cells near
+    cubes and no narrower than `min_spacing`: a `lightprobes.layout.Layout` (grid_shape set), or None
+    when fewer than two probes an axis fit (or float32 cannot tell them apart, on flat bounds). Cell
+    centres keep half a cell off the bounds' walls, as the receiver benchmark's best grids do
+    (docs/interpolation.md §7)."""
+    from lightprobes.layout import grid
+
+    extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    side = max((float(np.prod(extent)) / budget) ** (1.0 / 3.0), min_spacing)
+    n = np.maximum(2, np.floor(extent / side + 0.5)).astype(np.int64)
+    n = np.minimum(n, np.maximum(2, np.floor(extent / min_spacing)).astype(np.int64))
+    while np.prod(n) > budget and n.max() > 2:
+        n[int(np.argmin(np.where(n > 2, extent / n, np.inf)))] -= 1  # the axis with the finest cells first
+    if np.prod(n) > budget:
+        return None
+    cell = extent / n
+    try:
+        return grid(lo + cell / 2, hi - cell / 2, resolution=[int(c) for c in n - 1])
+    except LayoutError:
+        return None
 
 
 #: Inserted probes sit at least this × the volume's spacing off their surface (the sampler's normal bias
@@ -636,12 +684,17 @@ class _DecisionBake:
         self.irradiance: dict[tuple, tuple[np.ndarray, float]] = {}
         self.depth: dict[tuple, np.ndarray] = {}
 
-    def volume(self, positions: np.ndarray):
+    def volume(self, positions):
+        """The volume of probes at `positions` (P, 3), or of a `Layout`: a whole grid's is classified
+        and meshed as that grid, and the volume names it, as a bake of it does."""
         from lightprobes.layout import Layout
+        from lightprobes.sampler import layout_grid_metadata
         from lightprobes.volume import FLAG_VALID
         from worker.tasks import assemble_volume, bake_metadata, depth_batch, irradiance_batch, prepare_probes
 
-        setup = prepare_probes(self.ctx, Layout(np.asarray(positions, np.float64)), self.quality)
+        layout = positions if isinstance(positions, Layout) else Layout(np.asarray(positions, np.float64))
+        positions = layout.positions
+        setup = prepare_probes(self.ctx, layout, self.quality)
         n, r = len(positions), self.quality.depth_resolution
         sh, error, depth = np.zeros((n, 9, 3)), np.zeros(n), np.zeros((n, r, r, 2), np.float32)
         valid = np.flatnonzero((setup.flags & FLAG_VALID) != 0)
@@ -660,7 +713,8 @@ class _DecisionBake:
         for i, key, depth_key in zip(valid, keys, depth_keys, strict=True):
             sh[i], error[i] = self.irradiance[key]
             depth[i] = self.depth[depth_key]
-        metadata = bake_metadata(self.scene_sha256, self.quality, created="1970-01-01T00:00:00Z")
+        metadata = {**bake_metadata(self.scene_sha256, self.quality, created="1970-01-01T00:00:00Z"),
+                    **layout_grid_metadata(layout)}
         return assemble_volume(setup, sh, error, depth, metadata)
 
 
@@ -687,7 +741,8 @@ def place(scene, params: AutoParams, hand_points: np.ndarray | None = None, trac
 
 
 class Placer:
-    """The `place` callable `lightprobes.layout.layout_from_spec` takes, for `scene`; after a call,
+    """The `place` callable `lightprobes.layout.layout_from_spec` takes, for `scene`: (positions,
+    warnings, grid), grid the whole grid the positions are (`Placement.grid`) or None. After a call,
     `lighting` holds the report of placement by lighting (None for placement by geometry)."""
 
     def __init__(self, scene, tracer=None):
@@ -701,12 +756,15 @@ class Placer:
         summary = (f"auto: placed {c['placed']} probes by geometry ({c['generated']} octree corners to level "
                    f"{c['levels']}, {c.get('relocated', 0)} moved out of geometry, {c.get('inside', 0)} "
                    f"dropped inside it, {c.get('near_hand_points', 0)} dropped near hand-placed points)")
-        if placement.lighting is not None:
+        if placement.grid is not None:
+            shape = "x".join(str(n + 1) for n in placement.grid["resolution"])
+            summary = f"auto: placed {c['placed']} probes as a uniform {shape} grid of cell centres"
+        elif placement.lighting is not None:
             summary = (f"auto: placed {c['placed']} probes, {c['placed'] - c['inserted']} by geometry "
                        f"({c['generated']} octree corners to level {c['levels']}, {c.get('relocated', 0)} moved out "
                        f"of geometry, {c.get('inside', 0)} dropped inside it, {c.get('near_hand_points', 0)} "
                        f"dropped near hand-placed points) and {c['inserted']} by lighting error")
-        return placement.positions, [summary, *placement.warnings]
+        return placement.positions, [summary, *placement.warnings], placement.grid
 
 
 def placer(scene, tracer=None) -> Placer:
