@@ -136,7 +136,9 @@ def probes_for_best_grid(result: dict, variant: str) -> dict:
     there), beside the best grid's own count."""
     grids = [r for r in result["rows"] if r["layout"].startswith("grid")]
     best = min(grids, key=lambda r: r["figures"][variant]["nrms"])
-    target = best["figures"][variant]["nrms"]
+    # the same error, to the last bits: a kept budget grid is the best grid baked from positions that
+    # differ in the last bit
+    target = best["figures"][variant]["nrms"] * (1 + 1e-9)
     out = {"variant": variant, "best_grid": best["layout"], "error": round(target, 4), "probes": {}}
     for kind, _ in KINDS:
         rows = sorted((r for r in result["rows"] if r["layout"].startswith(kind)), key=lambda r: r["probes"])
