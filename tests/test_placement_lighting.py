@@ -154,3 +154,24 @@ def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_latti
     # with a hand-placed point the grid is not tried: the layout would not be a whole grid
     hand = place_by_lighting(room, params_from_spec(auto), hand_points=np.array([[0.0, 1.0, 0.0]]))
     assert "grid_error" not in hand.lighting and hand.grid is None
+
+
+def test_a_budget_grid_with_every_probe_inside_geometry_is_no_candidate():
+    import trimesh
+
+    # 64 solid cubes around the cell centres of the 4 x 4 x 4 budget grid, in a dimly glowing room
+    centres = np.array([-0.7125, -0.2375, 0.2375, 0.7125])
+    cubes = [trimesh.creation.box(extents=(0.4, 0.4, 0.4)).apply_translation((x, y, z))
+             for x in centres for y in centres for z in centres]
+    room = trimesh.creation.box(extents=(1.9, 1.9, 1.9))
+    room.invert()
+    mesh = trimesh.util.concatenate([*cubes, room])
+    material = np.zeros(len(mesh.faces), np.int32)
+    material[-len(room.faces):] = 1
+    scene = Scene(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32), material,
+                  [Material("grey", np.full(3, 0.5), np.zeros(3)), Material("glow", np.full(3, 0.5), np.full(3, 0.5))])
+    lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
+    np.testing.assert_allclose(np.unique(budget_grid(lo, hi, 64, 0.01).positions), centres)
+    placed = place_by_lighting(scene, AutoParams(max_probes=64, target_error=1e-3))
+    assert placed.lighting["kept"] != "grid" and "grid_error" not in placed.lighting
+    assert placed.lighting["inserted"] > 0 and 0 < len(placed.positions) <= 64

@@ -482,10 +482,14 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
             report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="geometry")
             result = Placement(whole.positions, whole.cell, {**whole.counts, "inserted": 0}, whole.warnings, report)
     uniform = budget_grid(lo, hi, budget, min_spacing) if not len(hand) else None
-    if uniform is not None:
+    try:
+        grid_volume = baker.volume(uniform) if uniform is not None else None
+    except LayoutError:  # every grid probe inside geometry: no candidate
+        grid_volume = None
+    if grid_volume is not None:
         # a whole grid gets the lattice's blend (docs/interpolation.md §5), which an irregular layout
         # cannot: in a plain room it can beat any insertions on the same budget
-        d2, noise = _disagreement(baker.volume(uniform), points, normals, truth)
+        d2, noise = _disagreement(grid_volume, points, normals, truth)
         error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
         report["grid_error"] = round(error, 5)
         report["grid_resolution"] = [int(c) for c in uniform.grid_shape]
