@@ -284,11 +284,12 @@ def layout_from_spec(spec: dict, max_probes: int = MAX_PROBES, place=None) -> La
     """A Layout from the HTTP body ``{grid: {min, max, resolution | spacing}, auto, scene, points, remove}``.
 
     Every part is optional, but the result needs at least one probe. Unknown keys are refused.
-    `auto` needs `place(auto: dict, hand_points (P, 3)) -> (positions (M, 3), warnings[, grid])`, which
-    knows the scene (`worker.placement`); its probes follow the grid's and precede the points, and
-    `remove` indexes the whole list, as with grids. Where `place` also returns a grid (`grid`'s min,
-    max and resolution: the positions are that whole grid), the part is that grid, so that a layout of
-    it alone is a whole grid. `scene` names the scene `place` reads; it is not read here.
+    `auto` needs `place(auto: dict, hand_points (P, 3), alone: bool) -> (positions (M, 3), warnings[,
+    grid])`, which knows the scene (`worker.placement`); its probes follow the grid's and precede the
+    points, and `remove` indexes the whole list, as with grids. `alone` is true when no grid part and no
+    removals join the placed probes (hand points are passed as such): only then may `place` return a
+    grid (`grid`'s min, max and resolution: the positions are that whole grid), and the part is that
+    grid, so that the layout is a whole grid. `scene` names the scene `place` reads; it is not read here.
     """
     if not isinstance(spec, dict):
         raise LayoutError("layout", f"expected an object, got {type(spec).__name__}")
@@ -313,7 +314,9 @@ def layout_from_spec(spec: dict, max_probes: int = MAX_PROBES, place=None) -> La
         if place is None:
             raise LayoutError("auto", "automatic placement needs the scene: give `scene` with the layout, "
                                       "or post the layout inline with a bake")
-        generated, notes, *whole = place(spec["auto"], hand.positions if hand is not None else np.zeros((0, 3)))
+        alone = g is None and not spec.get("remove")
+        generated, notes, *whole = place(spec["auto"], hand.positions if hand is not None else np.zeros((0, 3)),
+                                         alone)
         if len(generated):
             _check_count(len(generated), max_probes, "auto.max_probes")
             generated = np.asarray(generated, np.float64).reshape(-1, 3)

@@ -118,7 +118,8 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_moved_reach": _f(DEFAULT_BLEND.moved_corners * float(np.max((ghi - glo) / gres)) if grid is not None else 0.0),
         "lpv_moved_min_volume": _f(MOVED_MIN_VOLUME),
         "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
-        "lpv_max_darkening": _f(DEFAULT_BLEND.max_darkening),
+        # below 0: no limit (`Blend`'s inf, which a GLSL literal cannot spell)
+        "lpv_max_darkening": _f(DEFAULT_BLEND.max_darkening if math.isfinite(DEFAULT_BLEND.max_darkening) else -1.0),
         "lpv_luminance": _vec3(LUMINANCE),
         "lpv_directional_gain": _f(DEFAULT_BLEND.directional_gain),
     }
@@ -438,7 +439,7 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
 // blended there, bands 1 and 2 times lpv_directional_gain, and, with lpv_normal_extrapolate = a > 0,
 // also at twice the bias and extrapolated back towards the surface, c(q) + a (c(q) - c(q2)), the step
 // scaled down where it would take more than lpv_max_darkening of c(q)'s luminance at n (a limiter:
-// a line through taps either side of a shadow's edge overshoots); evaluated for n, times
+// a line through taps either side of a shadow's edge overshoots; below 0, none); evaluated for n, times
 // lpv_intensity, at least 0.
 vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
     vec3 n = normalize(world_normal);
@@ -446,14 +447,14 @@ vec3 lpv_irradiance(vec3 world_position, vec3 world_normal) {{
     lpv_blend_sh(world_position + lpv_normal_bias * n, c);
     for (int i = 1; i < 9; ++i) c[i] *= lpv_directional_gain;
     if (lpv_normal_extrapolate > 0.0) {{
-        vec3 step[9];
-        lpv_blend_sh(world_position + 2.0 * lpv_normal_bias * n, step);
-        for (int i = 1; i < 9; ++i) step[i] *= lpv_directional_gain;
-        for (int i = 0; i < 9; ++i) step[i] = lpv_normal_extrapolate * (c[i] - step[i]);
+        vec3 delta[9];
+        lpv_blend_sh(world_position + 2.0 * lpv_normal_bias * n, delta);
+        for (int i = 1; i < 9; ++i) delta[i] *= lpv_directional_gain;
+        for (int i = 0; i < 9; ++i) delta[i] = lpv_normal_extrapolate * (c[i] - delta[i]);
         float allowed = lpv_max_darkening * max(dot(lpv_luminance, lpv_sh_irradiance(c, n)), 0.0);
-        float d = dot(lpv_luminance, lpv_sh_irradiance(step, n));
-        float s = d < -allowed ? allowed / -d : 1.0;
-        for (int i = 0; i < 9; ++i) c[i] += s * step[i];
+        float d = dot(lpv_luminance, lpv_sh_irradiance(delta, n));
+        float s = (lpv_max_darkening >= 0.0 && d < -allowed) ? allowed / -d : 1.0;
+        for (int i = 0; i < 9; ++i) c[i] += s * delta[i];
     }}
     return max(lpv_intensity * lpv_sh_irradiance(c, n), vec3(0.0));  // L2 rings: no negative light
 }}

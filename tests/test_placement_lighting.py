@@ -54,7 +54,9 @@ def test_inserted_probes_lower_the_estimated_error_within_the_budget_and_the_rep
     assert report["error_before"] == report["passes"][0]["error"]
     assert report["error_after"] == min(p["error"] for p in report["passes"]) < report["error_before"]
     assert report["error_after"] <= report.get("geometry_only_error", report["error_after"])
-    assert report["error_after"] <= report["grid_error"] and lit.grid is None  # the budget's grid was tried
+    # short of the target the budget's grid is tried as well; met, it is not (nor geometry alone)
+    assert lit.grid is None and ("grid_error" in report) == (not report["met"])
+    assert report["error_after"] <= report.get("grid_error", report["error_after"])
     assert any("by lighting error" in w for w in lit.warnings)
 
 
@@ -151,9 +153,15 @@ def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_latti
     assert layout.grid_shape == (6, 6, 6) and any("uniform 7x7x7 grid" in w for w in layout.warnings)
     volume = bake(room, layout, Quality(rays_per_probe=32, depth_resolution=8))
     assert layout_grid(volume) is not None
-    # with a hand-placed point the grid is not tried: the layout would not be a whole grid
+    # with a hand-placed point, a grid of the user's or removals the grid is not tried: the layout
+    # would not be a whole grid, nor read on a lattice
     hand = place_by_lighting(room, params_from_spec(auto), hand_points=np.array([[0.0, 1.0, 0.0]]))
     assert "grid_error" not in hand.lighting and hand.grid is None
+    box = {"min": [-0.5, 0.5, -0.5], "max": [0.5, 1.5, 0.5], "resolution": [1, 1, 1]}
+    for joined in ({"grid": box}, {"remove": [0]}):
+        place = placer(room)
+        layout = layout_from_spec({"auto": auto, **joined}, place=place)
+        assert layout.grid_shape is None and "grid_error" not in place.lighting and place.lighting["kept"] != "grid"
 
 
 def test_a_budget_grid_with_every_probe_inside_geometry_is_no_candidate():

@@ -83,7 +83,9 @@ class AutoParams:
     """bounds_min/max: float64 (3,) or None (the scene's bounds); spacings in scene units or None;
     max_probes: budget of generated probes or None; target_error: placement by lighting error until
     the estimated surface error (relative, luminance) is under it; seed: its random numbers (the
-    bake's seed); validation_points (default from the budget) and decision_rays: its cost."""
+    bake's seed); validation_points (default from the budget) and decision_rays: its cost; whole_grid:
+    placement by lighting may return the budget's uniform grid (False where other parts of the layout
+    join the placed probes, which would leave no whole grid to read on its lattice)."""
 
     bounds_min: np.ndarray | None = None
     bounds_max: np.ndarray | None = None
@@ -94,6 +96,7 @@ class AutoParams:
     seed: int = 0
     validation_points: int | None = None
     decision_rays: int = DECISION_RAYS
+    whole_grid: bool = True
 
 
 @dataclass
@@ -464,6 +467,7 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     # a pass can make things worse (a probe that splits tetrahedra badly): keep the best one measured
     inserted, served = inserted[: best[1]], served[: best[1]]
     before, after = report["passes"][0]["error"], round(best[0], 5)
+    kept_error = best[0]  # the choices below compare unrounded estimates
     by_material = {name: served.count(name) for name in sorted(set(served))}
     report.update(error_before=before, error_after=after, inserted=len(inserted), inserted_by_material=by_material,
                   met=after <= params.target_error, kept="lighting")
@@ -478,10 +482,14 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
         d2, noise = _disagreement(baker.volume(np.concatenate([hand, whole.positions])), points, normals, truth)
         error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
         report["geometry_only_error"] = round(error, 5)
-        if error < after:
-            report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="geometry")
+        if error < kept_error:
+            kept_error = error
+            report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="geometry",
+                          met=round(error, 5) <= params.target_error)
             result = Placement(whole.positions, whole.cell, {**whole.counts, "inserted": 0}, whole.warnings, report)
-    uniform = budget_grid(lo, hi, budget, min_spacing) if not len(hand) else None
+    # short of the target, and alone in its layout with no hand points (else no whole grid)
+    alone = params.whole_grid and not len(hand)
+    uniform = budget_grid(lo, hi, budget, min_spacing) if alone and not report["met"] else None
     try:
         grid_volume = baker.volume(uniform) if uniform is not None else None
     except LayoutError:  # every grid probe inside geometry: no candidate
@@ -493,28 +501,34 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
         error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
         report["grid_error"] = round(error, 5)
         report["grid_resolution"] = [int(c) for c in uniform.grid_shape]
-        if error < report["error_after"]:
+        if error < kept_error:
             report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="grid",
-                          met=error <= params.target_error)
+                          met=round(error, 5) <= params.target_error)
             spec = {"min": uniform.grid_min.tolist(), "max": uniform.grid_max.tolist(),
                     "resolution": report["grid_resolution"]}
             cell = float(np.max((uniform.grid_max - uniform.grid_min) / np.asarray(uniform.grid_shape)))
             counts = {"generated": len(uniform.positions), "placed": len(uniform.positions), "inserted": 0,
                       "levels": 0}
             result = Placement(uniform.positions, np.full(len(uniform.positions), cell), counts, [], report, spec)
-    why = "met" if report["met"] else ("budget spent" if len(result.positions) >= budget else "no more places it helps")
     shape = "x".join(str(c + 1) for c in report.get("grid_resolution", []))
-    kept = {"lighting": "", "geometry": ", kept geometry alone on the whole budget: it estimated lower",
-            "grid": f", kept a uniform {shape} grid on the whole budget: its lattice estimated lower"}[report["kept"]]
+    why = ["met"] if report["met"] else []
+    if report["kept"] == "grid":
+        why.append(f"kept a uniform {shape} grid on the whole budget: its lattice estimated lower")
+    else:
+        if not report["met"]:
+            why.append("budget spent" if len(result.positions) >= budget else "no more places it helps")
+        if report["kept"] == "geometry":
+            why.append("kept geometry alone on the whole budget: it estimated lower")
     note = (f"auto: by lighting error, estimated surface error {before:.3g} -> {report['error_after']:.3g} (target "
-            f"{params.target_error:.3g}, {why}{kept}), {report['inserted']} probes inserted in "
+            f"{params.target_error:.3g}, {', '.join(why)}), {report['inserted']} probes inserted in "
             f"{sum(1 for s in report['passes'] if s['inserted'])} passes over {len(points)} validation points")
     return replace(result, warnings=[note, *result.warnings])
 
 
 def budget_grid(lo: np.ndarray, hi: np.ndarray, budget: int, min_spacing: float):
     """The uniform grid of cell centres over [lo, hi] with the most probes within `budget`, cells near
-    cubes and no narrower than `min_spacing`: a `lightprobes.layout.Layout` (grid_shape set), or None
+    cubes and no narrower than `min_spacing` (but on an axis shorter than two of them, where two probes
+    are the least a grid has): a `lightprobes.layout.Layout` (grid_shape set), or None
     when fewer than two probes an axis fit (or float32 cannot tell them apart, on flat bounds). Cell
     centres keep half a cell off the bounds' walls, as the receiver benchmark's best grids do
     (docs/interpolation.md §7)."""
@@ -746,15 +760,17 @@ def place(scene, params: AutoParams, hand_points: np.ndarray | None = None, trac
 
 class Placer:
     """The `place` callable `lightprobes.layout.layout_from_spec` takes, for `scene`: (positions,
-    warnings, grid), grid the whole grid the positions are (`Placement.grid`) or None. After a call,
+    warnings, grid), grid the whole grid the positions are (`Placement.grid`) or None; `alone` says
+    whether the placed probes are the whole layout (no grid part, no removals). After a call,
     `lighting` holds the report of placement by lighting (None for placement by geometry)."""
 
     def __init__(self, scene, tracer=None):
         self.scene, self.tracer = scene, tracer
         self.lighting: dict | None = None
 
-    def __call__(self, auto: dict, hand_points: np.ndarray):
-        placement = place(self.scene, params_from_spec(auto), hand_points, self.tracer)
+    def __call__(self, auto: dict, hand_points: np.ndarray, alone: bool = True):
+        params = replace(params_from_spec(auto), whole_grid=alone)
+        placement = place(self.scene, params, hand_points, self.tracer)
         self.lighting = placement.lighting
         c = placement.counts
         summary = (f"auto: placed {c['placed']} probes by geometry ({c['generated']} octree corners to level "
