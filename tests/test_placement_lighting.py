@@ -55,8 +55,8 @@ def test_inserted_probes_lower_the_estimated_error_within_the_budget_and_the_rep
     assert report["error_after"] == min(p["error"] for p in report["passes"]) < report["error_before"]
     assert report["error_after"] <= report.get("geometry_only_error", report["error_after"])
     # short of the target the budget's grid is tried as well; met, it is not (nor geometry alone)
-    assert lit.grid is None and ("grid_error" in report) == (not report["met"])
-    assert report["error_after"] <= report.get("grid_error", report["error_after"])
+    assert lit.grid is None and ("grids" in report) == (not report["met"])
+    assert all(report["error_after"] <= g["error"] for g in report.get("grids", []))
     assert any("by lighting error" in w for w in lit.warnings)
 
 
@@ -110,7 +110,7 @@ def test_auto_seed_and_target_error_are_read_and_bad_ones_refused_naming_the_fie
         assert e.value.field == field
 
 
-def test_the_budget_grid_is_cell_centres_within_the_budget_and_no_finer_than_min_spacing():
+def test_the_budget_grids_are_within_the_budget_and_no_finer_than_min_spacing():
     lo, hi = np.array([0.0, 0.0, 0.0]), np.array([4.0, 2.0, 1.0])
     for budget in (8, 30, 343, 5000):
         g = budget_grid(lo, hi, budget, min_spacing=0.05)
@@ -122,6 +122,17 @@ def test_the_budget_grid_is_cell_centres_within_the_budget_and_no_finer_than_min
         assert budget == 8 or cell.max() / cell.min() < 2  # near cubes, where two probes an axis allow it
     assert budget_grid(lo, hi, 5000, min_spacing=0.5).grid_shape == (7, 3, 1)  # 8 x 4 x 2 cells of 0.5
     assert budget_grid(lo, hi, 7, min_spacing=0.05) is None  # not two probes an axis
+    # "bounds": on the corners of cells over the bounds less 1% a side, the same limits
+    inner_lo, inner_hi = lo + 0.01 * (hi - lo), hi - 0.01 * (hi - lo)
+    for budget in (8, 30, 343, 5000):
+        g = budget_grid(lo, hi, budget, min_spacing=0.05, align="bounds")
+        n = np.asarray(g.grid_shape) + 1
+        assert g.probe_count == np.prod(n) <= budget and n.min() >= 2
+        np.testing.assert_allclose(g.grid_min, inner_lo)
+        np.testing.assert_allclose(g.grid_max, inner_hi)
+        step = (inner_hi - inner_lo) / (n - 1)
+        assert budget == 8 or step.max() / step.min() < 2
+    assert budget_grid(lo, hi, 5000, min_spacing=0.5, align="bounds").grid_shape == (7, 3, 1)  # 0.56, 0.65, 0.98
 
 
 def plain_room():
@@ -142,9 +153,14 @@ def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_latti
     auto = {"max_probes": 343, "target_error": 1e-3}
     placed = place_by_lighting(room, params_from_spec(auto))
     report = placed.lighting
-    # the lattice of the 7 x 7 x 7 cell centres estimates lower than every insertion pass measured
-    assert report["kept"] == "grid" and report["grid_resolution"] == [6, 6, 6]
-    assert report["error_after"] == report["grid_error"] < min(p["error"] for p in report["passes"])
+    # the lattice of the 7 x 7 x 7 cell centres estimates lower than every insertion pass measured,
+    # and than the other grids: its probes on the mesh, and the grid over the bounds either way
+    kept = report["kept_grid"]
+    assert report["kept"] == "grid" and (kept["align"], kept["read"], kept["resolution"]) == ("centres", "lattice", [6, 6, 6])
+    assert {(g["align"], g["read"]) for g in report["grids"]} == {(a, r) for a in ("centres", "bounds")
+                                                                 for r in ("lattice", "mesh")}
+    assert report["error_after"] == kept["error"] == min(g["error"] for g in report["grids"])
+    assert kept["error"] < min(p["error"] for p in report["passes"])
     assert report["error_after"] < report["geometry_only_error"] and report["inserted"] == 0
     spec = placed.grid
     np.testing.assert_array_equal(placed.positions, grid(spec["min"], spec["max"], spec["resolution"]).positions)
@@ -156,12 +172,12 @@ def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_latti
     # with a hand-placed point, a grid of the user's or removals the grid is not tried: the layout
     # would not be a whole grid, nor read on a lattice
     hand = place_by_lighting(room, params_from_spec(auto), hand_points=np.array([[0.0, 1.0, 0.0]]))
-    assert "grid_error" not in hand.lighting and hand.grid is None
+    assert "grids" not in hand.lighting and hand.grid is None
     box = {"min": [-0.5, 0.5, -0.5], "max": [0.5, 1.5, 0.5], "resolution": [1, 1, 1]}
     for joined in ({"grid": box}, {"remove": [0]}):
         place = placer(room)
         layout = layout_from_spec({"auto": auto, **joined}, place=place)
-        assert layout.grid_shape is None and "grid_error" not in place.lighting and place.lighting["kept"] != "grid"
+        assert layout.grid_shape is None and "grids" not in place.lighting and place.lighting["kept"] == "lighting"
 
 
 def test_a_budget_grid_with_every_probe_inside_geometry_is_no_candidate():
@@ -181,5 +197,7 @@ def test_a_budget_grid_with_every_probe_inside_geometry_is_no_candidate():
     lo, hi = (np.asarray(b, np.float64) for b in scene.bounds)
     np.testing.assert_allclose(np.unique(budget_grid(lo, hi, 64, 0.01).positions), centres)
     placed = place_by_lighting(scene, AutoParams(max_probes=64, target_error=1e-3))
-    assert placed.lighting["kept"] != "grid" and "grid_error" not in placed.lighting
-    assert placed.lighting["inserted"] > 0 and 0 < len(placed.positions) <= 64
+    # the cell centres give no candidate either way; the grid over the bounds (its probes in the air
+    # between the cubes) is measured, and the placement goes on
+    assert {(g["align"], g["read"]) for g in placed.lighting["grids"]} == {("bounds", "lattice"), ("bounds", "mesh")}
+    assert 0 < len(placed.positions) <= 64

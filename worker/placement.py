@@ -22,9 +22,9 @@ the budget, is baked cheaply; validation points on (and just off) the visible su
 traced directly by the bake's integrator; where the volume's E(x, n) (`lightprobes.sampler.sample`)
 disagrees with it by more than both estimates' Monte-Carlo noise, probes are inserted just off the
 surface, pass by pass, until the estimated surface error is under the target or the budget is spent.
-Two layouts on the whole budget are then measured on the same held-out points: geometry alone, and
-the uniform grid of cell centres the budget allows (`budget_grid`, which `/sample` reads on its
-lattice); the one estimated lowest is kept. Its random numbers come from `seed` (the bake's), so the
+Short of the target, layouts on the whole budget are then measured on the same held-out points:
+geometry alone, and the uniform grids the budget allows (`budget_grid`: two alignments, each read on
+its lattice as a whole grid and as points on the mesh); the one estimated lowest is kept. Its random numbers come from `seed` (the bake's), so the
 same inputs give the same positions.
 """
 
@@ -104,7 +104,7 @@ class Placement:
     """positions float64 (P, 3) generated probes in lattice order; cell float64 (P,) the size of the
     smallest leaf cell each is a corner of; counts and warnings for the layout's answer; grid the
     `lightprobes.layout.grid` arguments (min, max, resolution) when the positions are that whole grid
-    (placement by lighting kept `budget_grid`), else None."""
+    (placement by lighting kept a `budget_grid` read on its lattice), else None."""
 
     positions: np.ndarray
     cell: np.ndarray
@@ -489,31 +489,39 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
             result = Placement(whole.positions, whole.cell, {**whole.counts, "inserted": 0}, whole.warnings, report)
     # short of the target, and alone in its layout with no hand points (else no whole grid)
     alone = params.whole_grid and not len(hand)
-    uniform = budget_grid(lo, hi, budget, min_spacing) if alone and not report["met"] else None
-    try:
-        grid_volume = baker.volume(uniform) if uniform is not None else None
-    except LayoutError:  # every grid probe inside geometry: no candidate
-        grid_volume = None
-    if grid_volume is not None:
-        # a whole grid gets the lattice's blend (docs/interpolation.md §5), which an irregular layout
-        # cannot: in a plain room it can beat any insertions on the same budget
-        d2, noise = _disagreement(grid_volume, points, normals, truth)
-        error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
-        report["grid_error"] = round(error, 5)
-        report["grid_resolution"] = [int(c) for c in uniform.grid_shape]
-        if error < kept_error:
-            report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="grid",
-                          met=round(error, 5) <= params.target_error)
-            spec = {"min": uniform.grid_min.tolist(), "max": uniform.grid_max.tolist(),
-                    "resolution": report["grid_resolution"]}
-            cell = float(np.max((uniform.grid_max - uniform.grid_min) / np.asarray(uniform.grid_shape)))
-            counts = {"generated": len(uniform.positions), "placed": len(uniform.positions), "inserted": 0,
-                      "levels": 0}
-            result = Placement(uniform.positions, np.full(len(uniform.positions), cell), counts, [], report, spec)
-    shape = "x".join(str(c + 1) for c in report.get("grid_resolution", []))
+    report["grids"] = []
+    for align in GRID_ALIGNS if alone and not report["met"] else ():
+        uniform = budget_grid(lo, hi, budget, min_spacing, align)
+        # a whole grid is read on its lattice (docs/interpolation.md §5), which an irregular layout
+        # cannot be; its probes as points, on the mesh: which reads better depends on the scene
+        for lattice in (True, False) if uniform is not None else ():
+            try:
+                volume = baker.volume(uniform if lattice else uniform.positions)
+            except LayoutError:  # every probe inside geometry: no candidate
+                continue
+            d2, noise = _disagreement(volume, points, normals, truth)
+            error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
+            entry = {"align": align, "read": "lattice" if lattice else "mesh",
+                     "resolution": [int(c) for c in uniform.grid_shape], "probes": len(uniform.positions),
+                     "error": round(error, 5)}
+            report["grids"].append(entry)
+            if error < kept_error:
+                kept_error = error
+                report.update(error_after=round(error, 5), inserted=0, inserted_by_material={},
+                              kept="grid" if lattice else "grid points", kept_grid=entry,
+                              met=round(error, 5) <= params.target_error)
+                spec = ({"min": uniform.grid_min.tolist(), "max": uniform.grid_max.tolist(),
+                         "resolution": entry["resolution"]} if lattice else None)
+                cell = float(np.max((uniform.grid_max - uniform.grid_min) / np.asarray(uniform.grid_shape)))
+                counts = {"generated": len(uniform.positions), "placed": len(uniform.positions), "inserted": 0,
+                          "levels": 0}
+                result = Placement(uniform.positions, np.full(len(uniform.positions), cell), counts, [], report,
+                                   spec)
+    if not report["grids"]:
+        del report["grids"]
     why = ["met"] if report["met"] else []
-    if report["kept"] == "grid":
-        why.append(f"kept a uniform {shape} grid on the whole budget: its lattice estimated lower")
+    if report["kept"] in ("grid", "grid points"):
+        why.append(f"kept {describe_grid(report['kept_grid'])}: it estimated lower")
     else:
         if not report["met"]:
             why.append("budget spent" if len(result.positions) >= budget else "no more places it helps")
@@ -525,28 +533,54 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     return replace(result, warnings=[note, *result.warnings])
 
 
-def budget_grid(lo: np.ndarray, hi: np.ndarray, budget: int, min_spacing: float):
-    """The uniform grid of cell centres over [lo, hi] with the most probes within `budget`, cells near
-    cubes and no narrower than `min_spacing` (but on an axis shorter than two of them, where two probes
-    are the least a grid has): a `lightprobes.layout.Layout` (grid_shape set), or None
-    when fewer than two probes an axis fit (or float32 cannot tell them apart, on flat bounds). Cell
-    centres keep half a cell off the bounds' walls, as the receiver benchmark's best grids do
-    (docs/interpolation.md §7)."""
+#: The budget grids placement by lighting measures: probes at the centres of cells that tile the bounds
+#: (half a cell off their walls, as the Cornell box's best benchmark grid), or on the corners of cells
+#: that tile the bounds less 1% a side (the atriums' benchmark grids: their layers start in the walls,
+#: and classification moves those probes into the rooms). Neither is better everywhere (docs/placement.md).
+GRID_ALIGNS = ("centres", "bounds")
+#: The "bounds" grid's margin, a share of the extent on each side.
+GRID_MARGIN = 0.01
+
+
+def budget_grid(lo: np.ndarray, hi: np.ndarray, budget: int, min_spacing: float, align: str = "centres"):
+    """The uniform grid over [lo, hi] with the most probes within `budget`, spacings near equal and no
+    smaller than `min_spacing` (but on an axis shorter than that, where two probes are the least a grid
+    has): a `lightprobes.layout.Layout` (grid_shape set), or None when fewer than two probes an axis fit
+    (or float32 cannot tell them apart, on flat bounds). `align` (GRID_ALIGNS): "centres" puts the
+    probes at the centres of cells tiling the bounds, "bounds" on the corners of cells tiling the
+    bounds less GRID_MARGIN a side."""
     from lightprobes.layout import grid
 
-    extent = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    if align == "bounds":
+        lo, hi = lo + GRID_MARGIN * (hi - lo), hi - GRID_MARGIN * (hi - lo)
+    extent = hi - lo
+    gaps = 0 if align == "centres" else 1  # probes per axis = spans + gaps: spacing = extent / spans
+
+    def spacing(m):
+        return extent / np.maximum(m - gaps, 1)
+
     side = max((float(np.prod(extent)) / budget) ** (1.0 / 3.0), min_spacing)
-    n = np.maximum(2, np.floor(extent / side + 0.5)).astype(np.int64)
-    n = np.minimum(n, np.maximum(2, np.floor(extent / min_spacing)).astype(np.int64))
-    while np.prod(n) > budget and n.max() > 2:
-        n[int(np.argmin(np.where(n > 2, extent / n, np.inf)))] -= 1  # the axis with the finest cells first
-    if np.prod(n) > budget:
+    m = np.maximum(2, np.floor(extent / side + 0.5).astype(np.int64) + gaps)
+    m = np.minimum(m, np.maximum(2, np.floor(extent / min_spacing).astype(np.int64) + gaps))
+    while np.prod(m) > budget and m.max() > 2:
+        m[int(np.argmin(np.where(m > 2, spacing(m), np.inf)))] -= 1  # the axis with the finest spacing first
+    if np.prod(m) > budget:
         return None
-    cell = extent / n
+    step = spacing(m)
+    first, last = (lo + step / 2, hi - step / 2) if align == "centres" else (lo, hi)
     try:
-        return grid(lo + cell / 2, hi - cell / 2, resolution=[int(c) for c in n - 1])
+        return grid(first, last, resolution=[int(c) for c in m - 1])
     except LayoutError:
         return None
+
+
+def describe_grid(entry: dict) -> str:
+    """'a uniform 10x10x10 grid of cell centres, read on its lattice' for a `report["grids"]` entry."""
+    shape = "x".join(str(c + 1) for c in entry["resolution"])
+    where = "of cell centres" if entry["align"] == "centres" else "over the bounds"
+    read = "read on its lattice" if entry["read"] == "lattice" else "its probes read on the mesh"
+    return f"a uniform {shape} grid {where}, {read}"
 
 
 #: Inserted probes sit at least this × the volume's spacing off their surface (the sampler's normal bias
@@ -776,9 +810,8 @@ class Placer:
         summary = (f"auto: placed {c['placed']} probes by geometry ({c['generated']} octree corners to level "
                    f"{c['levels']}, {c.get('relocated', 0)} moved out of geometry, {c.get('inside', 0)} "
                    f"dropped inside it, {c.get('near_hand_points', 0)} dropped near hand-placed points)")
-        if placement.grid is not None:
-            shape = "x".join(str(n + 1) for n in placement.grid["resolution"])
-            summary = f"auto: placed {c['placed']} probes as a uniform {shape} grid of cell centres"
+        if placement.lighting is not None and "kept_grid" in placement.lighting:
+            summary = f"auto: placed {c['placed']} probes as {describe_grid(placement.lighting['kept_grid'])}"
         elif placement.lighting is not None:
             summary = (f"auto: placed {c['placed']} probes, {c['placed'] - c['inserted']} by geometry "
                        f"({c['generated']} octree corners to level {c['levels']}, {c.get('relocated', 0)} moved out "
