@@ -319,12 +319,11 @@ def layout_from_spec(spec: dict, max_probes: int = MAX_PROBES, place=None) -> La
                                          alone)
         if len(generated):
             _check_count(len(generated), max_probes, "auto.max_probes")
-            generated = np.asarray(generated, np.float64).reshape(-1, 3)
             if whole and whole[0] is not None:
                 part = grid(whole[0]["min"], whole[0]["max"], whole[0]["resolution"], max_probes=max_probes)
                 parts.append(replace(part, warnings=list(notes)))
             else:
-                parts.append(Layout(generated, warnings=list(notes)))
+                parts.append(Layout(np.asarray(generated, np.float64).reshape(-1, 3), warnings=list(notes)))
         elif hand is None and not parts:
             raise LayoutError("auto", "placed no probes: no geometry within the bounds")
     if hand is not None:

@@ -24,8 +24,8 @@ disagrees with it by more than both estimates' Monte-Carlo noise, probes are ins
 surface, pass by pass, until the estimated surface error is under the target or the budget is spent.
 Short of the target, layouts on the whole budget are then measured on the same held-out points:
 geometry alone, and the uniform grids the budget allows (`budget_grid`: two alignments, each read on
-its lattice as a whole grid and as points on the mesh); the one estimated lowest is kept. Its random numbers come from `seed` (the bake's), so the
-same inputs give the same positions.
+its lattice as a whole grid and as points on the mesh); the one estimated lowest is kept. Its random
+numbers come from `seed` (the bake's), so the same inputs give the same positions.
 """
 
 from __future__ import annotations
@@ -475,21 +475,29 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     result = Placement(np.concatenate([geometric.positions, inserted]),
                        np.concatenate([geometric.cell, np.full(len(inserted), min_spacing)]), counts,
                        geometric.warnings, report)
+
+    def held_out_error(volume) -> float:
+        """A whole-budget layout's estimate on the held-out points, as the passes' are measured."""
+        d2, noise = _disagreement(volume, points, normals, truth)
+        return _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
+
+    def keep(error: float, kept: str, **more) -> None:
+        report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept=kept,
+                      met=round(error, 5) <= params.target_error, **more)
+
     if not report["met"] and budget > share.max_probes:
         # short of the target: geometry alone on the whole budget may do better where the lighting
         # passes found little to fix (small budgets); the held-out points decide
         whole = place_by_geometry(scene, replace(params, max_probes=budget), hand_points, ctx.tracer)
-        d2, noise = _disagreement(baker.volume(np.concatenate([hand, whole.positions])), points, normals, truth)
-        error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
+        error = held_out_error(baker.volume(np.concatenate([hand, whole.positions])))
         report["geometry_only_error"] = round(error, 5)
         if error < kept_error:
             kept_error = error
-            report.update(error_after=round(error, 5), inserted=0, inserted_by_material={}, kept="geometry",
-                          met=round(error, 5) <= params.target_error)
+            keep(error, "geometry")
             result = Placement(whole.positions, whole.cell, {**whole.counts, "inserted": 0}, whole.warnings, report)
     # short of the target, and alone in its layout with no hand points (else no whole grid)
     alone = params.whole_grid and not len(hand)
-    report["grids"] = []
+    grids: list[dict] = []
     for align in GRID_ALIGNS if alone and not report["met"] else ():
         uniform = budget_grid(lo, hi, budget, min_spacing, align)
         # a whole grid is read on its lattice (docs/interpolation.md §5), which an irregular layout
@@ -499,17 +507,14 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
                 volume = baker.volume(uniform if lattice else uniform.positions)
             except LayoutError:  # every probe inside geometry: no candidate
                 continue
-            d2, noise = _disagreement(volume, points, normals, truth)
-            error = _estimate(d2[~guide], noise[~guide] + truth_sigma[~guide] ** 2, truth[~guide], truth_sigma[~guide])
+            error = held_out_error(volume)
             entry = {"align": align, "read": "lattice" if lattice else "mesh",
                      "resolution": [int(c) for c in uniform.grid_shape], "probes": len(uniform.positions),
                      "error": round(error, 5)}
-            report["grids"].append(entry)
+            grids.append(entry)
             if error < kept_error:
                 kept_error = error
-                report.update(error_after=round(error, 5), inserted=0, inserted_by_material={},
-                              kept="grid" if lattice else "grid points", kept_grid=entry,
-                              met=round(error, 5) <= params.target_error)
+                keep(error, "grid" if lattice else "grid points", kept_grid=entry)
                 spec = ({"min": uniform.grid_min.tolist(), "max": uniform.grid_max.tolist(),
                          "resolution": entry["resolution"]} if lattice else None)
                 cell = float(np.max((uniform.grid_max - uniform.grid_min) / np.asarray(uniform.grid_shape)))
@@ -517,8 +522,8 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
                           "levels": 0}
                 result = Placement(uniform.positions, np.full(len(uniform.positions), cell), counts, [], report,
                                    spec)
-    if not report["grids"]:
-        del report["grids"]
+    if grids:
+        report["grids"] = grids
     why = ["met"] if report["met"] else []
     if report["kept"] in ("grid", "grid points"):
         why.append(f"kept {describe_grid(report['kept_grid'])}: it estimated lower")
