@@ -140,11 +140,13 @@ class TextureInfo(_Resource):
 
 
 class SampleResult(_Resource):
-    """Irradiance per point (RGB), the containing tet (-1 outside the mesh) and its four weights."""
+    """Irradiance per point (RGB), the tet of the volume's mesh there, and the probes it was blended from
+    with their weights: the tet's four, or on a volume that names its layout grid the lattice cell's eight."""
 
     irradiance: list[tuple[float, float, float]]
     tet: list[int] = Field(default_factory=list)
-    weights: list[tuple[float, float, float, float]] = Field(default_factory=list)
+    probes: list[list[int]] = Field(default_factory=list)
+    weights: list[list[float]] = Field(default_factory=list)
 
 
 def parse_event(event: str, data: str, event_id: str) -> BakeEvent:

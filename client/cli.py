@@ -502,13 +502,14 @@ def _sample(args: argparse.Namespace) -> int:
     result = sample(volume, np.array([args.point], dtype=np.float64), np.array([args.normal], dtype=np.float64))
     out = {"irradiance": [float(v) for v in np.asarray(result.irradiance)[0]],
            "tet": int(np.asarray(result.tet)[0]),
+           "probes": [int(k) for k in np.asarray(result.probes)[0]],
            "weights": [float(w) for w in np.asarray(result.weights)[0]]}
     if args.json:
         print(json.dumps(out))
     else:
         r, g, b = out["irradiance"]
-        print(f"irradiance ({r:.6g}, {g:.6g}, {b:.6g}) in tet {out['tet']} with weights "
-              + ", ".join(f"{w:.4f}" for w in out["weights"]))
+        print(f"irradiance ({r:.6g}, {g:.6g}, {b:.6g}) in tet {out['tet']} from probes "
+              + ", ".join(f"{k} ({w:.4f})" for k, w in zip(out["probes"], out["weights"], strict=True)))
     return 0
 
 

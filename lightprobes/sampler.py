@@ -1,4 +1,4 @@
-"""The CPU reference of what a shader does with a volume: locate, blend four probes, evaluate.
+"""The CPU reference of what a shader does with a volume: locate, blend the probes, evaluate.
 
 For a point p with normal n (docs/interpolation.md §5 has the derivation, the shader version and
 why each step is there; `Blend` names the steps, `DEFAULT_BLEND` is what `sample` does):
@@ -8,10 +8,10 @@ why each step is there; `Blend` names the steps, `DEFAULT_BLEND` is what `sample
    the lookup bounds, the shader's walk from its lookup cell, and for points outside the hull the
    point of the last tet nearest (for a grid, the nearest hull point); lower-dimensional volumes use
    ``locate`` (the triangle / segment / single probe). With `Blend.lattice`, a volume that names the
-   grid it was laid out on (metadata ``layout_grid``) takes its weights from that grid's Kuhn
-   lattice instead (`lattice_weights`): invalid probes keep their place with weight 0, points up
-   to `Blend.extrapolate` cells beyond the box extrapolate the boundary cell, and corners within
-   `Blend.moved_corners` of a cell of their slots are taken where they are (`moved_weights`).
+   grid it was laid out on (metadata ``layout_grid``) takes trilinear weights over the eight probes of
+   q's cell of that grid instead (`lattice_weights`): invalid probes keep their place with weight 0,
+   points up to `Blend.extrapolate` cells beyond the box extrapolate the boundary cell, and corners
+   within `Blend.moved_corners` of a cell of their slots are taken where they are (`moved_weights`).
 2. With ``use_depth``, each probe's weight is scaled by its visibility of q, a Chebyshev test on the
    probe's octahedral depth moments in the direction from the probe to q (as in DDGI), filtered
    bilinearly over the tile with its edges folded (`depth_moments`): r = |q − x_k|, (μ, μ2) the
@@ -45,16 +45,20 @@ from lightprobes.volume import FLAG_RELOCATED, FLAG_VALID, NO_NEIGHBOUR, Volume
 #: Variance floor of the Chebyshev test, relative to the squared extent of the volume: keeps a probe
 #: whose depth texel saw a flat wall at a single distance from flipping between 0 and 1.
 VARIANCE_FLOOR = 1e-6
-#: A cell tet moved by `Blend.moved_corners` keeps its own weights only while its signed volume is at
-#: least this share of its slot tet's: a flattened tet would turn small moves into large weights.
+#: A lattice cell moved by `Blend.moved_corners` keeps its slots' weights unless the Jacobian of its
+#: trilinear map at the point is at least this share of the slot cell's volume: a cell the moves fold
+#: or flatten would turn small moves into large weights.
 MOVED_MIN_VOLUME = 0.25
+#: Newton steps that invert a moved cell's trilinear map (moves are under a sixth of a cell: the map is
+#: near the identity, and three steps reach float64 rounding; the chunk takes as many).
+MOVED_NEWTON_STEPS = 4
 #: A point is inside the hull when its nearest hull point is this close (relative to the volume's extent).
 INSIDE_DISTANCE = 1e-9
 
 
 @dataclass(frozen=True)
 class Blend:
-    """How the four probes' weights are shaped before the SH blend (docs/interpolation.md §5).
+    """How the probes' weights are shaped before the SH blend (docs/interpolation.md §5).
 
     normal_bias  : the query point moves this × the volume's probe spacing along n before location and
                    visibility (a fragment on a wall is otherwise at the probes' depth and outside the hull)
@@ -64,20 +68,22 @@ class Blend:
     depth_filter : "nearest" texel, or "bilinear" over the octahedral tile (its edges folded)
     chebyshev_power : the Chebyshev bound raised to this power (DDGI: 3)
     crush        : weights below this share are crushed as w³/crush² (0: none)
-    lattice      : for a volume baked on a grid (metadata ``layout_grid``), weights from the layout's
-                   Kuhn lattice (the point clamped into the grid's box) instead of the file's mesh of
-                   relocated probes; invalid probes keep their place with weight 0
+    lattice      : for a volume baked on a grid (metadata ``layout_grid``), trilinear weights over the
+                   eight probes of the point's cell of the layout's grid (the point clamped into the
+                   grid's box) instead of the file's mesh of relocated probes; invalid probes keep their
+                   place with weight 0
     extrapolate  : with `lattice`, a point beyond the grid's box is clamped to this many cells beyond it
                    (not to the box), and its weights extrapolate the boundary cell linearly (they may be
                    negative, and still sum to 1): a wall a fraction of a cell outside the probes gets the
                    field's trend, not the last layer's value
     relocated_weight : with `lattice`, relocated probes' weights are scaled by this (1: kept as they are)
-    moved_corners : with `lattice`, a cell tet's corners within this × the cell's largest edge of their
-                   slots are taken where they are (0: every corner at its slot): the tet's weights are then
-                   the point's barycentric coordinates among the probes' own positions, so a probe that
-                   classification nudged off a surface is read where it was baked, and a linear field
-                   stays exact; a corner moved farther (out of a solid) keeps its slot, and a tet the
-                   moves would flatten below `MOVED_MIN_VOLUME` of its slot's keeps the slots' weights
+    moved_corners : with `lattice`, a cell's corners within this × the cell's largest edge of their
+                   slots are taken where they are (0: every corner at its slot): the weights are then
+                   the trilinear weights of the point in the cell spanned by the probes' own positions
+                   (the map inverted by Newton's method), so a probe that classification nudged off a
+                   surface is read where it was baked, and a linear field stays exact; a corner moved
+                   farther (out of a solid) keeps its slot, and a cell the moves would fold or flatten
+                   (under `MOVED_MIN_VOLUME`) keeps the slots' weights
     normal_extrapolate : α > 0 blends a second tap at twice the bias, q2 = p + 2 · normal_bias · s · n,
                    and returns (1 + α) c(q) − α c(q2): the field extrapolated linearly from q back
                    towards the surface (α = 1 reaches p itself, ½ a quarter spacing off it), as the
@@ -121,9 +127,10 @@ class Sample:
 
     irradiance : float64 (M, 3) linear RGB
     sh         : float64 (M, 9, 3) interpolated radiance SH (intensity applied)
-    tet        : int64 (M,) the tet (or lower-dimensional simplex) used
-    probes     : int64 (M, 4) the probe of each weight (a lower-dimensional simplex repeats one)
-    weights    : float64 (M, 4) the final weights, ≥ 0, summing to 1
+    tet        : int64 (M,) the tet (or lower-dimensional simplex) of the file's mesh at the point
+    probes     : int64 (M, K) the probe of each weight: K = 4, the tet's (a lower-dimensional simplex
+                 repeats one), or K = 8, the lattice cell's corners (x fastest, then y, then z)
+    weights    : float64 (M, K) the final weights, summing to 1 (≥ 0 but where the lattice extrapolates)
     inside     : bool (M,) the point is in the probes' hull (elsewhere it took the nearest hull
                  point's weights); for a flat volume: on the triangulated region of the plane
     """
@@ -142,7 +149,9 @@ class Sample:
 #: and, where the volume names the grid it was laid out on, that grid's lattice with half a cell of
 #: extrapolation and a second tap at twice the bias extrapolated half-way back to the surface (Cornell
 #: 10³: 14.6% → 8.1%; Sponza 1.5 m 16.5% → 15.0%); a volume that names no grid takes the file's mesh,
-#: one tap (the second made the mesh's holes over relocated probes worse). On either path bands 1 and 2
+#: one tap (the second made the mesh's holes over relocated probes worse). The lattice is trilinear over a
+#: cell's eight probes: against its Kuhn tets, better on every grid of the three scenes (Cornell 10³
+#: 6.5% → 6.2%, atrium 1.5 m 19.1% → 16.1%, Sponza 3 m 27.6% → 20.7%). On either path bands 1 and 2
 #: are scaled by 0.95 (Cornell 10³ 8.1% → 6.5%, better on every grid of the three scenes). DDGI's
 #: backface weight, cubed bound and crush measured no better. On the lattice, corners within 0.15 of a
 #: cell of their slots (classification's nudges off a surface, twice its clearance of 0.05 and up to three
@@ -205,33 +214,70 @@ def layout_grid_metadata(layout) -> dict[str, str]:
     return {"layout_grid": json.dumps(spec)}
 
 
+#: The eight corners of a lattice cell, in the order of `lattice_weights` (x fastest, then y, then z).
+CELL_CORNERS = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], np.int64)
+
+
+def _cell_factors(f: np.ndarray):
+    """Per corner and axis of a cell, at cell coordinates f (M, 3): the trilinear factors at the
+    cell's nearest point c = clip(f, 0, 1) (M, 8, 3), their signs (8, 3) and f − c (M, 3)."""
+    c = np.clip(f, 0.0, 1.0)
+    factors = np.where(CELL_CORNERS[None, :, :] == 1, c[:, None, :], 1.0 - c[:, None, :])
+    return factors, np.where(CELL_CORNERS == 1, 1.0, -1.0), f - c
+
+
+def _others(a: int) -> tuple[int, int]:
+    return tuple(b for b in range(3) if b != a)
+
+
+def cell_weights(f: np.ndarray) -> np.ndarray:
+    """Weights (M, 8) over `CELL_CORNERS` at cell coordinates f (M, 3), summing to 1: trilinear inside
+    the cell; beyond it, the trilinear weights at the cell's nearest point carried on linearly along
+    their gradient (a linear extrapolation: a product of three extrapolating factors would amplify
+    the probes' noise up to 4× in a corner half a cell out, this 2.6×)."""
+    factors, sign, d = _cell_factors(f)
+    w = factors.prod(axis=2)
+    for a in range(3):
+        b, c = _others(a)
+        w = w + d[:, a:a + 1] * sign[None, :, a] * factors[..., b] * factors[..., c]
+    return w
+
+
+def _cell_map_jacobian(f: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """d x / d f (M, 3, 3) of the map f ↦ Σ_k cell_weights(f)_k x_k of cells with corners (M, 8, 3)."""
+    factors, sign, d = _cell_factors(f)
+    grad = np.empty(factors.shape)
+    for a in range(3):
+        b, c = _others(a)
+        grad[..., a] = sign[:, a] * factors[..., b] * factors[..., c]
+        # along an axis where f is inside the cell, the extrapolation along the others also moves
+        cross = sign[:, a] * (d[:, b:b + 1] * sign[:, b] * factors[..., c] + d[:, c:c + 1] * sign[:, c] * factors[..., b])
+        grad[..., a] += np.where(d[:, a:a + 1] == 0.0, cross, 0.0)
+    return np.einsum("mkj,mka->mja", corners, grad)
+
+
 def lattice_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.ndarray, reach: float = 0.0):
-    """Probes int64 (M, 4) and barycentric weights float64 (M, 4) of points (M, 3) in the grid's Kuhn
-    lattice (docs/interpolation.md §2: each cell split into 6 tets around its (0,0,0)–(1,1,1) diagonal),
-    the points clamped into the grid's box. With f the point's coordinates in its cell and a, b, c the
-    axes by decreasing f, the tet is v, v+e_a, v+e_a+e_b, v+(1,1,1) with weights
-    (1 − f_a, f_a − f_b, f_b − f_c, f_c)."""
+    """Probes int64 (M, 8) and weights float64 (M, 8) of points (M, 3) in the grid's cells
+    (docs/interpolation.md §5), the points clamped to `reach` cells beyond the grid's box: with f the
+    point's coordinates in its cell, corner (i, j, k) of `CELL_CORNERS` weighs
+    (i ? f_x : 1 − f_x)(j ? f_y : 1 − f_y)(k ? f_z : 1 − f_z) inside the box, and `cell_weights`
+    extrapolates them linearly beyond it."""
     lo, hi, res = grid
     t = np.clip((points - lo) / (hi - lo) * res, -reach, res + reach)
     cell = np.clip(np.floor(t), 0, res - 1).astype(np.int64)
-    f = t - cell
-    order = np.argsort(-f, axis=1, kind="stable")
-    fs = np.take_along_axis(f, order, axis=1)
-    weights = np.stack([1.0 - fs[:, 0], fs[:, 0] - fs[:, 1], fs[:, 1] - fs[:, 2], fs[:, 2]], axis=1)
-    corner = np.zeros((len(points), 4, 3), np.int64)
-    corner[:, 1:] = np.cumsum(np.eye(3, dtype=np.int64)[order], axis=1)
-    ijk = cell[:, None, :] + corner
+    ijk = cell[:, None, :] + CELL_CORNERS[None]
     probes = ijk[..., 0] + (res[0] + 1) * (ijk[..., 1] + (res[1] + 1) * ijk[..., 2])
-    return probes, weights
+    return probes, cell_weights(t - cell)
 
 
 def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np.ndarray, probes: np.ndarray,
                   weights: np.ndarray, reach: float) -> np.ndarray:
-    """Weights float64 (M, 4) of the lattice tets of `lattice_weights` (probes, weights) with their
+    """Weights float64 (M, 8) of the lattice cells of `lattice_weights` (probes, weights) with their
     corners within `reach` × the cell's largest edge of their slots taken where they are (positions
-    (N, 3)): the clamped point's barycentric coordinates in that tet. Rows whose corners all sit at their
-    slots (to float32 rounding), or whose tet the moves flatten or flip (under `MOVED_MIN_VOLUME` of the
-    slot tet's signed volume), keep their weights."""
+    (N, 3)): the `cell_weights` of the clamped point in the cell those corners span, its map inverted
+    by `MOVED_NEWTON_STEPS` Newton steps from the slots' coordinates. Rows whose corners all
+    sit at their slots (to float32 rounding), or whose moved cell is folded or flattened at the point
+    (its Jacobian under `MOVED_MIN_VOLUME` of the slot cell's volume), keep their weights."""
     lo, hi, res = grid
     cell = (hi - lo) / res
     nx, ny = res[0] + 1, res[1] + 1
@@ -245,12 +291,15 @@ def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np
         return weights
     s, x = slots[rows], np.where(near[rows, :, None], positions[probes[rows]], slots[rows])
     target = np.einsum("mk,mkj->mj", weights[rows], s)  # the point as `lattice_weights` clamped it
-    edges = np.swapaxes(x[:, 1:] - x[:, :1], 1, 2)  # columns x_k − x_0
-    ok = np.linalg.det(edges) / np.linalg.det(np.swapaxes(s[:, 1:] - s[:, :1], 1, 2)) >= MOVED_MIN_VOLUME
+    f = (target - s[:, 0]) / cell
+    for _ in range(MOVED_NEWTON_STEPS):
+        residual = np.einsum("mk,mkj->mj", cell_weights(f), x) - target
+        jacobian = _cell_map_jacobian(f, x)
+        ok = np.linalg.det(jacobian) >= MOVED_MIN_VOLUME * np.prod(cell)
+        f[ok] -= np.linalg.solve(jacobian[ok], residual[ok][..., None])[..., 0]
+    ok = np.linalg.det(_cell_map_jacobian(f, x)) >= MOVED_MIN_VOLUME * np.prod(cell)
     out = weights.copy()
-    if ok.any():
-        b = np.linalg.solve(edges[ok], (target[ok] - x[ok, 0])[..., None])[..., 0]
-        out[rows[ok]] = np.concatenate([1.0 - b.sum(axis=1, keepdims=True), b], axis=1)
+    out[rows[ok]] = cell_weights(f[ok])
     return out
 
 
@@ -312,7 +361,7 @@ def depth_moments(depth: np.ndarray, probes: np.ndarray, directions: np.ndarray,
 
 
 def visibility(volume: Volume, probes: np.ndarray, points: np.ndarray, blend: Blend | None = None) -> np.ndarray:
-    """Chebyshev visibility float64 (M, 4) of points (M, 3) from probes (M, 4) (module docstring, step 2)."""
+    """Chebyshev visibility float64 (M, K) of points (M, 3) from probes (M, K) (module docstring, step 2)."""
     blend = Blend.plain() if blend is None else blend
     pos = np.asarray(volume.probe_positions, dtype=np.float64)
     depth = np.asarray(volume.probe_depth)
@@ -400,7 +449,6 @@ def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray,
     # float32 positions far from the origin: allow their own rounding too
     slack = INSIDE_DISTANCE * extent + _float32_rounding(pos)
     inside = np.linalg.norm(nearest - q, axis=1) <= slack
-    shaping = np.ones_like(weights)
     valid = np.ones_like(weights)
     if grid is not None:
         probes, weights = lattice_weights(grid, q, blend.extrapolate)
@@ -408,6 +456,7 @@ def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray,
             weights = moved_weights(grid, pos, probes, weights, blend.moved_corners)
         flags = np.asarray(volume.probe_flags)[probes]
         valid = ((flags & FLAG_VALID) != 0) * np.where((flags & FLAG_RELOCATED) != 0, blend.relocated_weight, 1.0)
+    shaping = np.ones_like(weights)
     if blend.backface:
         to_probe = pos[probes] - p[:, None, :]
         dist = np.linalg.norm(to_probe, axis=-1)

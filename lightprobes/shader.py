@@ -16,6 +16,8 @@ one must be made to the other (tests/test_shader_browser.py holds them together)
 | lpv_closest_in_tet      | tetmesh.closest_in_simplices             |
 | lpv_walk                | lightprobes.lookup.walk                  |
 | lpv_locate_by_walk      | lightprobes.lookup.locate_by_walk        |
+| lpv_cell_weight         | lightprobes.sampler.cell_weights         |
+| lpv_cell_map            | lightprobes.sampler._cell_map_jacobian   |
 | lpv_lattice_weights     | lightprobes.sampler.lattice_weights      |
 | lpv_moved_weights       | lightprobes.sampler.moved_weights        |
 | lpv_probe_valid         | probe_flags & FLAG_VALID (textures: w)   |
@@ -36,7 +38,14 @@ import math
 import numpy as np
 
 from lightprobes.lookup import WALK_STEPS
-from lightprobes.sampler import DEFAULT_BLEND, MOVED_MIN_VOLUME, VARIANCE_FLOOR, layout_grid, volume_spacing
+from lightprobes.sampler import (
+    DEFAULT_BLEND,
+    MOVED_MIN_VOLUME,
+    MOVED_NEWTON_STEPS,
+    VARIANCE_FLOOR,
+    layout_grid,
+    volume_spacing,
+)
 from lightprobes.sh import A_HAT, LUMINANCE, Y00, Y1, Y2_ABS, Y20, Y22
 from lightprobes.textures import MAX_WIDTH, PROBE_DATA_TEXELS, PROBES_PER_ROW, row_layout
 from lightprobes.volume import Volume
@@ -117,6 +126,7 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         # the reach in scene units: `moved_corners` × the grid cell's largest edge
         "lpv_moved_reach": _f(DEFAULT_BLEND.moved_corners * float(np.max((ghi - glo) / gres)) if grid is not None else 0.0),
         "lpv_moved_min_volume": _f(MOVED_MIN_VOLUME),
+        "lpv_moved_newton_steps": str(MOVED_NEWTON_STEPS),
         "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
         # below 0: no limit (`Blend`'s inf, which a GLSL literal cannot spell)
         "lpv_max_darkening": _f(DEFAULT_BLEND.max_darkening if math.isfinite(DEFAULT_BLEND.max_darkening) else -1.0),
@@ -132,7 +142,7 @@ _CONST_TYPES = {
     "lpv_variance_floor": "float", "lpv_use_depth": "bool", "lpv_walk_steps": "int",
     "lpv_inside_tolerance": "float", "lpv_normal_bias": "float", "lpv_has_grid": "bool",
     "lpv_grid_min": "vec3", "lpv_grid_size": "vec3", "lpv_grid_res": "ivec3", "lpv_grid_reach": "float",
-    "lpv_moved_reach": "float", "lpv_moved_min_volume": "float",
+    "lpv_moved_reach": "float", "lpv_moved_min_volume": "float", "lpv_moved_newton_steps": "int",
     "lpv_normal_extrapolate": "float", "lpv_max_darkening": "float", "lpv_luminance": "vec3",
     "lpv_directional_gain": "float",
 }
@@ -281,29 +291,55 @@ int lpv_grid_index(ivec3 c) {{
     return c.x + (lpv_grid_res.x + 1) * (c.y + (lpv_grid_res.y + 1) * c.z);
 }}
 
-ivec3 lpv_axis(int a) {{
-    return ivec3(a == 0 ? 1 : 0, a == 1 ? 1 : 0, a == 2 ? 1 : 0);
+// Weight of a cell's corner (0 or 1 an axis) at cell coordinates f: trilinear inside the cell, carried
+// on linearly beyond it from the cell's nearest point (sampler.cell_weights).
+float lpv_cell_weight(ivec3 corner, vec3 f) {{
+    vec3 c = clamp(f, 0.0, 1.0);
+    vec3 d = f - c;
+    vec3 g = mix(1.0 - c, c, vec3(corner));
+    vec3 s = 2.0 * vec3(corner) - 1.0;
+    return g.x * g.y * g.z + d.x * s.x * g.y * g.z + d.y * g.x * s.y * g.z + d.z * g.x * g.y * s.z;
 }}
 
-// Probes and weights of p in the layout grid's Kuhn lattice (docs/interpolation.md 2 and 5): p's cell
-// (p clamped to the box, or up to lpv_grid_reach cells beyond it, which extrapolates), the axes a, b, c
-// by decreasing coordinate f in the cell (ties in axis order, as a stable sort), the tet v, v+e_a,
-// v+e_a+e_b, v+(1,1,1), weights (1 - f_a, f_a - f_b, f_b - f_c, f_c) (sampler.lattice_weights).
-void lpv_lattice_weights(vec3 p, out ivec4 probes, out vec4 weights) {{
+// The map f -> sum_k lpv_cell_weight(corner k, f) x[k] of a cell with corners x, and its Jacobian
+// d x / d f (sampler._cell_map_jacobian).
+vec3 lpv_cell_map(const in vec3 x[8], vec3 f, out mat3 jacobian) {{
+    vec3 c = clamp(f, 0.0, 1.0);
+    vec3 d = f - c;
+    vec3 inside = vec3(equal(d, vec3(0.0)));
+    vec3 point = vec3(0.0);
+    jacobian = mat3(0.0);
+    for (int k = 0; k < 8; ++k) {{
+        ivec3 corner = ivec3(k & 1, (k >> 1) & 1, k >> 2);
+        vec3 g = mix(1.0 - c, c, vec3(corner));
+        vec3 s = 2.0 * vec3(corner) - 1.0;
+        vec3 grad = vec3(s.x * g.y * g.z, g.x * s.y * g.z, g.x * g.y * s.z);
+        // along an axis where f is inside the cell, the extrapolation along the others also moves
+        grad += inside * s * vec3(d.y * s.y * g.z + d.z * g.y * s.z, d.x * s.x * g.z + d.z * g.x * s.z,
+                                  d.x * s.x * g.y + d.y * g.x * s.y);
+        point += lpv_cell_weight(corner, f) * x[k];
+        jacobian[0] += grad.x * x[k];
+        jacobian[1] += grad.y * x[k];
+        jacobian[2] += grad.z * x[k];
+    }}
+    return point;
+}}
+
+// Probes and weights of p over the eight corners of its cell of the layout grid (docs/interpolation.md
+// 5): trilinear, p clamped to the box, or up to lpv_grid_reach cells beyond it, which extrapolates
+// linearly; corner k is (k & 1, (k >> 1) & 1, k >> 2) of the cell, f p's coordinates in it
+// (sampler.lattice_weights).
+void lpv_lattice_weights(vec3 p, out int probes[8], out float weights[8], out vec3 f) {{
     vec3 res = vec3(lpv_grid_res);
     vec3 t = clamp((p - lpv_grid_min) / lpv_grid_size * res, vec3(-lpv_grid_reach), res + lpv_grid_reach);
     vec3 cell = clamp(floor(t), vec3(0.0), res - 1.0);
-    vec3 f = t - cell;
-    int a = 0, b = 1, c = 2;
-    float fa = f.x, fb = f.y, fc = f.z;
-    if (fb > fa) {{ int i = a; a = b; b = i; float g = fa; fa = fb; fb = g; }}
-    if (fc > fb) {{ int i = b; b = c; c = i; float g = fb; fb = fc; fc = g; }}
-    if (fb > fa) {{ int i = a; a = b; b = i; float g = fa; fa = fb; fb = g; }}
+    f = t - cell;
     ivec3 v = ivec3(cell);
-    ivec3 va = v + lpv_axis(a);
-    probes = ivec4(lpv_grid_index(v), lpv_grid_index(va), lpv_grid_index(va + lpv_axis(b)),
-                   lpv_grid_index(v + ivec3(1)));
-    weights = vec4(1.0 - fa, fa - fb, fb - fc, fc);
+    for (int k = 0; k < 8; ++k) {{
+        ivec3 corner = ivec3(k & 1, (k >> 1) & 1, k >> 2);
+        probes[k] = lpv_grid_index(v + corner);
+        weights[k] = lpv_cell_weight(corner, f);
+    }}
 }}
 
 // World position of a grid probe's slot (its layout position).
@@ -313,22 +349,29 @@ vec3 lpv_grid_slot(int probe) {{
     return lpv_grid_min + vec3(c) * lpv_grid_size / vec3(lpv_grid_res);
 }}
 
-// The lattice tet's corners within lpv_moved_reach of their slots taken where they are: the clamped
-// point's barycentric weights among them, unless the moves flatten the tet below lpv_moved_min_volume
-// of its slot tet (sampler.moved_weights).
-void lpv_moved_weights(ivec4 probes, inout vec4 w) {{
-    vec3 s0 = lpv_grid_slot(probes.x), s1 = lpv_grid_slot(probes.y);
-    vec3 s2 = lpv_grid_slot(probes.z), s3 = lpv_grid_slot(probes.w);
-    vec3 x0 = lpv_probe_position(probes.x), x1 = lpv_probe_position(probes.y);
-    vec3 x2 = lpv_probe_position(probes.z), x3 = lpv_probe_position(probes.w);
-    x0 = distance(x0, s0) <= lpv_moved_reach ? x0 : s0;
-    x1 = distance(x1, s1) <= lpv_moved_reach ? x1 : s1;
-    x2 = distance(x2, s2) <= lpv_moved_reach ? x2 : s2;
-    x3 = distance(x3, s3) <= lpv_moved_reach ? x3 : s3;
-    float slot_volume = dot(s1 - s0, cross(s2 - s0, s3 - s0));
-    float volume = dot(x1 - x0, cross(x2 - x0, x3 - x0));
-    if (volume / slot_volume >= lpv_moved_min_volume) {{
-        w = lpv_barycentric(w.x * s0 + w.y * s1 + w.z * s2 + w.w * s3, x0, x1, x2, x3);
+// The lattice cell's corners within lpv_moved_reach of their slots taken where they are: the weights
+// of the clamped point (f in the slot cell) in the cell they span, its map inverted
+// by lpv_moved_newton_steps Newton steps, unless the moved cell's Jacobian there is under
+// lpv_moved_min_volume of the slot cell's volume (sampler.moved_weights).
+void lpv_moved_weights(const in int probes[8], vec3 f, inout float w[8]) {{
+    vec3 size = lpv_grid_size / vec3(lpv_grid_res);
+    float min_det = lpv_moved_min_volume * size.x * size.y * size.z;
+    vec3 x[8];
+    for (int k = 0; k < 8; ++k) {{
+        vec3 slot = lpv_grid_slot(probes[k]);
+        vec3 at = lpv_probe_position(probes[k]);
+        x[k] = distance(at, slot) <= lpv_moved_reach ? at : slot;
+    }}
+    vec3 target = lpv_grid_slot(probes[0]) + f * size;
+    vec3 g = f;
+    mat3 jacobian;
+    for (int i = 0; i < lpv_moved_newton_steps; ++i) {{
+        vec3 residual = lpv_cell_map(x, g, jacobian) - target;
+        if (determinant(jacobian) >= min_det) g -= inverse(jacobian) * residual;
+    }}
+    lpv_cell_map(x, g, jacobian);
+    if (determinant(jacobian) >= min_det) {{
+        for (int k = 0; k < 8; ++k) w[k] = lpv_cell_weight(ivec3(k & 1, (k >> 1) & 1, k >> 2), g);
     }}
 }}
 
@@ -398,39 +441,48 @@ vec3 lpv_sh_irradiance(const in vec3 c[9], vec3 n) {{
          + {C4} * c[8] * (n.x * n.x - n.y * n.y);
 }}
 
-// The blended radiance SH at the biased point q: weights from the grid's lattice or the walk, shaped
-// by visibility and renormalised, the four probes' SH blended (sampler._blend_at).
+// The blended radiance SH at the biased point q: weights from the grid's lattice (eight probes) or the
+// walk (four), shaped by visibility and renormalised, the probes' SH blended (sampler._blend_at).
 void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
-    ivec4 probes;
-    vec4 w;
-    vec4 valid = vec4(1.0);
+    int probes[8];
+    float w[8];
+    float valid[8];
+    int count = 8;
     if (lpv_has_grid) {{
-        lpv_lattice_weights(q, probes, w);
-        if (lpv_moved_reach > 0.0) lpv_moved_weights(probes, w);
-        valid = vec4(lpv_probe_valid(probes.x), lpv_probe_valid(probes.y), lpv_probe_valid(probes.z),
-                     lpv_probe_valid(probes.w));
+        vec3 f;
+        lpv_lattice_weights(q, probes, w, f);
+        if (lpv_moved_reach > 0.0) lpv_moved_weights(probes, f, w);
+        for (int k = 0; k < 8; ++k) valid[k] = lpv_probe_valid(probes[k]);
     }} else {{
         lpv_Location loc = lpv_locate_by_walk(q);
-        probes = ivec4(texelFetch(lpv_t_mesh_vertices, lpv_mesh_texel(loc.tet), 0));
-        w = loc.weights;
-    }}
-    vec4 shaping = vec4(1.0);
-    if (lpv_use_depth) {{
-        shaping = vec4(lpv_visibility(probes.x, q), lpv_visibility(probes.y, q),
-                       lpv_visibility(probes.z, q), lpv_visibility(probes.w, q));
+        ivec4 tet = ivec4(texelFetch(lpv_t_mesh_vertices, lpv_mesh_texel(loc.tet), 0));
+        count = 4;
+        for (int k = 0; k < 8; ++k) {{
+            probes[k] = k < 4 ? tet[k] : tet.x;
+            w[k] = k < 4 ? loc.weights[k] : 0.0;
+            valid[k] = 1.0;
+        }}
     }}
     // The positive weights are scaled by their shaping and renormalised to what the negative ones (an
     // extrapolation's far layer) leave; if every one is shaped to 0, the plain weights are kept.
-    vec4 wv = w * valid;
-    vec4 negative = min(wv, vec4(0.0));
-    vec4 positive = max(wv, vec4(0.0)) * shaping;
-    float total = positive.x + positive.y + positive.z + positive.w;
-    if (total > 0.0) {{
-        w = negative + positive * ((1.0 - (negative.x + negative.y + negative.z + negative.w)) / total);
+    float negative[8];
+    float positive[8];
+    float negative_sum = 0.0, total = 0.0;
+    for (int k = 0; k < count; ++k) {{
+        float wv = w[k] * valid[k];
+        float shaping = lpv_use_depth && wv > 0.0 ? lpv_visibility(probes[k], q) : 1.0;
+        negative[k] = min(wv, 0.0);
+        positive[k] = max(wv, 0.0) * shaping;
+        negative_sum += negative[k];
+        total += positive[k];
     }}
-    for (int i = 0; i < 9; ++i) {{
-        c[i] = w.x * lpv_probe_sh(probes.x, i) + w.y * lpv_probe_sh(probes.y, i)
-             + w.z * lpv_probe_sh(probes.z, i) + w.w * lpv_probe_sh(probes.w, i);
+    if (total > 0.0) {{
+        for (int k = 0; k < count; ++k) w[k] = negative[k] + positive[k] * ((1.0 - negative_sum) / total);
+    }}
+    for (int i = 0; i < 9; ++i) c[i] = vec3(0.0);
+    for (int k = 0; k < count; ++k) {{
+        if (w[k] == 0.0) continue;
+        for (int i = 0; i < 9; ++i) c[i] += w[k] * lpv_probe_sh(probes[k], i);
     }}
 }}
 

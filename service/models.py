@@ -284,8 +284,12 @@ class SampleRequest(Input):
 
 class SampleResult(Output):
     irradiance: list[tuple[float, float, float]]
-    tet: list[int] = Field(description="the tetrahedron each point was blended in (the nearest one outside the hull)")
-    weights: list[tuple[float, float, float, float]]
+    tet: list[int] = Field(description="the tetrahedron of the volume's mesh at each (biased) point (the nearest one "
+                                   "outside the hull)")
+    probes: list[list[int]] = Field(description="the probes each point was blended from: its tet's four, or, on a "
+                                                "volume that names its layout grid, the eight corners of its lattice "
+                                                "cell (x fastest, then y, then z)")
+    weights: list[list[float]] = Field(description="the final weight of each of `probes`, summing to 1")
 
 
 class BakeReport(Output):

@@ -65,7 +65,8 @@ def test_bake_without_url_writes_a_volume_that_inspect_and_sample_read(tmp_path,
     sampled = probebake("sample", "out.lpv", "0", "0.5", "0", "--normal", "1", "0", "0", "--json", cwd=tmp_path)
     assert sampled.returncode == 0, sampled.stderr
     answer = json.loads(sampled.stdout)
-    assert set(answer) == {"irradiance", "tet", "weights"}
+    assert set(answer) == {"irradiance", "tet", "probes", "weights"}
+    assert sorted(answer["probes"]) == list(range(8))  # a whole grid: its lattice cell's eight corners
     np.testing.assert_allclose(answer["irradiance"], np.pi, rtol=0.05)
     assert answer["tet"] >= 0 and sum(answer["weights"]) == pytest.approx(1.0)
 

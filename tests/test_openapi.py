@@ -136,6 +136,8 @@ def test_a_generated_client_drives_upload_bake_report_and_sample(generated_clien
         # a uniform sky of radiance 1 gives irradiance pi for every normal (DESIGN §2)
         np.testing.assert_allclose(sampled.irradiance, np.pi, rtol=0.05)
         assert len(sampled.tet) == 2 and all(abs(sum(w) - 1) < 1e-6 for w in sampled.weights)
+        # a whole-grid bake names its grid: each point blends its lattice cell's eight corners
+        assert [sorted(p) for p in sampled.probes] == [list(range(8))] * 2 and all(len(w) == 8 for w in sampled.weights)
 
     # the generated client checks nothing about tokens: the service does
     with api.AuthenticatedClient(base_url=service.url, token="wrong") as stranger:

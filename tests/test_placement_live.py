@@ -87,16 +87,19 @@ def test_the_cli_bakes_with_auto_and_a_probe_budget(service, tmp_path):
     assert misuse.returncode == 2 and "--max-probes" in misuse.stderr
 
 
-LIGHTING = {"max_probes": 300, "target_error": 0.001}  # insertions beat the 300-probe grid here
+LIGHTING = {"max_probes": 300, "target_error": 0.001}
+#: A probe placed by hand: with one, placement tries no whole grid (a 300-probe grid on its lattice
+#: beats the insertions on this box), so the layout below is the insertions'.
+HAND = [[0.0, 1.0, 0.0]]
 
 
 def test_a_layout_placed_by_lighting_reports_its_error_and_matches_the_engine(service):
     with Client(service.url) as client:
         scene = client.upload_scene(CORNELL)
-        layout = client.create_layout(auto={**LIGHTING, "seed": 2}, scene=scene)
-        again = client.create_layout(auto={**LIGHTING, "seed": 2}, scene=scene)
-    local = place(load_scene_file(CORNELL), params_from_spec({**LIGHTING, "seed": 2}))
-    assert layout.id == again.id and layout.probe_count == again.probe_count == len(local.positions)
+        layout = client.create_layout(auto={**LIGHTING, "seed": 2}, points=HAND, scene=scene)
+        again = client.create_layout(auto={**LIGHTING, "seed": 2}, points=HAND, scene=scene)
+    local = place(load_scene_file(CORNELL), params_from_spec({**LIGHTING, "seed": 2}), np.array(HAND))
+    assert layout.id == again.id and layout.probe_count == again.probe_count == len(local.positions) + len(HAND)
     report = layout.placement
     assert report == local.lighting and report["inserted"] > 0
     assert report["error_after"] < report["error_before"] and len(report["passes"]) >= 2

@@ -244,13 +244,37 @@ def _grid_volume_with_layout(valid=None):
     return volume
 
 
-def test_lattice_weights_equal_the_kuhn_mesh_of_a_pure_grid():
-    volume = _grid_volume_with_layout()
+def trilinear_sh(positions):
+    """SH whose every coefficient is a trilinear function of the probe position: 1 + xyz + 2xy − z."""
+    x, y, z = np.asarray(positions, np.float64).T
+    base = 1.0 + x * y * z + 2.0 * x * y - z
+    return base[:, None, None] * np.arange(1, 28).reshape(9, 3)[None]
+
+
+def test_the_lattice_is_trilinear_in_a_cell_and_the_mesh_of_a_pure_grid_is_not():
+    pos = GRID.positions
+    volume = make_volume(pos, trilinear_sh(pos), grid_shape=GRID.grid_shape)
+    volume.metadata["layout_grid"] = json.dumps(GRID_SPEC)
     pts = np.random.default_rng(4).random((300, 3)) * [2, 1, 1]
     normals = np.tile(UP, (300, 1))
-    mesh_sample = sample(volume, pts, normals, use_depth=False, blend=Blend.plain())
     lattice_sample = sample(volume, pts, normals, use_depth=False, blend=Blend(lattice=True))
-    np.testing.assert_allclose(lattice_sample.sh, mesh_sample.sh, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(lattice_sample.sh, trilinear_sh(pts), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(lattice_sample.weights.sum(1), 1.0)
+    assert lattice_sample.weights.shape == (300, 8) and np.all(lattice_sample.weights >= 0)
+    # the grid's tets (its Kuhn split) reproduce only the linear part: off by the cross terms inside a cell
+    mesh_sample = sample(volume, pts, normals, use_depth=False, blend=Blend.plain())
+    assert np.abs(mesh_sample.sh - trilinear_sh(pts)).max() > 1.0
+
+
+def test_lattice_weights_are_the_eight_corners_of_the_cell_with_trilinear_weights():
+    grid = (np.zeros(3), np.array([2.0, 1.0, 1.0]), np.array([4, 2, 2]))
+    probes, weights = lattice_weights(grid, np.array([[0.6, 0.3, 0.9]]))  # cell (1, 0, 1), f (0.2, 0.6, 0.8)
+    corners = GRID.positions[probes[0]]
+    np.testing.assert_allclose(corners.min(0), [0.5, 0.0, 0.5])
+    np.testing.assert_allclose(corners.max(0), [1.0, 0.5, 1.0])
+    f = np.array([0.2, 0.6, 0.8])
+    expected = [np.prod(np.where((c - corners.min(0)) > 0, f, 1.0 - f)) for c in corners]
+    np.testing.assert_allclose(weights[0], expected, rtol=1e-12)
 
 
 def test_lattice_extrapolation_continues_a_linear_field_beyond_the_box():
@@ -302,6 +326,25 @@ def test_the_lattice_reads_a_probe_nudged_off_its_slot_where_it_is_and_stays_exa
     assert DEFAULT_BLEND.moved_corners == 0.15
 
 
+def test_beyond_the_box_the_lattice_extrapolates_linearly_and_reads_a_nudged_corner_exactly():
+    # the box's corner probe (index 0) nudged a tenth of a cell; points up to half a cell beyond the box
+    # along all three axes, where the extrapolation and the moved corner's Newton inverse meet
+    volume = _nudged_grid_volume([0.03, 0.02, -0.04], index=0)
+    pts = np.random.default_rng(15).uniform(-0.25, 0.1, (100, 3))
+    normals = np.tile(UP, (len(pts), 1))
+    got = sample(volume, pts, normals, use_depth=False, blend=replace(Blend(lattice=True, extrapolate=0.5),
+                                                                      moved_corners=0.15))
+    np.testing.assert_allclose(got.sh, linear_sh(pts), rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(got.weights.sum(1), 1.0)
+    # half a cell out along every axis: the nearest corner's value carried on along the cell's three
+    # edges, weights (2.5, −½, −½, −½), not the product of three extrapolations (1.5³ = 3.375 and
+    # seven more), whose squares sum to 15.6 against 7: the probes' noise grows 4× there, not 2.6×
+    grid = (np.zeros(3), np.array([2.0, 1.0, 1.0]), np.array([4, 2, 2]))
+    probes, weights = lattice_weights(grid, np.array([[-0.25, -0.25, -0.25]]), reach=0.5)
+    np.testing.assert_allclose(np.sort(weights[0]), [-0.5, -0.5, -0.5, 0, 0, 0, 0, 2.5], atol=1e-12)
+    assert probes[0][np.argmax(weights[0])] == 0
+
+
 def test_a_probe_moved_farther_than_the_reach_keeps_its_slot_in_the_lattice():
     volume = _nudged_grid_volume([0.2, 0.1, 0.0])  # 0.45 of a cell: out of a solid, not a nudge
     pts = GRID.positions[7] + np.random.default_rng(10).uniform(-0.3, 0.3, (50, 3))
@@ -311,17 +354,19 @@ def test_a_probe_moved_farther_than_the_reach_keeps_its_slot_in_the_lattice():
     np.testing.assert_array_equal(a.weights, b.weights)
 
 
-def test_moved_corners_leave_a_tet_they_would_flatten_on_its_slot_weights():
+def test_moved_corners_leave_a_cell_they_would_fold_on_its_slot_weights():
     grid = (np.zeros(3), np.array([2.0, 1.0, 1.0]), np.array([4, 2, 2]))
     pos = GRID.positions.copy()
-    pts = np.array([[0.6, 0.3, 0.2]])
+    pts = np.array([[0.6, 0.1, 0.1]])  # near corner 0 of cell (1, 0, 0)
     probes, weights = lattice_weights(grid, pts)
-    a, b = probes[0, 0], probes[0, 3]
-    pos[a] = pos[a] + 0.8 * (pos[b] - pos[a])  # toward its last corner: a fifth of its volume is left
+    a, b = probes[0, 0], probes[0, 7]
+    pos[a] = pos[a] + 0.9 * (pos[b] - pos[a])  # corner 0 pushed most of the way to the opposite one
     out = moved_weights(grid, pos, probes, weights, reach=2.0)
     np.testing.assert_array_equal(out, weights)
     pos[a] = GRID.positions[a] + [0.01, 0.0, 0.0]  # a small move is taken
-    assert not np.array_equal(moved_weights(grid, pos, probes, weights, reach=2.0), weights)
+    small = moved_weights(grid, pos, probes, weights, reach=2.0)
+    assert not np.array_equal(small, weights)
+    np.testing.assert_allclose(small[0] @ pos[probes[0]], pts[0], atol=1e-12)  # the point itself
 
 
 def test_a_volume_without_layout_grid_samples_as_its_mesh_with_one_tap_even_with_the_lattice_asked_for():

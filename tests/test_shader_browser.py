@@ -426,5 +426,9 @@ def test_chunk_matches_the_sampler_on_a_volume_that_names_its_grid(page):
     unlimited = sample(volume, points.astype(np.float64), normals.astype(np.float64),
                        blend=replace(DEFAULT_BLEND, max_darkening=float("inf"))).irradiance
     assert np.mean(np.abs(unlimited - cpu).max(axis=1) > 0.01 * np.abs(cpu).max(axis=1)) > 0.03
+    # and the nudged probe, read where it is (Newton's inverse of its cell's trilinear map), matters
+    slots = sample(volume, points.astype(np.float64), normals.astype(np.float64),
+                   blend=replace(DEFAULT_BLEND, moved_corners=0.0)).irradiance
+    assert np.mean(np.abs(slots - cpu).max(axis=1) > 0.001 * np.abs(cpu).max(axis=1)) > 0.02
     for stage in ("fragment", "vertex"):
         assert_close(evaluate_chunk(page, "grid-naming", points, normals, stage), cpu)

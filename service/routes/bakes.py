@@ -267,6 +267,7 @@ async def sample_volume(body: SampleRequest, bake: OwnedBake, service: ServiceDe
     points = np.asarray(body.points, dtype=np.float64)
     result = await run_in_threadpool(sample, volume, points, normals / lengths[:, None])
     return SampleResult(irradiance=np.asarray(result.irradiance, dtype=np.float64).tolist(), tet=np.asarray(result.tet).astype(int).tolist(),
+                        probes=np.asarray(result.probes).astype(int).tolist(),
                         weights=np.asarray(result.weights, dtype=np.float64).tolist())
 
 
