@@ -20,7 +20,7 @@ one must be made to the other (tests/test_shader_browser.py holds them together)
 | lpv_cell_map            | lightprobes.sampler._cell_map_jacobian   |
 | lpv_lattice_weights     | lightprobes.sampler.lattice_weights      |
 | lpv_moved_weights       | lightprobes.sampler.moved_weights        |
-| lpv_probe_valid         | probe_flags & FLAG_VALID (textures: w)   |
+| lpv_probe_texel         | positions, probe_flags & FLAG_VALID (w)  |
 | lpv_oct_encode          | lightprobes.octahedral.encode            |
 | lpv_fold                | lightprobes.sampler._fold                |
 | lpv_depth_moments       | lightprobes.sampler.depth_moments        |
@@ -283,8 +283,9 @@ lpv_Location lpv_locate_by_walk(vec3 p) {{
 }}
 
 // A probe's validity, 1 or 0: the w of its position texel (probe_flags bit 0).
-float lpv_probe_valid(int probe) {{
-    return texelFetch(lpv_t_probe_positions, ivec2(probe % lpv_probe_width, probe / lpv_probe_width), 0).w;
+// A probe's texel of lpv_t_probe_positions: its position, and in w 1 where it is valid, else 0.
+vec4 lpv_probe_texel(int probe) {{
+    return texelFetch(lpv_t_probe_positions, ivec2(probe % lpv_probe_width, probe / lpv_probe_width), 0);
 }}
 
 int lpv_grid_index(ivec3 c) {{
@@ -353,14 +354,13 @@ vec3 lpv_grid_slot(int probe) {{
 // of the clamped point (f in the slot cell) in the cell they span, its map inverted
 // by lpv_moved_newton_steps Newton steps, unless the moved cell's Jacobian there is under
 // lpv_moved_min_volume of the slot cell's volume (sampler.moved_weights).
-void lpv_moved_weights(const in int probes[8], vec3 f, inout float w[8]) {{
+void lpv_moved_weights(const in int probes[8], const in vec4 texels[8], vec3 f, inout float w[8]) {{
     vec3 size = lpv_grid_size / vec3(lpv_grid_res);
     float min_det = lpv_moved_min_volume * size.x * size.y * size.z;
     vec3 x[8];
     for (int k = 0; k < 8; ++k) {{
         vec3 slot = lpv_grid_slot(probes[k]);
-        vec3 at = lpv_probe_position(probes[k]);
-        x[k] = distance(at, slot) <= lpv_moved_reach ? at : slot;
+        x[k] = distance(texels[k].xyz, slot) <= lpv_moved_reach ? texels[k].xyz : slot;
     }}
     vec3 target = lpv_grid_slot(probes[0]) + f * size;
     vec3 g = f;
@@ -414,8 +414,8 @@ vec2 lpv_depth_moments(int probe, vec3 d) {{
 // Chebyshev visibility of p from a probe through its filtered depth moments towards p, as DDGI
 // (Majercik et al. 2019, 'Dynamic Diffuse Global Illumination with Ray-Traced Irradiance Fields')
 // (sampler.visibility).
-float lpv_visibility(int probe, vec3 p) {{
-    vec3 delta = p - lpv_probe_position(probe);
+float lpv_visibility(int probe, vec3 position, vec3 p) {{
+    vec3 delta = p - position;
     float r = length(delta);
     if (r == 0.0) return 1.0;  // a point at the probe sees it
     vec2 moments = lpv_depth_moments(probe, delta);
@@ -447,12 +447,16 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
     int probes[8];
     float w[8];
     float valid[8];
+    vec4 texels[8];  // each probe's position texel, read once: its position and, in w, its validity
     int count = 8;
     if (lpv_has_grid) {{
         vec3 f;
         lpv_lattice_weights(q, probes, w, f);
-        if (lpv_moved_reach > 0.0) lpv_moved_weights(probes, f, w);
-        for (int k = 0; k < 8; ++k) valid[k] = lpv_probe_valid(probes[k]);
+        for (int k = 0; k < 8; ++k) {{
+            texels[k] = lpv_probe_texel(probes[k]);
+            valid[k] = texels[k].w;
+        }}
+        if (lpv_moved_reach > 0.0) lpv_moved_weights(probes, texels, f, w);
     }} else {{
         lpv_Location loc = lpv_locate_by_walk(q);
         ivec4 tet = ivec4(texelFetch(lpv_t_mesh_vertices, lpv_mesh_texel(loc.tet), 0));
@@ -461,6 +465,7 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
             probes[k] = k < 4 ? tet[k] : tet.x;
             w[k] = k < 4 ? loc.weights[k] : 0.0;
             valid[k] = 1.0;
+            texels[k] = k < 4 ? lpv_probe_texel(probes[k]) : vec4(0.0);
         }}
     }}
     // The positive weights are scaled by their shaping and renormalised to what the negative ones (an
@@ -470,7 +475,7 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
     float negative_sum = 0.0, total = 0.0;
     for (int k = 0; k < count; ++k) {{
         float wv = w[k] * valid[k];
-        float shaping = lpv_use_depth && wv > 0.0 ? lpv_visibility(probes[k], q) : 1.0;
+        float shaping = lpv_use_depth && wv > 0.0 ? lpv_visibility(probes[k], texels[k].xyz, q) : 1.0;
         negative[k] = min(wv, 0.0);
         positive[k] = max(wv, 0.0) * shaping;
         negative_sum += negative[k];
