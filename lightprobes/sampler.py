@@ -18,7 +18,7 @@ why each step is there; `Blend` names the steps, `DEFAULT_BLEND` is what `sample
    moments, σ² = max(μ2 − μ², VARIANCE_FLOOR·s²) with s the volume's extent; v_k = 1 if r ≤ μ else
    σ² / (σ² + (r − μ)²). Optional DDGI shaping: a backface weight, a power, a crush. The positive
    weights are scaled and renormalised to what the negative ones leave (w_k·v_k / Σ w_j·v_j without
-   extrapolation), or kept plain where every probe is hidden or the probe is at q.
+   extrapolation); where no positive weight is left, the valid probes' plain weights renormalised.
 3. SH: c(p) = Σ_k w_k c_k (radiance SH, (9, 3)); E(p, n) = max(0, intensity · Σ_i Â_i c_i(p) Y_i(n)).
 4. With `Blend.normal_extrapolate` α (the default's ½, on a volume that names its grid), steps 1–3
    run again at q2 = p + 2 · normal_bias · s · n and c = (1 + α) c(q) − α c(q2): the field carried
@@ -50,7 +50,8 @@ VARIANCE_FLOOR = 1e-6
 #: or flatten would turn small moves into large weights.
 MOVED_MIN_VOLUME = 0.25
 #: Newton steps that invert a moved cell's trilinear map (moves are under a sixth of a cell: the map is
-#: near the identity, and three steps reach float64 rounding; the chunk takes as many).
+#: near the identity, and four steps reach float64 rounding; the chunk takes as many). A step whose
+#: Jacobian fails the `MOVED_MIN_VOLUME` test is not taken, and such a row keeps its slots' weights.
 MOVED_NEWTON_STEPS = 4
 #: A point is inside the hull when its nearest hull point is this close (relative to the volume's extent).
 INSIDE_DISTANCE = 1e-9
@@ -244,7 +245,9 @@ def cell_weights(f: np.ndarray) -> np.ndarray:
 
 
 def _cell_map_jacobian(f: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """d x / d f (M, 3, 3) of the map f ↦ Σ_k cell_weights(f)_k x_k of cells with corners (M, 8, 3)."""
+    """d x / d f (M, 3, 3) of the map f ↦ Σ_k cell_weights(f)_k x_k of cells with corners (M, 8, 3)
+    (where f_a is exactly 0 or 1 and f is beyond the cell along another axis, the map has a kink: this
+    is its derivative from inside the cell)."""
     factors, sign, d = _cell_factors(f)
     grad = np.empty(factors.shape)
     for a in range(3):
@@ -474,6 +477,12 @@ def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray,
     positive = np.where(w > 0.0, w * shaping, 0.0)
     total = positive.sum(axis=1, keepdims=True)
     scale = (1.0 - negative.sum(axis=1, keepdims=True)) / np.where(total > 0.0, total, 1.0)
-    weights = np.where(total > 0.0, negative + positive * scale, weights)
+    # Where no positive weight is left (every probe hidden, or an extrapolation whose only positive
+    # weights fall on invalid probes), the valid probes' plain weights: their positive parts, or failing
+    # those their sizes, renormalised; an invalid probe never gets weight, and no valid probe, no light.
+    plain = np.where(w > 0.0, w, 0.0)
+    plain = np.where(plain.sum(axis=1, keepdims=True) > 0.0, plain, np.abs(w))
+    size = plain.sum(axis=1, keepdims=True)
+    weights = np.where(total > 0.0, negative + positive * scale, plain / np.where(size > 0.0, size, 1.0))
     sh = np.einsum("mk,mkic->mic", weights, np.asarray(volume.probe_sh, dtype=np.float64)[probes])
     return tet, probes, weights, inside, sh

@@ -282,7 +282,6 @@ lpv_Location lpv_locate_by_walk(vec3 p) {{
     return lpv_walk(clamp(p, lpv_lookup_min, lpv_lookup_max));
 }}
 
-// A probe's validity, 1 or 0: the w of its position texel (probe_flags bit 0).
 // A probe's texel of lpv_t_probe_positions: its position, and in w 1 where it is valid, else 0.
 vec4 lpv_probe_texel(int probe) {{
     return texelFetch(lpv_t_probe_positions, ivec2(probe % lpv_probe_width, probe / lpv_probe_width), 0);
@@ -461,15 +460,21 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
         lpv_Location loc = lpv_locate_by_walk(q);
         ivec4 tet = ivec4(texelFetch(lpv_t_mesh_vertices, lpv_mesh_texel(loc.tet), 0));
         count = 4;
-        for (int k = 0; k < 8; ++k) {{
-            probes[k] = k < 4 ? tet[k] : tet.x;
-            w[k] = k < 4 ? loc.weights[k] : 0.0;
+        for (int k = 0; k < 4; ++k) {{
+            probes[k] = tet[k];
+            w[k] = loc.weights[k];
             valid[k] = 1.0;
-            texels[k] = k < 4 ? lpv_probe_texel(probes[k]) : vec4(0.0);
+            texels[k] = lpv_probe_texel(probes[k]);
+        }}
+        for (int k = 4; k < 8; ++k) {{  // unused: every array is written before it is read
+            probes[k] = tet.x;
+            w[k] = 0.0;
+            valid[k] = 0.0;
+            texels[k] = vec4(0.0);
         }}
     }}
     // The positive weights are scaled by their shaping and renormalised to what the negative ones (an
-    // extrapolation's far layer) leave; if every one is shaped to 0, the plain weights are kept.
+    // extrapolation's far layer) leave.
     float negative[8];
     float positive[8];
     float negative_sum = 0.0, total = 0.0;
@@ -483,6 +488,18 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
     }}
     if (total > 0.0) {{
         for (int k = 0; k < count; ++k) w[k] = negative[k] + positive[k] * ((1.0 - negative_sum) / total);
+    }} else {{
+        // no positive weight left: the valid probes' plain weights, their positive parts or else their
+        // sizes, renormalised (an invalid probe never gets weight; no valid probe, no light)
+        float plain = 0.0, size = 0.0;
+        for (int k = 0; k < count; ++k) {{
+            plain += max(w[k] * valid[k], 0.0);
+            size += abs(w[k] * valid[k]);
+        }}
+        for (int k = 0; k < count; ++k) {{
+            float wv = w[k] * valid[k];
+            w[k] = plain > 0.0 ? max(wv, 0.0) / plain : (size > 0.0 ? abs(wv) / size : 0.0);
+        }}
     }}
     for (int i = 0; i < 9; ++i) c[i] = vec3(0.0);
     for (int k = 0; k < count; ++k) {{

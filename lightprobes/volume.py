@@ -149,7 +149,8 @@ class Volume:
         return self.probe_error
 
     def sample(self, points, normals, use_depth: bool = True, intensity: float = 1.0):
-        """`lightprobes.sampler.sample` on this volume: irradiance (M, 3), tet (M,), weights (M, 4)."""
+        """`lightprobes.sampler.sample` on this volume: irradiance (M, 3), tet (M,), probes and weights
+        (M, 4), or (M, 8) where the volume names its layout grid."""
         from lightprobes.sampler import sample
 
         return sample(self, points, normals, use_depth=use_depth, intensity=intensity)

@@ -289,7 +289,8 @@ class SampleResult(Output):
     probes: list[list[int]] = Field(description="the probes each point was blended from: its tet's four, or, on a "
                                                 "volume that names its layout grid, the eight corners of its lattice "
                                                 "cell (x fastest, then y, then z)")
-    weights: list[list[float]] = Field(description="the final weight of each of `probes`, summing to 1")
+    weights: list[list[float]] = Field(description="the final weight of each of `probes`, summing to 1 (some "
+                                                   "negative where a lattice extrapolates beyond its grid)")
 
 
 class BakeReport(Output):

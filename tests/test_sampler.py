@@ -345,6 +345,41 @@ def test_beyond_the_box_the_lattice_extrapolates_linearly_and_reads_a_nudged_cor
     assert probes[0][np.argmax(weights[0])] == 0
 
 
+def test_an_extrapolation_whose_positive_weight_falls_on_an_invalid_probe_reads_its_valid_neighbours():
+    # a uniform field, the box's corner probe invalid (stored as zeros), a point half a cell beyond that
+    # corner: the lattice gives the invalid corner 2.5 and its three valid neighbours −½ each
+    valid = np.ones(GRID.probe_count, bool)
+    valid[0] = False
+    sh = np.zeros((GRID.probe_count, 9, 3))
+    sh[:, 0, :] = 1.0
+    sh[~valid] = 0.0
+    volume = make_volume(GRID.positions, sh, valid=valid)
+    volume.metadata["layout_grid"] = json.dumps(GRID_SPEC)
+    got = sample(volume, np.array([[-0.25, -0.25, -0.25]]), UP, use_depth=False,
+                 blend=Blend(lattice=True, extrapolate=0.5))
+    np.testing.assert_allclose(got.sh[0, 0], 1.0, rtol=1e-12)  # not −1.5: the invalid probe's zeros
+    assert got.weights[0][got.probes[0] == 0].item() == 0.0
+    np.testing.assert_allclose(np.sort(got.weights[0])[-3:], 1.0 / 3.0)
+
+
+def test_the_moved_cells_jacobian_is_the_derivative_of_its_map_inside_and_beyond_the_cell():
+    from lightprobes.sampler import CELL_CORNERS, _cell_map_jacobian, cell_weights
+
+    rng = np.random.default_rng(16)
+    f = rng.uniform(-0.5, 1.5, (500, 3))
+    f = f[np.all(np.abs(f - np.round(f)) > 1e-3, axis=1)]  # off the faces, where the map has kinks
+    corners = CELL_CORNERS[None] + rng.normal(0.0, 0.1, (len(f), 8, 3))
+    jacobian = _cell_map_jacobian(f, corners)
+    step = 1e-6
+    for a in range(3):
+        e = np.zeros(3)
+        e[a] = step
+        moved = (np.einsum("mk,mkj->mj", cell_weights(f + e), corners)
+                 - np.einsum("mk,mkj->mj", cell_weights(f - e), corners)) / (2 * step)
+        np.testing.assert_allclose(jacobian[:, :, a], moved, atol=1e-7)
+    assert np.mean(np.any((f < 0) | (f > 1), axis=1)) > 0.5  # most rows extrapolate
+
+
 def test_a_probe_moved_farther_than_the_reach_keeps_its_slot_in_the_lattice():
     volume = _nudged_grid_volume([0.2, 0.1, 0.0])  # 0.45 of a cell: out of a solid, not a nudge
     pts = GRID.positions[7] + np.random.default_rng(10).uniform(-0.3, 0.3, (50, 3))

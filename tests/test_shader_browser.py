@@ -432,3 +432,23 @@ def test_chunk_matches_the_sampler_on_a_volume_that_names_its_grid(page):
     assert np.mean(np.abs(slots - cpu).max(axis=1) > 0.001 * np.abs(cpu).max(axis=1)) > 0.02
     for stage in ("fragment", "vertex"):
         assert_close(evaluate_chunk(page, "grid-naming", points, normals, stage), cpu)
+
+
+def test_chunk_reads_the_valid_neighbours_where_an_extrapolation_weighs_only_an_invalid_corner(page):
+    from lightprobes.sampler import sample
+
+    volume = grid_naming_volume()
+    corner = 0  # the box's (min, min, min) corner, invalid here
+    volume.probe_flags[corner] = 0
+    volume.probe_sh[corner] = 0.0
+    volume.probe_depth[corner] = 0.0
+    serve_volume(page, "invalid-corner", volume)
+    rng = np.random.default_rng(23)
+    # beyond that corner along all three axes (a cell is 1 unit; the default reaches half a cell out),
+    # normals pointing away from the box so both taps stay out there
+    points = (np.array([-1.0, 0.0, -1.0]) - rng.uniform(0.3, 0.6, (64, 3))).astype(np.float32)
+    normals = np.tile(np.float32([-0.577, -0.577, -0.577]), (64, 1))
+    got = sample(volume, points.astype(np.float64), normals.astype(np.float64))
+    assert np.all(np.asarray(got.weights)[np.asarray(got.probes) == corner] == 0.0)
+    assert np.all(got.irradiance.max(axis=1) > 0.0)  # the valid neighbours' light, not the clamp of a negative
+    assert_close(evaluate_chunk(page, "invalid-corner", points, normals, "fragment"), got.irradiance)
