@@ -84,6 +84,16 @@ def test_probe_outside_a_room_sees_the_back_of_its_walls():
     assert result.counts["inside"] == 1
 
 
+def test_probe_just_beyond_a_rooms_edge_sees_only_back_faces_and_moves_into_the_room():
+    # outside both the wall x = 0 and the floor y = 0: a quarter of its rays meet their backs and the
+    # rest leave into the void, under the inside share, but nothing is seen from the front
+    tracer = room_with_block()
+    result = classify_probes(tracer, np.array([[-0.01, -0.01, 5.0]]), spacing=np.array([1.0]))
+    assert result.counts["inside"] == 1
+    assert result.flags[0] == FLAG_VALID | FLAG_RELOCATED
+    assert np.all(result.positions[0, :2] >= 0.1 - 1e-6)  # twice the clearance off wall and floor
+
+
 def _slab_column(slab_bottom, probe_y):
     """A ground slab (a closed box, top at y = 0) and a column of probes 1 apart, the lowest in it."""
     tracer = Tracer(*box([-5.0, slab_bottom, -5.0], [5.0, 0.0, 5.0]))

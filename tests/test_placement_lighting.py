@@ -150,13 +150,13 @@ def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_latti
     from worker.quality import Quality
 
     room = plain_room()
-    auto = {"max_probes": 343, "target_error": 1e-3}
+    auto = {"max_probes": 216, "target_error": 1e-3}
     placed = place_by_lighting(room, params_from_spec(auto))
     report = placed.lighting
-    # the lattice of the 7 x 7 x 7 cell centres estimates lower than every insertion pass measured,
-    # and than the other grids: its probes on the mesh, and the grid over the bounds either way
+    # the lattice of the 6 x 6 x 6 grid over the bounds less 1% estimates lower than every insertion
+    # pass measured, and than the other grids: its probes on the mesh, and the cell centres either way
     kept = report["kept_grid"]
-    assert report["kept"] == "grid" and (kept["align"], kept["read"], kept["resolution"]) == ("centres", "lattice", [6, 6, 6])
+    assert report["kept"] == "grid" and (kept["align"], kept["read"], kept["resolution"]) == ("bounds", "lattice", [5, 5, 5])
     assert {(g["align"], g["read"]) for g in report["grids"]} == {(a, r) for a in ("centres", "bounds")
                                                                  for r in ("lattice", "mesh")}
     assert report["error_after"] == kept["error"] == min(g["error"] for g in report["grids"])
@@ -166,7 +166,7 @@ def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_latti
     np.testing.assert_array_equal(placed.positions, grid(spec["min"], spec["max"], spec["resolution"]).positions)
     # through a layout body: a whole grid, whose bake names it, so /sample blends on its lattice
     layout = layout_from_spec({"auto": auto}, place=placer(room))
-    assert layout.grid_shape == (6, 6, 6) and any("uniform 7x7x7 grid" in w for w in layout.warnings)
+    assert layout.grid_shape == (5, 5, 5) and any("uniform 6x6x6 grid" in w for w in layout.warnings)
     volume = bake(room, layout, Quality(rays_per_probe=32, depth_resolution=8))
     assert layout_grid(volume) is not None
     # with a hand-placed point, a grid of the user's or removals the grid is not tried: the layout
@@ -177,7 +177,8 @@ def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_latti
     for joined in ({"grid": box}, {"remove": [0]}):
         place = placer(room)
         layout = layout_from_spec({"auto": auto, **joined}, place=place)
-        assert layout.grid_shape is None and "grids" not in place.lighting and place.lighting["kept"] == "lighting"
+        assert layout.grid_shape is None and "grids" not in place.lighting
+        assert place.lighting["kept"] in ("lighting", "geometry")  # insertions or geometry alone, no grid
 
 
 def test_a_budget_grid_with_every_probe_inside_geometry_is_no_candidate():

@@ -2,7 +2,9 @@
 
 Each probe casts the same fixed set of spherical Fibonacci rays. A ray that first meets a face from its
 back (dot(direction, face normal) > 0) counts as a back-face hit; a probe whose share of back-face hits
-is above `inside_share` is inside geometry. Sidedness of materials is ignored here on purpose: it
+is above `inside_share` is inside geometry, and so is one that hits faces only from behind (outside a
+room's shell, e.g. just beyond the edge where its wall meets its floor, most rays leave into the void and
+the share stays low). Sidedness of materials is ignored here on purpose: it
 shapes light transport, not topology, and OBJ carries none (its loader marks every material double
 sided) — the authored winding of closed meshes is outward in every format we load, so the winding is
 what tells inside from outside.
@@ -251,7 +253,10 @@ def _trace_chunk(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside
     normal = normal.reshape(n, k, 3)
     facing = np.einsum("nkj,kj->nk", normal, directions)
     back = np.isfinite(t) & (facing > 0.0)
-    inside = back.mean(axis=1) > inside_share
+    # geometry seen only from behind is a shell seen from outside: a probe beyond a room's edge,
+    # where most rays leave into the void, has a back-face share under any threshold
+    front = np.isfinite(t) & (facing < 0.0)
+    inside = (back.mean(axis=1) > inside_share) | (back.any(axis=1) & ~front.any(axis=1))
 
     rows = np.arange(n)
     t_front = np.where(facing < 0.0, t, np.inf)
