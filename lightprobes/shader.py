@@ -314,10 +314,10 @@ vec3 lpv_cell_map(const in vec3 x[8], vec3 f, out mat3 jacobian) {{
         vec3 g = mix(1.0 - c, c, vec3(corner));
         vec3 s = 2.0 * vec3(corner) - 1.0;
         vec3 grad = vec3(s.x * g.y * g.z, g.x * s.y * g.z, g.x * g.y * s.z);
+        point += (g.x * g.y * g.z + dot(d, grad)) * x[k];  // lpv_cell_weight, from the factors at hand
         // along an axis where f is inside the cell, the extrapolation along the others also moves
         grad += inside * s * vec3(d.y * s.y * g.z + d.z * g.y * s.z, d.x * s.x * g.z + d.z * g.x * s.z,
                                   d.x * s.x * g.y + d.y * g.x * s.y);
-        point += lpv_cell_weight(corner, f) * x[k];
         jacobian[0] += grad.x * x[k];
         jacobian[1] += grad.y * x[k];
         jacobian[2] += grad.z * x[k];
@@ -357,10 +357,13 @@ void lpv_moved_weights(const in int probes[8], const in vec4 texels[8], vec3 f, 
     vec3 size = lpv_grid_size / vec3(lpv_grid_res);
     float min_det = lpv_moved_min_volume * size.x * size.y * size.z;
     vec3 x[8];
+    bool moved = false;
     for (int k = 0; k < 8; ++k) {{
         vec3 slot = lpv_grid_slot(probes[k]);
         x[k] = distance(texels[k].xyz, slot) <= lpv_moved_reach ? texels[k].xyz : slot;
+        moved = moved || x[k] != slot;
     }}
+    if (!moved) return;  // the slot cell itself: its weights are w already, no Newton steps to spend
     vec3 target = lpv_grid_slot(probes[0]) + f * size;
     vec3 g = f;
     mat3 jacobian;

@@ -253,13 +253,12 @@ def _trace_chunk(tracer: Tracer, pos: np.ndarray, directions: np.ndarray, inside
     normal = normal.reshape(n, k, 3)
     facing = np.einsum("nkj,kj->nk", normal, directions)
     back = np.isfinite(t) & (facing > 0.0)
+    t_front = np.where(facing < 0.0, t, np.inf)
     # geometry seen only from behind is a shell seen from outside: a probe beyond a room's edge,
     # where most rays leave into the void, has a back-face share under any threshold
-    front = np.isfinite(t) & (facing < 0.0)
-    inside = (back.mean(axis=1) > inside_share) | (back.any(axis=1) & ~front.any(axis=1))
+    inside = (back.mean(axis=1) > inside_share) | (back.any(axis=1) & ~np.isfinite(t_front).any(axis=1))
 
     rows = np.arange(n)
-    t_front = np.where(facing < 0.0, t, np.inf)
     near_front = np.argmin(t_front, axis=1)
     sided = np.any(toward != 0.0, axis=1)
     cosine = toward @ directions.T

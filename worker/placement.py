@@ -812,16 +812,16 @@ class Placer:
         placement = place(self.scene, params, hand_points, self.tracer)
         self.lighting = placement.lighting
         c = placement.counts
-        summary = (f"auto: placed {c['placed']} probes by geometry ({c['generated']} octree corners to level "
-                   f"{c['levels']}, {c.get('relocated', 0)} moved out of geometry, {c.get('inside', 0)} "
-                   f"dropped inside it, {c.get('near_hand_points', 0)} dropped near hand-placed points)")
-        if placement.lighting is not None and "kept_grid" in placement.lighting:
+        octree = (f"{c['generated']} octree corners to level {c['levels']}, {c.get('relocated', 0)} moved out of "
+                  f"geometry, {c.get('inside', 0)} dropped inside it, {c.get('near_hand_points', 0)} dropped near "
+                  f"hand-placed points")
+        if placement.lighting is None:
+            summary = f"auto: placed {c['placed']} probes by geometry ({octree})"
+        elif "kept_grid" in placement.lighting:
             summary = f"auto: placed {c['placed']} probes as {describe_grid(placement.lighting['kept_grid'])}"
-        elif placement.lighting is not None:
-            summary = (f"auto: placed {c['placed']} probes, {c['placed'] - c['inserted']} by geometry "
-                       f"({c['generated']} octree corners to level {c['levels']}, {c.get('relocated', 0)} moved out "
-                       f"of geometry, {c.get('inside', 0)} dropped inside it, {c.get('near_hand_points', 0)} "
-                       f"dropped near hand-placed points) and {c['inserted']} by lighting error")
+        else:
+            summary = (f"auto: placed {c['placed']} probes, {c['placed'] - c['inserted']} by geometry ({octree}) "
+                       f"and {c['inserted']} by lighting error")
         return placement.positions, [summary, *placement.warnings], placement.grid
 
 
