@@ -141,7 +141,8 @@ class TextureInfo(_Resource):
 
 class SampleResult(_Resource):
     """Irradiance per point (RGB), the tet of the volume's mesh there, and the probes it was blended from
-    with their weights: the tet's four, or on a volume that names its layout grid the lattice cell's eight."""
+    with their weights: the tet's four, or on a volume that names its layout grid the lattice cell's eight
+    (then, on a refined grid, its half cell's added probes that weigh)."""
 
     irradiance: list[tuple[float, float, float]]
     tet: list[int] = Field(default_factory=list)

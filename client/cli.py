@@ -494,16 +494,16 @@ def _vec(values: list[float] | None) -> str:
 def _sample(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from lightprobes.sampler import sample
+    from lightprobes.sampler import blended_probes, sample
 
     if not any(args.normal):
         raise UsageError("--normal", "must not be the zero vector")
     volume = _load(args.file)
     result = sample(volume, np.array([args.point], dtype=np.float64), np.array([args.normal], dtype=np.float64))
+    probes, weights = blended_probes(result)
     out = {"irradiance": [float(v) for v in np.asarray(result.irradiance)[0]],
            "tet": int(np.asarray(result.tet)[0]),
-           "probes": [int(k) for k in np.asarray(result.probes)[0]],
-           "weights": [float(w) for w in np.asarray(result.weights)[0]]}
+           "probes": probes[0], "weights": weights[0]}
     if args.json:
         print(json.dumps(out))
     else:

@@ -59,6 +59,8 @@ class Layout:
                  removed (the mesh then splits cells explicitly instead of running Delaunay), else None
     grid_min, grid_max : float64 (3,) of that grid, else None
     warnings   : human-readable notes (merged duplicates, ...)
+    grid_refined : cells of that grid split in two along each axis (`refine`), as linear cell
+                 indices (x fastest), ascending; their new probes follow the grid's
     """
 
     positions: np.ndarray
@@ -66,6 +68,7 @@ class Layout:
     grid_min: np.ndarray | None = None
     grid_max: np.ndarray | None = None
     warnings: list[str] = field(default_factory=list)
+    grid_refined: tuple[int, ...] = ()
 
     @property
     def probe_count(self) -> int:
@@ -221,8 +224,43 @@ def combine(*layouts: Layout, remove: Sequence[int] = (), max_probes: int = MAX_
     pure = len(layouts) == 1 and layouts[0].is_grid and len(kept) == n and not dropped
     if pure:
         only = layouts[0]
-        return Layout(positions, only.grid_shape, only.grid_min, only.grid_max, warnings)
+        return Layout(positions, only.grid_shape, only.grid_min, only.grid_max, warnings, only.grid_refined)
     return Layout(merged, warnings=warnings)
+
+
+def refined_nodes(shape, cells) -> np.ndarray:
+    """bool (2nz+1, 2ny+1, 2nx+1) over the lattice of a grid of `shape` cells split once along each
+    axis: the nodes a refinement of `cells` (linear cell indices, x fastest) adds. A node is added when
+    it is not a grid probe and lies on a split cell (inside it, or on its faces or edges); every other
+    node of the fine lattice is the grid's trilinear value there (docs/refined-lattice.md)."""
+    nx, ny, nz = (int(c) for c in shape)
+    split = np.zeros((nz, ny, nx), bool)
+    split.ravel()[np.asarray(cells, np.int64)] = True
+    touched = np.zeros((2 * nz + 1, 2 * ny + 1, 2 * nx + 1), bool)
+    for dz in (0, 1, 2):
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                touched[dz:dz + 2 * nz:2, dy:dy + 2 * ny:2, dx:dx + 2 * nx:2] |= split
+    touched[::2, ::2, ::2] = False
+    return touched
+
+
+def refine(layout: Layout, cells: Sequence[int]) -> Layout:
+    """A whole-grid layout with `cells` (linear cell indices, x fastest) split in two along each axis:
+    the grid's probes, then the nodes `refined_nodes` adds, in the fine lattice's order (x fastest)."""
+    if not layout.is_grid or layout.grid_refined:
+        raise LayoutError("grid", "only a whole grid, not yet refined, can be refined")
+    shape = np.asarray(layout.grid_shape, np.int64)
+    ids = np.unique(np.asarray(list(cells), np.int64))
+    if len(ids) and (ids[0] < 0 or ids[-1] >= np.prod(shape)):
+        raise LayoutError("refined", f"cell indices must lie in [0, {int(np.prod(shape))})")
+    added = refined_nodes(shape, ids)
+    z, y, x = np.nonzero(added)
+    step = (layout.grid_max - layout.grid_min) / (2 * shape)
+    fine = layout.grid_min + np.stack([x, y, z], axis=1) * step
+    positions = np.concatenate([layout.positions, fine], axis=0)
+    return Layout(positions, layout.grid_shape, layout.grid_min, layout.grid_max, list(layout.warnings),
+                  tuple(int(i) for i in ids))
 
 
 def float32_collision(positions: np.ndarray) -> tuple[int, int] | None:
@@ -280,6 +318,13 @@ def _merge_duplicates(positions: np.ndarray) -> tuple[np.ndarray, list[tuple[int
     return positions[~drop], [(int(j), int(i)) for j, i in zip(later, earlier, strict=True)]
 
 
+def placed_grid(spec: dict, max_probes: int = MAX_PROBES) -> Layout:
+    """The whole grid a placement returned: `grid`'s min, max and resolution, with the cells it names
+    in ``refined`` split (`refine`)."""
+    part = grid(spec["min"], spec["max"], spec["resolution"], max_probes=max_probes)
+    return refine(part, spec["refined"]) if spec.get("refined") else part
+
+
 def layout_from_spec(spec: dict, max_probes: int = MAX_PROBES, place=None) -> Layout:
     """A Layout from the HTTP body ``{grid: {min, max, resolution | spacing}, auto, scene, points, remove}``.
 
@@ -320,8 +365,7 @@ def layout_from_spec(spec: dict, max_probes: int = MAX_PROBES, place=None) -> La
         if len(generated):
             _check_count(len(generated), max_probes, "auto.max_probes")
             if whole and whole[0] is not None:
-                part = grid(whole[0]["min"], whole[0]["max"], whole[0]["resolution"], max_probes=max_probes)
-                parts.append(replace(part, warnings=list(notes)))
+                parts.append(replace(placed_grid(whole[0], max_probes), warnings=list(notes)))
             else:
                 parts.append(Layout(np.asarray(generated, np.float64).reshape(-1, 3), warnings=list(notes)))
         elif hand is None and not parts:

@@ -193,7 +193,8 @@ def volume_mesh(volume: Volume) -> TetMesh:
 
 def layout_grid(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(min, max, resolution) of the grid the volume's probes were laid out on (metadata
-    ``layout_grid``, docs/volume-format.md), or None: not a grid, or not the file's first probes."""
+    ``layout_grid``, docs/volume-format.md), or None: not a grid, or not the file's first probes (nor,
+    for a refined grid, its added nodes next)."""
     text = volume.metadata.get("layout_grid")
     if not text:
         return None
@@ -202,7 +203,53 @@ def layout_grid(volume: Volume) -> tuple[np.ndarray, np.ndarray, np.ndarray] | N
     res = np.asarray(spec["resolution"], np.int64)
     if res.shape != (3,) or np.any(res < 1) or np.prod(res + 1) > volume.probe_count or np.any(hi <= lo):
         return None
+    if spec.get("refined") and lattice_nodes(volume) is None:
+        return None
     return lo, hi, res
+
+
+class LatticeNodes:
+    """The fine lattice of a refined grid (docs/refined-lattice.md): `probe` int64 (2nz+1, 2ny+1,
+    2nx+1), the probe at each node (−1 where the node is the grid's trilinear value), and `fine`
+    bool (nz, ny, nx), the cells read on the fine lattice (those with an added node)."""
+
+    def __init__(self, res: np.ndarray, cells: np.ndarray):
+        from lightprobes.layout import refined_nodes
+
+        added = refined_nodes(res, cells)
+        self.probe = np.full(added.shape, -1, np.int64)
+        self.probe[::2, ::2, ::2] = np.arange(int(np.prod(res + 1))).reshape(added[::2, ::2, ::2].shape)
+        self.probe[added] = int(np.prod(res + 1)) + np.arange(int(added.sum()))
+        self.added = int(added.sum())
+        nz, ny, nx = (int(c) for c in res[::-1])
+        fine = np.zeros((nz, ny, nx), bool)
+        for dz in (0, 1, 2):
+            for dy in (0, 1, 2):
+                for dx in (0, 1, 2):
+                    fine |= added[dz:dz + 2 * nz:2, dy:dy + 2 * ny:2, dx:dx + 2 * nx:2]
+        self.fine = fine
+
+
+_NODES: dict[int, tuple[weakref.ref, LatticeNodes | None]] = {}
+
+
+def lattice_nodes(volume: Volume) -> LatticeNodes | None:
+    """The fine lattice of a volume whose ``layout_grid`` names refined cells (cached per Volume),
+    or None: none named, or the file's probes are not the grid's and then its added nodes."""
+    key = id(volume)
+    hit = _NODES.get(key)
+    if hit is not None and hit[0]() is volume:
+        return hit[1]
+    spec = json.loads(volume.metadata.get("layout_grid") or "{}")
+    nodes = None
+    cells = np.asarray(spec.get("refined") or [], np.int64)
+    res = np.asarray(spec.get("resolution", []), np.int64)
+    if len(cells) and res.shape == (3,) and np.all(res >= 1) and cells.min() >= 0 and cells.max() < np.prod(res):
+        nodes = LatticeNodes(res, cells)
+        if int(np.prod(res + 1)) + nodes.added != volume.probe_count:
+            nodes = None
+    _NODES[key] = (weakref.ref(volume, lambda _ref, key=key: _NODES.pop(key, None)), nodes)
+    return nodes
 
 
 def layout_grid_metadata(layout) -> dict[str, str]:
@@ -212,6 +259,8 @@ def layout_grid_metadata(layout) -> dict[str, str]:
         return {}
     spec = {"min": [float(x) for x in layout.grid_min], "max": [float(x) for x in layout.grid_max],
             "resolution": [int(x) for x in layout.grid_shape]}
+    if layout.grid_refined:
+        spec["refined"] = [int(c) for c in layout.grid_refined]
     return {"layout_grid": json.dumps(spec)}
 
 
@@ -283,8 +332,7 @@ def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np
     (its Jacobian under `MOVED_MIN_VOLUME` of the slot cell's volume), keep their weights."""
     lo, hi, res = grid
     cell = (hi - lo) / res
-    nx, ny = res[0] + 1, res[1] + 1
-    slots = lo + np.stack([probes % nx, (probes // nx) % ny, probes // (nx * ny)], axis=-1) * cell
+    slots = _grid_slots(grid, probes)
     moved = np.linalg.norm(positions[probes] - slots, axis=-1)
     near = moved <= reach * cell.max()
     # positions are stored as float32: a probe within their rounding of its slot has not moved
@@ -293,17 +341,81 @@ def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np
     if not len(rows):
         return weights
     s, x = slots[rows], np.where(near[rows, :, None], positions[probes[rows]], slots[rows])
-    target = np.einsum("mk,mkj->mj", weights[rows], s)  # the point as `lattice_weights` clamped it
+    ok, moved = _moved_cell_weights(s, x, weights[rows], cell)
+    out = weights.copy()
+    out[rows[ok]] = moved[ok]
+    return out
+
+
+def _grid_slots(grid, probes: np.ndarray) -> np.ndarray:
+    """The layout positions (..., 3) of grid probes (...,)."""
+    lo, hi, res = grid
+    nx, ny = res[0] + 1, res[1] + 1
+    return lo + np.stack([probes % nx, (probes // nx) % ny, probes // (nx * ny)], axis=-1) * ((hi - lo) / res)
+
+
+def _moved_cell_weights(s: np.ndarray, x: np.ndarray, weights: np.ndarray, cell: np.ndarray):
+    """(ok (M,), weights (M, 8)) of cells whose corners at slots s (M, 8, 3) sit at x: the point
+    Σ weights·s in the cell x spans, its map inverted by Newton's method; ok where it is not folded."""
+    target = np.einsum("mk,mkj->mj", weights, s)  # the point as `lattice_weights` clamped it
     f = (target - s[:, 0]) / cell
+    min_det = MOVED_MIN_VOLUME * np.prod(cell)
     for _ in range(MOVED_NEWTON_STEPS):
         residual = np.einsum("mk,mkj->mj", cell_weights(f), x) - target
         jacobian = _cell_map_jacobian(f, x)
-        ok = np.linalg.det(jacobian) >= MOVED_MIN_VOLUME * np.prod(cell)
+        ok = np.linalg.det(jacobian) >= min_det
         f[ok] -= np.linalg.solve(jacobian[ok], residual[ok][..., None])[..., 0]
-    ok = np.linalg.det(_cell_map_jacobian(f, x)) >= MOVED_MIN_VOLUME * np.prod(cell)
-    out = weights.copy()
-    out[rows[ok]] = cell_weights(f[ok])
-    return out
+    return np.linalg.det(_cell_map_jacobian(f, x)) >= min_det, cell_weights(f)
+
+
+def refined_weights(grid, nodes: LatticeNodes, positions: np.ndarray, points: np.ndarray, probes: np.ndarray,
+                    weights: np.ndarray, reach: float = 0.0, moved_reach: float = 0.0):
+    """Probes int64 (M, 16) and weights float64 (M, 16) of points (M, 3) on a refined grid, from their
+    grid cell's `lattice_weights` (probes, weights (M, 8), moved or not): in a cell read on the fine
+    lattice, the `cell_weights` of the point's half cell, whose corners are grid probes, added probes,
+    or the grid's trilinear value (its weight goes to the cell's eight probes by their trilinear
+    weights there); columns 0-7 are the cell's probes, 8-15 the half cell's added ones (weight 0 where
+    a corner is none). With `moved_reach`, every corner within it of its slot is taken where it is (a
+    node that is the grid's value, where the cell's corners put it) and the map is inverted as
+    `moved_weights` does. Other rows keep their weights, with 0 in columns 8-15."""
+    lo, hi, res = grid
+    out_p = np.concatenate([probes, np.repeat(probes[:, :1], 8, axis=1)], axis=1)
+    out_w = np.concatenate([weights, np.zeros_like(weights)], axis=1)
+    t = np.clip((points - lo) / (hi - lo) * res, -reach, res + reach)
+    cell = np.clip(np.floor(t), 0, res - 1).astype(np.int64)
+    rows = np.flatnonzero(nodes.fine[cell[:, 2], cell[:, 1], cell[:, 0]])
+    if not len(rows):
+        return out_p, out_w
+    c = cell[rows]
+    tf = 2.0 * (t[rows] - c)
+    sub = np.clip(np.floor(tf), 0, 1).astype(np.int64)
+    fw = cell_weights(tf - sub)
+    node = 2 * c[:, None, :] + sub[:, None, :] + CELL_CORNERS[None]
+    u = 0.5 * (node - 2 * c[:, None, :])  # each corner's coordinates in the grid cell: 0, ½ or 1
+    spread = np.where(CELL_CORNERS[None, None] == 1, u[:, :, None, :], 1.0 - u[:, :, None, :]).prod(axis=-1)
+    idx = nodes.probe[node[..., 2], node[..., 1], node[..., 0]]
+    added = (idx >= 0) & ~np.all(node % 2 == 0, axis=-1)
+    if moved_reach > 0:
+        size = (hi - lo) / res
+        reach_units = moved_reach * size.max()
+
+        def where_baked(probe, slot):  # a corner within the reach of its slot is read where it is
+            x = positions[probe]
+            return np.where((np.linalg.norm(x - slot, axis=-1) <= reach_units)[..., None], x, slot)
+
+        cslot = _grid_slots(grid, probes[rows])
+        fslot = lo + node * (0.5 * size)
+        fx = np.einsum("mfc,mcj->mfj", spread, where_baked(probes[rows], cslot))
+        fx = np.where(added[..., None], where_baked(np.where(added, idx, 0), fslot), fx)
+        still = 1e-6 * size.max() + _float32_rounding(positions)
+        moved = np.flatnonzero(np.any(np.linalg.norm(fx - fslot, axis=-1) > still, axis=1))
+        if len(moved):
+            ok, w = _moved_cell_weights(fslot[moved], fx[moved], fw[moved], 0.5 * size)
+            fw[moved[ok]] = w[ok]
+    out_w[rows, :8] = np.einsum("mf,mfc->mc", np.where(added, 0.0, fw), spread)
+    out_w[rows, 8:] = np.where(added, fw, 0.0)
+    out_p[rows, 8:] = np.where(added, idx, probes[rows, :1])
+    return out_p, out_w
 
 
 def _float32_rounding(positions: np.ndarray) -> float:
@@ -314,18 +426,27 @@ def _float32_rounding(positions: np.ndarray) -> float:
 
 def volume_spacing(volume: Volume) -> float:
     """The volume's probe spacing: the median distance of valid probes to their nearest other one
-    (the scale of the normal bias; a shader inlines it as a constant). 1.0 for a lone probe."""
+    (the scale of the normal bias; a shader inlines it as a constant). On a refined grid, half that of
+    the grid's own probes, its fine lattice's, everywhere: a bias that changed between split cells
+    and the others would step at their faces, and the split cells are where the light changes
+    (docs/refined-lattice.md). 1.0 for a lone probe."""
     key = id(volume)
     hit = _SPACINGS.get(key)
     if hit is not None and hit[0]() is volume:
         return hit[1]
     pos = np.asarray(volume.probe_positions, dtype=np.float64)
-    pos = pos[(np.asarray(volume.probe_flags) & FLAG_VALID) != 0]
+    valid = (np.asarray(volume.probe_flags) & FLAG_VALID) != 0
+    grid = layout_grid(volume)
+    refined = grid is not None and lattice_nodes(volume) is not None
+    if refined:
+        valid[int(np.prod(grid[2] + 1)):] = False
+    pos = pos[valid]
     spacing = 1.0
     if len(pos) > 1:
         dist, _ = cKDTree(pos).query(pos, k=2)
         positive = dist[:, 1][dist[:, 1] > 0]
         spacing = float(np.median(positive)) if len(positive) else 1.0
+        spacing *= 0.5 if refined else 1.0
     _SPACINGS[key] = (weakref.ref(volume, lambda _ref, key=key: _SPACINGS.pop(key, None)), spacing)
     return spacing
 
@@ -415,6 +536,15 @@ def sample(volume: Volume, points, normals, use_depth: bool = True, intensity: f
     return Sample(np.maximum(irradiance_paired(sh, n), 0.0), sh, tet, probes, weights, inside)
 
 
+def blended_probes(result: Sample) -> tuple[list[list[int]], list[list[float]]]:
+    """Per point, the probes a `Sample` blended and their weights, as lists: a tet's four or a
+    lattice cell's eight, and on a refined grid also the half cell's added probes that weigh."""
+    probes, weights = np.asarray(result.probes), np.asarray(result.weights, np.float64)
+    keep = (np.arange(probes.shape[1]) < 8)[None, :] | (weights != 0.0)
+    return ([[int(k) for k in row[m]] for row, m in zip(probes, keep, strict=True)],
+            [[float(w) for w in row[m]] for row, m in zip(weights, keep, strict=True)])
+
+
 def _gained(sh: np.ndarray, gain: float) -> np.ndarray:
     """SH (M, 9, 3) with bands 1 and 2 scaled by `gain` (`Blend.directional_gain`)."""
     if gain != 1.0:
@@ -457,6 +587,10 @@ def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray,
         probes, weights = lattice_weights(grid, q, blend.extrapolate)
         if blend.moved_corners > 0:
             weights = moved_weights(grid, pos, probes, weights, blend.moved_corners)
+        nodes = lattice_nodes(volume)
+        if nodes is not None:
+            probes, weights = refined_weights(grid, nodes, pos, q, probes, weights, blend.extrapolate,
+                                              blend.moved_corners)
         flags = np.asarray(volume.probe_flags)[probes]
         valid = ((flags & FLAG_VALID) != 0) * np.where((flags & FLAG_RELOCATED) != 0, blend.relocated_weight, 1.0)
     shaping = np.ones_like(weights)

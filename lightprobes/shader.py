@@ -20,6 +20,9 @@ one must be made to the other (tests/test_shader_browser.py holds them together)
 | lpv_cell_map            | lightprobes.sampler._cell_map_jacobian   |
 | lpv_lattice_weights     | lightprobes.sampler.lattice_weights      |
 | lpv_moved_weights       | lightprobes.sampler.moved_weights        |
+| lpv_moved_cell          | lightprobes.sampler._moved_cell_weights  |
+| lpv_lattice_node        | lightprobes.textures.lattice_node_texels |
+| lpv_refined_weights     | lightprobes.sampler.refined_weights      |
 | lpv_probe_texel         | positions, probe_flags & FLAG_VALID (w)  |
 | lpv_oct_encode          | lightprobes.octahedral.encode            |
 | lpv_fold                | lightprobes.sampler._fold                |
@@ -43,11 +46,13 @@ from lightprobes.sampler import (
     MOVED_MIN_VOLUME,
     MOVED_NEWTON_STEPS,
     VARIANCE_FLOOR,
+    _float32_rounding,
+    lattice_nodes,
     layout_grid,
     volume_spacing,
 )
 from lightprobes.sh import A_HAT, LUMINANCE, Y00, Y1, Y2_ABS, Y20, Y22
-from lightprobes.textures import MAX_WIDTH, PROBE_DATA_TEXELS, PROBES_PER_ROW, row_layout
+from lightprobes.textures import MAX_WIDTH, PROBE_DATA_TEXELS, PROBES_PER_ROW, lattice_node_texels, row_layout
 from lightprobes.volume import Volume
 
 #: Barycentric tolerance of the GPU walk: float32 weights of a point on a shared face come out a few
@@ -108,7 +113,8 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_lookup_size": _vec3(size),
         "lpv_lookup_dims": f"ivec3({dx}, {dy}, {dz})",
         "lpv_mesh_width": str(row_layout(volume.tet_count)[0]),
-        "lpv_probe_width": str(row_layout(volume.probe_count)[0]),
+        "lpv_probe_width": str(row_layout(volume.probe_count + len(lattice_node_texels(volume)))[0]),
+        "lpv_probe_count": str(volume.probe_count),
         "lpv_probe_data_texels": str(PROBE_DATA_TEXELS),
         "lpv_probes_per_row": str(PROBES_PER_ROW),
         "lpv_depth_resolution": str(r),
@@ -119,6 +125,7 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_inside_tolerance": _f(GPU_INSIDE_TOLERANCE),
         "lpv_normal_bias": _f(bias * volume_spacing(volume)) if bias else "0.0",
         "lpv_has_grid": "true" if grid is not None else "false",
+        "lpv_refined": "true" if grid is not None and lattice_nodes(volume) is not None else "false",
         "lpv_grid_min": _vec3(glo),
         "lpv_grid_size": _vec3(ghi - glo),
         "lpv_grid_res": f"ivec3({int(gres[0])}, {int(gres[1])}, {int(gres[2])})",
@@ -126,6 +133,8 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         # the reach in scene units: `moved_corners` × the grid cell's largest edge
         "lpv_moved_reach": _f(DEFAULT_BLEND.moved_corners * float(np.max((ghi - glo) / gres)) if grid is not None else 0.0),
         "lpv_moved_min_volume": _f(MOVED_MIN_VOLUME),
+        # a node closer than this to its slot has not moved (sampler.refined_weights)
+        "lpv_moved_still": _f(1e-6 * float(np.max((ghi - glo) / gres)) + _float32_rounding(pos)),
         "lpv_moved_newton_steps": str(MOVED_NEWTON_STEPS),
         "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
         # below 0: no limit (`Blend`'s inf, which a GLSL literal cannot spell)
@@ -140,9 +149,10 @@ _CONST_TYPES = {
     "lpv_mesh_width": "int", "lpv_probe_width": "int", "lpv_probe_data_texels": "int",
     "lpv_probes_per_row": "int", "lpv_depth_resolution": "int", "lpv_depth_tiles_per_row": "int",
     "lpv_variance_floor": "float", "lpv_use_depth": "bool", "lpv_walk_steps": "int",
-    "lpv_inside_tolerance": "float", "lpv_normal_bias": "float", "lpv_has_grid": "bool",
+    "lpv_inside_tolerance": "float", "lpv_normal_bias": "float", "lpv_has_grid": "bool", "lpv_refined": "bool",
+    "lpv_probe_count": "int",
     "lpv_grid_min": "vec3", "lpv_grid_size": "vec3", "lpv_grid_res": "ivec3", "lpv_grid_reach": "float",
-    "lpv_moved_reach": "float", "lpv_moved_min_volume": "float", "lpv_moved_newton_steps": "int",
+    "lpv_moved_reach": "float", "lpv_moved_min_volume": "float", "lpv_moved_still": "float", "lpv_moved_newton_steps": "int",
     "lpv_normal_extrapolate": "float", "lpv_max_darkening": "float", "lpv_luminance": "vec3",
     "lpv_directional_gain": "float",
 }
@@ -342,29 +352,24 @@ void lpv_lattice_weights(vec3 p, out int probes[8], out float weights[8], out ve
     }}
 }}
 
-// World position of a grid probe's slot (its layout position).
-vec3 lpv_grid_slot(int probe) {{
+// A grid probe's (i, j, k) on the grid.
+ivec3 lpv_grid_coords(int probe) {{
     int nx = lpv_grid_res.x + 1, ny = lpv_grid_res.y + 1;
-    ivec3 c = ivec3(probe % nx, (probe / nx) % ny, probe / (nx * ny));
-    return lpv_grid_min + vec3(c) * lpv_grid_size / vec3(lpv_grid_res);
+    return ivec3(probe % nx, (probe / nx) % ny, probe / (nx * ny));
 }}
 
-// The lattice cell's corners within lpv_moved_reach of their slots taken where they are: the weights
-// of the clamped point (f in the slot cell) in the cell they span, its map inverted
-// by lpv_moved_newton_steps Newton steps, unless the moved cell's Jacobian there is under
-// lpv_moved_min_volume of the slot cell's volume (sampler.moved_weights).
-void lpv_moved_weights(const in int probes[8], const in vec4 texels[8], vec3 f, inout float w[8]) {{
-    vec3 size = lpv_grid_size / vec3(lpv_grid_res);
+// World position of a grid probe's slot (its layout position).
+vec3 lpv_grid_slot(int probe) {{
+    return lpv_grid_min + vec3(lpv_grid_coords(probe)) * lpv_grid_size / vec3(lpv_grid_res);
+}}
+
+// The weights w of the point origin + f size in the cell whose slots are origin + corner size and whose
+// corners sit at x: its map inverted by lpv_moved_newton_steps Newton steps; w is kept where the
+// moved cell's Jacobian there is under lpv_moved_min_volume of the slot cell's volume
+// (sampler._moved_cell_weights).
+void lpv_moved_cell(vec3 origin, vec3 size, const in vec3 x[8], vec3 f, inout float w[8]) {{
     float min_det = lpv_moved_min_volume * size.x * size.y * size.z;
-    vec3 x[8];
-    bool moved = false;
-    for (int k = 0; k < 8; ++k) {{
-        vec3 slot = lpv_grid_slot(probes[k]);
-        x[k] = distance(texels[k].xyz, slot) <= lpv_moved_reach ? texels[k].xyz : slot;
-        moved = moved || x[k] != slot;
-    }}
-    if (!moved) return;  // the slot cell itself: its weights are w already, no Newton steps to spend
-    vec3 target = lpv_grid_slot(probes[0]) + f * size;
+    vec3 target = origin + f * size;
     vec3 g = f;
     mat3 jacobian;
     for (int i = 0; i < lpv_moved_newton_steps; ++i) {{
@@ -374,6 +379,87 @@ void lpv_moved_weights(const in int probes[8], const in vec4 texels[8], vec3 f, 
     lpv_cell_map(x, g, jacobian);
     if (determinant(jacobian) >= min_det) {{
         for (int k = 0; k < 8; ++k) w[k] = lpv_cell_weight(ivec3(k & 1, (k >> 1) & 1, k >> 2), g);
+    }}
+}}
+
+// The lattice cell's corners within lpv_moved_reach of their slots taken where they are: the weights
+// of the clamped point (f in the slot cell) in the cell they span, its map inverted
+// by lpv_moved_newton_steps Newton steps, unless the moved cell's Jacobian there is under
+// lpv_moved_min_volume of the slot cell's volume (sampler.moved_weights).
+void lpv_moved_weights(const in int probes[8], const in vec4 texels[8], vec3 f, inout float w[8]) {{
+    vec3 x[8];
+    bool moved = false;
+    for (int k = 0; k < 8; ++k) {{
+        vec3 slot = lpv_grid_slot(probes[k]);
+        x[k] = distance(texels[k].xyz, slot) <= lpv_moved_reach ? texels[k].xyz : slot;
+        moved = moved || x[k] != slot;
+    }}
+    if (!moved) return;  // the slot cell itself: its weights are w already, no Newton steps to spend
+    lpv_moved_cell(lpv_grid_slot(probes[0]), lpv_grid_size / vec3(lpv_grid_res), x, f, w);
+}}
+
+// The probe at node v of a refined grid's fine lattice, from the texels of lpv_t_probe_positions past
+// the probes, four nodes a texel: -1 where the node is the grid's trilinear value, -2 at such a node
+// that is the centre of a cell read on the fine lattice (textures.lattice_node_texels).
+int lpv_lattice_node(ivec3 v) {{
+    int n = v.x + (2 * lpv_grid_res.x + 1) * (v.y + (2 * lpv_grid_res.y + 1) * v.z);
+    int texel = lpv_probe_count + n / 4;
+    vec4 t = texelFetch(lpv_t_probe_positions, ivec2(texel % lpv_probe_width, texel / lpv_probe_width), 0);
+    return int(t[n % 4]);
+}}
+
+// A cell of a refined grid read on its fine lattice (docs/refined-lattice.md): the cell_weights of the
+// point's half cell (f the point's coordinates in the cell), whose corners are grid probes, added
+// probes or the grid's trilinear value, the last spread over the cell's eight probes by their
+// trilinear weights there. w: the cell's probes' weights (replaced); added[k], wa[k], ta[k]: half-cell
+// corner k's added probe (-1 where none), its weight (0 where none) and its position texel. Corners
+// within lpv_moved_reach of their slots are taken where they are, a node that is the grid's value
+// where the cell's corners put it (sampler.refined_weights).
+void lpv_refined_weights(const in int probes[8], const in vec4 texels[8], vec3 f, inout float w[8],
+                         out int added[8], out float wa[8], out vec4 ta[8]) {{
+    vec3 size = lpv_grid_size / vec3(lpv_grid_res);
+    vec3 tf = 2.0 * f;
+    vec3 sub = clamp(floor(tf), vec3(0.0), vec3(1.0));
+    vec3 ff = tf - sub;
+    ivec3 base = 2 * lpv_grid_coords(probes[0]) + ivec3(sub);
+    vec3 cx[8];  // the cell's corners where they are read
+    bool cell_moved = false;
+    for (int k = 0; k < 8; ++k) {{
+        vec3 slot = lpv_grid_slot(probes[k]);
+        cx[k] = distance(texels[k].xyz, slot) <= lpv_moved_reach ? texels[k].xyz : slot;
+        cell_moved = cell_moved || cx[k] != slot;
+    }}
+    vec3 x[8];
+    float fw[8];
+    bool moved = false;
+    for (int j = 0; j < 8; ++j) {{
+        ivec3 corner = ivec3(j & 1, (j >> 1) & 1, j >> 2);
+        ivec3 node = base + corner;
+        vec3 slot = lpv_grid_min + vec3(node) * (0.5 * size);
+        bool grid_probe = node.x % 2 == 0 && node.y % 2 == 0 && node.z % 2 == 0;
+        added[j] = grid_probe ? -1 : max(lpv_lattice_node(node), -1);
+        if (added[j] >= 0) {{
+            ta[j] = lpv_probe_texel(added[j]);
+            x[j] = distance(ta[j].xyz, slot) <= lpv_moved_reach ? ta[j].xyz : slot;
+        }} else {{
+            ta[j] = vec4(0.0);
+            x[j] = slot;
+            if (cell_moved) {{
+                vec3 u = 0.5 * (sub + vec3(corner));
+                x[j] = vec3(0.0);
+                for (int k = 0; k < 8; ++k) x[j] += lpv_cell_weight(ivec3(k & 1, (k >> 1) & 1, k >> 2), u) * cx[k];
+            }}
+        }}
+        moved = moved || distance(x[j], slot) > lpv_moved_still;
+        fw[j] = lpv_cell_weight(corner, ff);
+    }}
+    if (moved) lpv_moved_cell(lpv_grid_min + vec3(base) * (0.5 * size), 0.5 * size, x, ff, fw);
+    for (int k = 0; k < 8; ++k) w[k] = 0.0;
+    for (int j = 0; j < 8; ++j) {{
+        wa[j] = added[j] >= 0 ? fw[j] : 0.0;
+        if (added[j] >= 0) continue;
+        vec3 u = 0.5 * (sub + vec3(j & 1, (j >> 1) & 1, j >> 2));
+        for (int k = 0; k < 8; ++k) w[k] += fw[j] * lpv_cell_weight(ivec3(k & 1, (k >> 1) & 1, k >> 2), u);
     }}
 }}
 
@@ -446,19 +532,37 @@ vec3 lpv_sh_irradiance(const in vec3 c[9], vec3 n) {{
 // The blended radiance SH at the biased point q: weights from the grid's lattice (eight probes) or the
 // walk (four), shaped by visibility and renormalised, the probes' SH blended (sampler._blend_at).
 void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
-    int probes[8];
-    float w[8];
-    float valid[8];
-    vec4 texels[8];  // each probe's position texel, read once: its position and, in w, its validity
+    int probes[16];
+    float w[16];
+    float valid[16];
+    vec4 texels[16];  // each probe's position texel, read once: its position and, in w, its validity
     int count = 8;
     if (lpv_has_grid) {{
+        int cell[8];
+        float cw[8];
+        vec4 ct[8];
         vec3 f;
-        lpv_lattice_weights(q, probes, w, f);
-        for (int k = 0; k < 8; ++k) {{
-            texels[k] = lpv_probe_texel(probes[k]);
-            valid[k] = texels[k].w;
+        lpv_lattice_weights(q, cell, cw, f);
+        for (int k = 0; k < 8; ++k) ct[k] = lpv_probe_texel(cell[k]);
+        if (lpv_moved_reach > 0.0) lpv_moved_weights(cell, ct, f, cw);
+        int added[8];
+        float wa[8];
+        vec4 ta[8];
+        bool fine = lpv_refined && lpv_lattice_node(2 * lpv_grid_coords(cell[0]) + 1) != -1;
+        if (fine) {{
+            lpv_refined_weights(cell, ct, f, cw, added, wa, ta);
+            count = 16;
         }}
-        if (lpv_moved_reach > 0.0) lpv_moved_weights(probes, texels, f, w);
+        for (int k = 0; k < 8; ++k) {{
+            probes[k] = cell[k];
+            w[k] = cw[k];
+            texels[k] = ct[k];
+            bool some = fine && added[k] >= 0;
+            probes[8 + k] = some ? added[k] : cell[0];
+            w[8 + k] = some ? wa[k] : 0.0;
+            texels[8 + k] = some ? ta[k] : vec4(0.0);
+        }}
+        for (int k = 0; k < 16; ++k) valid[k] = texels[k].w;
     }} else {{
         lpv_Location loc = lpv_locate_by_walk(q);
         ivec4 tet = ivec4(texelFetch(lpv_t_mesh_vertices, lpv_mesh_texel(loc.tet), 0));
@@ -469,7 +573,7 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
             valid[k] = 1.0;
             texels[k] = lpv_probe_texel(probes[k]);
         }}
-        for (int k = 4; k < 8; ++k) {{  // unused: every array is written before it is read
+        for (int k = 4; k < 16; ++k) {{  // unused: every array is written before it is read
             probes[k] = tet.x;
             w[k] = 0.0;
             valid[k] = 0.0;
@@ -478,8 +582,8 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
     }}
     // The positive weights are scaled by their shaping and renormalised to what the negative ones (an
     // extrapolation's far layer) leave.
-    float negative[8];
-    float positive[8];
+    float negative[16];
+    float positive[16];
     float negative_sum = 0.0, total = 0.0;
     for (int k = 0; k < count; ++k) {{
         float wv = w[k] * valid[k];

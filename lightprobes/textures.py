@@ -125,13 +125,33 @@ def depth_atlas_max_probes(resolution: int) -> int:
     return (MAX_WIDTH // resolution) ** 2
 
 
+def lattice_node_texels(volume: Volume) -> np.ndarray:
+    """The texels of ``lpv_t_probe_positions`` past its probes (M, 4) float32: a refined grid's fine
+    lattice (`lightprobes.sampler.LatticeNodes`), four nodes a texel in its order (x fastest), each the
+    probe there, or −1 where the node is the grid's trilinear value (−2 where such a node is the centre
+    of a cell read on the fine lattice); none (0, 4) for any other volume."""
+    from .sampler import lattice_nodes, layout_grid
+
+    nodes = lattice_nodes(volume) if layout_grid(volume) is not None else None
+    if nodes is None:
+        return np.zeros((0, 4), np.float32)
+    probe = nodes.probe.astype(np.float64)  # float32 holds every index below 2^24 exactly
+    centres = probe[1::2, 1::2, 1::2]
+    centres[(centres < 0) & nodes.fine] = -2.0
+    flat = probe.ravel()
+    out = np.full(-(-len(flat) // 4) * 4, -1.0)
+    out[: len(flat)] = flat
+    return out.reshape(-1, 4).astype(np.float32)
+
+
 def volume_textures(volume: Volume, half_float: bool = True) -> dict[str, Texture]:
     """The six textures of DESIGN §4 (and, with ``half_float``, ``lpv_t_probe_data_half``), by name.
 
     lpv_t_mesh_vertices   : RGBA u32, one texel per tet (tet_vertices), rows of 4096
     lpv_t_mesh_neighbours : RGBA u32, one texel per tet (tet_neighbours, 0xFFFFFFFF on the hull)
     lpv_t_mesh_lookup     : 3D, Dx × Dy × Dz, R u32 (lookup)
-    lpv_t_probe_positions : RGBA f32, one texel per probe (x, y, z, 1 if valid else 0), rows of 4096
+    lpv_t_probe_positions : RGBA f32, one texel per probe (x, y, z, 1 if valid else 0), rows of 4096;
+                            for a refined grid, its fine lattice after them (`lattice_node_texels`)
     lpv_t_probe_data      : RGBA f32, 9 texels per probe (coefficient i: r, g, b, 0), 455 probes a row
     lpv_t_probe_depth     : RG f32 atlas of R×R octahedral tiles (mean, mean²), 4096 div R tiles a row
     lpv_t_probe_data_half : as lpv_t_probe_data in RGBA16F; values beyond ±65504 saturate there
@@ -161,10 +181,12 @@ def volume_textures(volume: Volume, half_float: bool = True) -> dict[str, Textur
         np.ascontiguousarray(volume.lookup, dtype="<u4").tobytes(),
     )
 
-    width, height = row_layout(n)
+    nodes = lattice_node_texels(volume)
+    width, height = row_layout(n + len(nodes))
     # w = 1 for a valid probe, 0 for an invalid one: the GLSL chunk's lattice path gives those no weight
     valid = (np.asarray(volume.probe_flags) & FLAG_VALID) != 0
     positions = np.concatenate([volume.probe_positions, valid[:, None].astype(np.float32)], axis=1)
+    positions = np.concatenate([positions, nodes], axis=0)
     textures["lpv_t_probe_positions"] = _texture(
         "lpv_t_probe_positions", positions, width, height, "RGBAFormat", "FloatType"
     )

@@ -288,7 +288,8 @@ class SampleResult(Output):
                                    "outside the hull)")
     probes: list[list[int]] = Field(description="the probes each point was blended from: its tet's four, or, on a "
                                                 "volume that names its layout grid, the eight corners of its lattice "
-                                                "cell (x fastest, then y, then z)")
+                                                "cell (x fastest, then y, then z), and on a refined grid after them "
+                                                "the added probes of its half cell that weigh")
     weights: list[list[float]] = Field(description="the final weight of each of `probes`, summing to 1 (some "
                                                    "negative where a lattice extrapolates beyond its grid)")
 

@@ -82,14 +82,21 @@ def test_volume_without_tetrahedra_is_refused_with_the_reason():
 @pytest.mark.skipif(GLSLANG is None, reason="glslangValidator (Debian glslang-tools) is not installed")
 @pytest.mark.parametrize("version", ["300 es", "330 core"])
 @pytest.mark.parametrize("stage", ["vert", "frag"])
-def test_chunk_compiles_without_extensions_under_glsl_es_300_and_desktop_330(tmp_path, version, stage):
+@pytest.mark.parametrize("kind", ["scattered", "refined grid"])
+def test_chunk_compiles_without_extensions_under_glsl_es_300_and_desktop_330(tmp_path, version, stage, kind):
     head = f"#version {version}\nprecision highp float;\nprecision highp int;\n"
     if stage == "vert":
         main = "in vec3 p; in vec3 n; out vec3 e; void main() { e = lpv_irradiance(p, n); gl_Position = vec4(p, 1.0); }"
     else:
         main = "in vec3 p; in vec3 n; out vec4 o; void main() { o = vec4(lpv_irradiance(p, n), 1.0); }"
     source = tmp_path / f"chunk.{stage}"
-    source.write_text(head + glsl_chunk(scattered_volume()) + main + "\n")
+    if kind == "refined grid":
+        from test_refined_lattice import refined_volume
+
+        volume = refined_volume()[0]
+    else:
+        volume = scattered_volume()
+    source.write_text(head + glsl_chunk(volume) + main + "\n")
     result = subprocess.run([GLSLANG, "-S", stage, str(source)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "WARNING" not in result.stdout

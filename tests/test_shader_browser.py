@@ -434,6 +434,36 @@ def test_chunk_matches_the_sampler_on_a_volume_that_names_its_grid(page):
         assert_close(evaluate_chunk(page, "grid-naming", points, normals, stage), cpu)
 
 
+def test_chunk_matches_the_sampler_on_a_refined_grid(page):
+    """Cells split in two (docs/refined-lattice.md): the half cells' weights, the grid's value spread
+    over a cell's probes, the nudged corners' Newton steps, with the depth test, both taps and two
+    invalid probes; and a point at every kind of cell."""
+    from test_refined_lattice import GRID_PROBES, PLAIN, refined_volume
+    from test_sampler import linear_sh
+
+    from lightprobes.sampler import sample
+
+    volume, _ = refined_volume(sh_of=lambda p: linear_sh(p) * np.random.default_rng(9).uniform(0.8, 1.2, (len(p), 9, 3)))
+    rng = np.random.default_rng(10)
+    r = volume.depth_resolution
+    mean = rng.uniform(0.6, 3.0, (volume.probe_count, r, r))
+    volume.probe_depth[:] = np.stack([mean, mean**2 + rng.uniform(0.0, 0.05, mean.shape)], axis=-1)
+    invalid = [7, GRID_PROBES + 12]
+    volume.probe_flags[invalid] = 0
+    volume.probe_sh[invalid] = 0.0
+    serve_volume(page, "refined", volume)
+    points = rng.uniform([-1.6, -0.6, -1.6], [3.6, 3.6, 2.6], (768, 3)).astype(np.float32)
+    normals = rng.normal(size=(768, 3))
+    normals = (normals / np.linalg.norm(normals, axis=1, keepdims=True)).astype(np.float32)
+    p64, n64 = points.astype(np.float64), normals.astype(np.float64)
+    got = sample(volume, p64, n64)
+    weights = np.asarray(sample(volume, p64, n64, blend=PLAIN).weights)
+    assert np.mean(np.abs(weights[:, 8:]).sum(axis=1) > 0.05) > 0.2  # added probes weigh at many points
+    assert np.mean(np.abs(weights[:, 8:]).sum(axis=1) == 0.0) > 0.2  # and cells read on the grid remain
+    for stage in ("fragment", "vertex"):
+        assert_close(evaluate_chunk(page, "refined", points, normals, stage), got.irradiance)
+
+
 def test_chunk_reads_the_valid_neighbours_where_an_extrapolation_weighs_only_an_invalid_corner(page):
     from lightprobes.sampler import sample
 

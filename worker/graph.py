@@ -294,7 +294,7 @@ def bake_key(scene_sha256: str, layout: Layout, quality: Quality) -> str:
     h = hashlib.sha256()
     h.update(f"probebake-store-v{STORE_VERSION}\0{scene_sha256}\0".encode())
     positions = np.ascontiguousarray(layout.positions, dtype=np.float64)
-    h.update(repr((positions.shape, layout.grid_shape)).encode())
+    h.update(repr((positions.shape, layout.grid_shape) + ((layout.grid_refined,) if layout.grid_refined else ())).encode())
     h.update(positions.tobytes())
     for part in (layout.grid_min, layout.grid_max):
         h.update(b"-" if part is None else np.ascontiguousarray(part, np.float64).tobytes())

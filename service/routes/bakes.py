@@ -248,7 +248,7 @@ def _volume(path: str, sha256: str) -> Any:
 @router.post("/{bake_id}/sample", response_model=SampleResult, operation_id="sample_volume", max_body_size=MAX_JSON_BYTES,
              summary="Irradiance at points, from the baked volume", responses=responses(400, 401, 404, 409, 422))
 async def sample_volume(body: SampleRequest, bake: OwnedBake, service: ServiceDep) -> SampleResult:
-    from lightprobes.sampler import sample
+    from lightprobes.sampler import blended_probes, sample
 
     if len(body.normals) != len(body.points):
         raise field_error(422, "validation", "normals",
@@ -266,9 +266,9 @@ async def sample_volume(body: SampleRequest, bake: OwnedBake, service: ServiceDe
     volume = _volume(str(path), bake.volume_sha256)
     points = np.asarray(body.points, dtype=np.float64)
     result = await run_in_threadpool(sample, volume, points, normals / lengths[:, None])
+    probes, weights = blended_probes(result)
     return SampleResult(irradiance=np.asarray(result.irradiance, dtype=np.float64).tolist(), tet=np.asarray(result.tet).astype(int).tolist(),
-                        probes=np.asarray(result.probes).astype(int).tolist(),
-                        weights=np.asarray(result.weights, dtype=np.float64).tolist())
+                        probes=probes, weights=weights)
 
 
 SHADER_MEDIA_TYPE = "text/plain; charset=utf-8"
