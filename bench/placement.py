@@ -31,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from receivers import OUT, RESULTS, VARIANTS, admissible, baked, figures, load_scene, truth  # noqa: E402
 
-from lightprobes.layout import grid, points  # noqa: E402
+from lightprobes.layout import grid, placed_grid, points  # noqa: E402
 from lightprobes.sampler import sample  # noqa: E402
 from lightprobes.volume import FLAG_VALID, read_volume, write_volume  # noqa: E402
 from worker.placement import AutoParams, place_by_geometry, place_by_lighting  # noqa: E402
@@ -69,7 +69,7 @@ def auto_volume(name, scene, budget, quality, target=None):
         return read_volume(path), placement, place_s, float(seconds.read_text())
     t0 = time.perf_counter()
     # a kept budget grid is baked as the whole grid it is, which names it (read on its lattice)
-    layout = grid(**placement.grid) if placement.grid else points(placement.positions)
+    layout = placed_grid(placement.grid) if placement.grid else points(placement.positions)
     volume = bake(scene, layout, quality, created="2026-01-01T00:00:00Z")
     bake_s = time.perf_counter() - t0
     OUT.mkdir(parents=True, exist_ok=True)

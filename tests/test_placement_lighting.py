@@ -158,7 +158,7 @@ def test_in_a_plain_room_the_budget_grid_is_kept_and_its_bake_reads_on_the_latti
     kept = report["kept_grid"]
     assert report["kept"] == "grid" and (kept["align"], kept["read"], kept["resolution"]) == ("bounds", "lattice", [5, 5, 5])
     assert {(g["align"], g["read"]) for g in report["grids"]} == {(a, r) for a in ("centres", "bounds")
-                                                                 for r in ("lattice", "mesh")}
+                                                                 for r in ("lattice", "mesh", "refined lattice")}
     assert report["error_after"] == kept["error"] == min(g["error"] for g in report["grids"])
     assert kept["error"] < min(p["error"] for p in report["passes"])
     assert report["error_after"] < report["geometry_only_error"] and report["inserted"] == 0
@@ -200,5 +200,48 @@ def test_a_budget_grid_with_every_probe_inside_geometry_is_no_candidate():
     placed = place_by_lighting(scene, AutoParams(max_probes=64, target_error=1e-3))
     # the cell centres give no candidate either way; the grid over the bounds (its probes in the air
     # between the cubes) is measured, and the placement goes on
-    assert {(g["align"], g["read"]) for g in placed.lighting["grids"]} == {("bounds", "lattice"), ("bounds", "mesh")}
+    uniform = {(g["align"], g["read"]) for g in placed.lighting["grids"] if g["read"] != "refined lattice"}
+    assert uniform == {("bounds", "lattice"), ("bounds", "mesh")}
     assert 0 < len(placed.positions) <= 64
+
+
+def test_a_refined_grid_splits_the_cells_where_its_lattice_and_the_split_one_disagree_most(cornell):
+    """`refined_grid`: a base grid on a share of the budget, its cells split where the surface light of
+    the base and of the base split everywhere differ most, within the budget; its bake names the split
+    cells, and /sample reads their added probes."""
+    from lightprobes.layout import refine
+    from lightprobes.sampler import lattice_nodes, sample
+    from worker.api import bake
+    from worker.integrator import BakeContext
+    from worker.lighting import LUMINANCE
+    from worker.placement import REFINED_BASE_SHARE, _DecisionBake, refined_grid, validation_points
+    from worker.quality import Quality
+
+    ctx = BakeContext.from_scene(cornell)
+    quality = Quality(rays_per_probe=64, depth_resolution=8)
+    baker = _DecisionBake(ctx, quality, cornell.sha256)
+    lo, hi = (np.asarray(b, np.float64) for b in cornell.bounds)
+    viewpoints = budget_grid(lo, hi, 64, 0.01).positions
+    points, normals, _ = validation_points(ctx.tracer, cornell, viewpoints, 512, lo, hi, 0.01, np.random.default_rng(1))
+    budget = 300
+    layout = refined_grid(baker, lo, hi, budget, 0.01, "centres", points, normals)
+    base = budget_grid(lo, hi, int(budget * REFINED_BASE_SHARE), 0.02, "centres")
+    assert layout.grid_shape == base.grid_shape and 0 < len(layout.grid_refined)
+    assert base.probe_count < layout.probe_count <= budget
+    np.testing.assert_array_equal(layout.positions[: base.probe_count], base.positions)
+    # the cell of the point where the base and the base split everywhere disagree most is split
+    shape = np.asarray(base.grid_shape)
+    every = refine(base, range(int(np.prod(shape))))
+    d2 = (sample(baker.volume(base), points, normals).irradiance @ LUMINANCE
+          - sample(baker.volume(every), points, normals).irradiance @ LUMINANCE) ** 2
+    t = np.clip(np.floor((points - base.grid_min) / (base.grid_max - base.grid_min) * shape), 0, shape - 1).astype(int)
+    worst = t[int(np.argmax(d2))]
+    assert int(worst[0] + shape[0] * (worst[1] + shape[1] * worst[2])) in layout.grid_refined
+    # where the minimum spacing holds the base back, so that it fits the budget split everywhere, the
+    # uniform grid of the half cells is left to the other candidates
+    assert refined_grid(baker, lo, hi, 5000, 0.5, "centres", points, normals) is None
+    volume = bake(cornell, layout, quality)
+    assert lattice_nodes(volume) is not None
+    got = sample(volume, points, normals)
+    assert np.asarray(got.weights).shape == (len(points), 16) and np.any(np.asarray(got.weights)[:, 8:] > 0)
+    assert np.all(np.isfinite(got.irradiance))

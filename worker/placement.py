@@ -498,30 +498,45 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     # short of the target, and alone in its layout with no hand points (else no whole grid)
     alone = params.whole_grid and not len(hand)
     grids: list[dict] = []
+
+    def candidate(layout, align: str, read: str) -> None:
+        """Measure a whole-budget grid, read on its lattice or (`read` "mesh") as points; keep it where
+        it estimates lowest of all so far."""
+        nonlocal kept_error, result
+        as_grid = read != "mesh"
+        try:
+            volume = baker.volume(layout if as_grid else layout.positions)
+        except LayoutError:  # every probe inside geometry: no candidate
+            return
+        error = held_out_error(volume)
+        entry = {"align": align, "read": read, "resolution": [int(c) for c in layout.grid_shape],
+                 **({"refined": len(layout.grid_refined)} if layout.grid_refined else {}),
+                 "probes": len(layout.positions), "error": round(error, 5)}
+        grids.append(entry)
+        if error < kept_error:
+            kept_error = error
+            keep(error, "grid" if as_grid else "grid points", kept_grid=entry)
+            spec = None
+            if as_grid:
+                spec = {"min": layout.grid_min.tolist(), "max": layout.grid_max.tolist(),
+                        "resolution": entry["resolution"],
+                        **({"refined": list(layout.grid_refined)} if layout.grid_refined else {})}
+            cell = float(np.max((layout.grid_max - layout.grid_min) / np.asarray(layout.grid_shape)))
+            counts = {"generated": len(layout.positions), "placed": len(layout.positions), "inserted": 0,
+                      "levels": 1 if layout.grid_refined else 0}
+            result = Placement(layout.positions, np.full(len(layout.positions), cell), counts, [], report, spec)
+
     for align in GRID_ALIGNS if alone and not report["met"] else ():
         uniform = budget_grid(lo, hi, budget, min_spacing, align)
         # a whole grid is read on its lattice (docs/interpolation.md §5), which an irregular layout
         # cannot be; its probes as points, on the mesh: which reads better depends on the scene
-        for lattice in (True, False) if uniform is not None else ():
-            try:
-                volume = baker.volume(uniform if lattice else uniform.positions)
-            except LayoutError:  # every probe inside geometry: no candidate
-                continue
-            error = held_out_error(volume)
-            entry = {"align": align, "read": "lattice" if lattice else "mesh",
-                     "resolution": [int(c) for c in uniform.grid_shape], "probes": len(uniform.positions),
-                     "error": round(error, 5)}
-            grids.append(entry)
-            if error < kept_error:
-                kept_error = error
-                keep(error, "grid" if lattice else "grid points", kept_grid=entry)
-                spec = ({"min": uniform.grid_min.tolist(), "max": uniform.grid_max.tolist(),
-                         "resolution": entry["resolution"]} if lattice else None)
-                cell = float(np.max((uniform.grid_max - uniform.grid_min) / np.asarray(uniform.grid_shape)))
-                counts = {"generated": len(uniform.positions), "placed": len(uniform.positions), "inserted": 0,
-                          "levels": 0}
-                result = Placement(uniform.positions, np.full(len(uniform.positions), cell), counts, [], report,
-                                   spec)
+        for read in ("lattice", "mesh") if uniform is not None else ():
+            candidate(uniform, align, read)
+    for align in GRID_ALIGNS if alone and not report["met"] else ():
+        # a grid with the cells split where the light needs them, read on its lattice (docs/refined-lattice.md)
+        refined = refined_grid(baker, lo, hi, budget, min_spacing, align, points[guide], normals[guide])
+        if refined is not None:
+            candidate(refined, align, "refined lattice")
     if grids:
         report["grids"] = grids
     why = ["met"] if report["met"] else []
@@ -580,10 +595,55 @@ def budget_grid(lo: np.ndarray, hi: np.ndarray, budget: int, min_spacing: float,
         return None
 
 
+#: A refined grid's base takes this share of the budget; its cells where the light changes most are
+#: then split until the budget is spent (docs/refined-lattice.md).
+REFINED_BASE_SHARE = 0.35
+
+
+def refined_grid(baker, lo, hi, budget: int, min_spacing: float, align: str, points, normals):
+    """A `budget_grid` on REFINED_BASE_SHARE of the budget with the cells split (`refine`) where its
+    lattice and the lattice of the grid split everywhere disagree most at the surface points (M, 3)
+    with normals, their squared luminance differences summed per cell, until the budget is spent; or
+    None: no base, nothing split, or the base split everywhere fits the budget (the uniform grid then
+    is a candidate as such). Both layouts are traced by `baker` (a `_DecisionBake`)."""
+    from lightprobes.layout import refine, refined_nodes
+    from lightprobes.sampler import sample
+    from worker.lighting import LUMINANCE
+
+    base = budget_grid(lo, hi, int(budget * REFINED_BASE_SHARE), 2.0 * min_spacing, align)
+    if base is None or not len(points):
+        return None
+    shape = np.asarray(base.grid_shape, np.int64)
+    cells = int(np.prod(shape))
+    if base.probe_count + refined_nodes(shape, np.arange(cells)).sum() <= budget:
+        return None
+    try:
+        coarse, fine = baker.volume(base), baker.volume(refine(base, range(cells)))
+    except LayoutError:
+        return None
+    d2 = (sample(coarse, points, normals).irradiance @ LUMINANCE - sample(fine, points, normals).irradiance @ LUMINANCE) ** 2
+    t = (points - base.grid_min) / (base.grid_max - base.grid_min) * shape
+    ijk = np.clip(np.floor(t), 0, shape - 1).astype(np.int64)
+    score = np.bincount(ijk[:, 0] + shape[0] * (ijk[:, 1] + shape[1] * ijk[:, 2]), d2, minlength=cells)
+    room = budget - base.probe_count
+    chosen, added = [], np.zeros((2 * shape[2] + 1, 2 * shape[1] + 1, 2 * shape[0] + 1), bool)
+    for c in np.argsort(-score, kind="stable"):
+        if score[c] <= 0.0:
+            break
+        more = added | refined_nodes(shape, [c])
+        if more.sum() > room:
+            break
+        added = more
+        chosen.append(int(c))
+    return refine(base, chosen) if chosen else None
+
+
 def describe_grid(entry: dict) -> str:
     """'a uniform 10x10x10 grid of cell centres, read on its lattice' for a `report["grids"]` entry."""
     shape = "x".join(str(c + 1) for c in entry["resolution"])
     where = "of cell centres" if entry["align"] == "centres" else "over the bounds"
+    if entry["read"] == "refined lattice":
+        return f"a {shape} grid {where} with {entry['refined']} cells split in two, read on its lattice"
     read = "read on its lattice" if entry["read"] == "lattice" else "its probes read on the mesh"
     return f"a uniform {shape} grid {where}, {read}"
 
