@@ -336,7 +336,7 @@ def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np
     moved = np.linalg.norm(positions[probes] - slots, axis=-1)
     near = moved <= reach * cell.max()
     # positions are stored as float32: a probe within their rounding of its slot has not moved
-    still = 1e-6 * cell.max() + _float32_rounding(positions)
+    still = 1e-6 * cell.max() + float32_rounding(positions)
     rows = np.flatnonzero(np.any(near & (moved > still), axis=1))
     if not len(rows):
         return weights
@@ -407,7 +407,7 @@ def refined_weights(grid, nodes: LatticeNodes, positions: np.ndarray, points: np
         fslot = lo + node * (0.5 * size)
         fx = np.einsum("mfc,mcj->mfj", spread, where_baked(probes[rows], cslot))
         fx = np.where(added[..., None], where_baked(np.where(added, idx, 0), fslot), fx)
-        still = 1e-6 * size.max() + _float32_rounding(positions)
+        still = 1e-6 * size.max() + float32_rounding(positions)
         moved = np.flatnonzero(np.any(np.linalg.norm(fx - fslot, axis=-1) > still, axis=1))
         if len(moved):
             ok, w = _moved_cell_weights(fslot[moved], fx[moved], fw[moved], 0.5 * size)
@@ -418,7 +418,7 @@ def refined_weights(grid, nodes: LatticeNodes, positions: np.ndarray, points: np
     return out_p, out_w
 
 
-def _float32_rounding(positions: np.ndarray) -> float:
+def float32_rounding(positions: np.ndarray) -> float:
     """A few float32 steps at the largest coordinate: how far stored positions may sit from where they
     were meant to be."""
     return 4.0 * np.spacing(np.float32(np.abs(positions).max())).item()
@@ -580,7 +580,7 @@ def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray,
     nearest = np.einsum("mk,mkj->mj", weights, pos[probes])
     extent = float(np.ptp(pos, axis=0).max())
     # float32 positions far from the origin: allow their own rounding too
-    slack = INSIDE_DISTANCE * extent + _float32_rounding(pos)
+    slack = INSIDE_DISTANCE * extent + float32_rounding(pos)
     inside = np.linalg.norm(nearest - q, axis=1) <= slack
     valid = np.ones_like(weights)
     if grid is not None:

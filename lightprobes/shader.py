@@ -46,7 +46,7 @@ from lightprobes.sampler import (
     MOVED_MIN_VOLUME,
     MOVED_NEWTON_STEPS,
     VARIANCE_FLOOR,
-    _float32_rounding,
+    float32_rounding,
     lattice_nodes,
     layout_grid,
     volume_spacing,
@@ -134,7 +134,7 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_moved_reach": _f(DEFAULT_BLEND.moved_corners * float(np.max((ghi - glo) / gres)) if grid is not None else 0.0),
         "lpv_moved_min_volume": _f(MOVED_MIN_VOLUME),
         # a node closer than this to its slot has not moved (sampler.refined_weights)
-        "lpv_moved_still": _f(1e-6 * float(np.max((ghi - glo) / gres)) + _float32_rounding(pos)),
+        "lpv_moved_still": _f(1e-6 * float(np.max((ghi - glo) / gres)) + float32_rounding(pos)),
         "lpv_moved_newton_steps": str(MOVED_NEWTON_STEPS),
         "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
         # below 0: no limit (`Blend`'s inf, which a GLSL literal cannot spell)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightprobes.layout import combine, grid, points
+from lightprobes.layout import combine, grid, points, refine
 from lightprobes.sh import irradiance
 from lightprobes.volume import FLAG_VALID, read_volume
 from tests.probe_scenes import box, merge
@@ -112,25 +112,41 @@ def irradiance_of(volume):
     return irradiance(np.asarray(volume.probe_sh, np.float64), NORMALS)  # (N, 6, 3)
 
 
+#: LAYOUT with a cell split in room A and one in room B (docs/refined-lattice.md)
+REFINED = refine(LAYOUT, [0, 16])
+
+
+@pytest.mark.parametrize("layout", [LAYOUT, REFINED], ids=["grid", "refined-grid"])
 @pytest.mark.parametrize("edited", [two_rooms(block_at=(2.5, 0.5, 2.5)), two_rooms(block_albedo=0.95, block_emission=1.0)],
                          ids=["moved-object", "changed-material"])
-def test_incremental_equals_full_rebake_within_the_error_estimate(pool, tmp_path, edited):
-    _, base_volume, _, base = bake(pool, tmp_path, "base", two_rooms())
-    full_result, full, _, _ = bake(pool, tmp_path, "full", edited)
-    inc_result, inc, events, _ = bake(pool, tmp_path, "inc", edited, base=base)
+def test_incremental_equals_full_rebake_within_the_error_estimate(pool, tmp_path, edited, layout):
+    _, base_volume, _, base = bake(pool, tmp_path, "base", two_rooms(), layout=layout)
+    full_result, full, _, _ = bake(pool, tmp_path, "full", edited, layout=layout)
+    inc_result, inc, events, _ = bake(pool, tmp_path, "inc", edited, layout=layout, base=base)
+    assert inc.metadata["layout_grid"] == full.metadata["layout_grid"]  # a refined grid stays one
 
     x = np.asarray(inc.probe_positions)[:, 0]
     kept = x > 4  # room B and the air between the rooms: the edit is sealed off in room A
     report = inc_result.report["incremental"]
     assert report["base"] == "base"
-    assert report["reused"] == {"irradiance": int(kept.sum()), "depth": int(kept.sum())}
-    assert report["traced"]["irradiance"] == len(x) - int(kept.sum())
+    inside = (np.asarray(full.probe_flags) & FLAG_VALID) == 0  # in geometry: neither reused nor traced
+    assert report["reused"]["irradiance"] == int(kept.sum())
+    assert report["traced"]["irradiance"] == len(x) - int(kept.sum()) - int(inside[~kept].sum())
 
     # kept probes are the base's bits, traced ones the full bake's (randomness is per probe index)
     for name in ("probe_sh", "probe_error", "probe_depth"):
         a, b, c = (np.asarray(getattr(v, name)) for v in (inc, base_volume, full))
-        np.testing.assert_array_equal(a[kept], b[kept])
         np.testing.assert_array_equal(a[~kept], c[~kept])
+        if name != "probe_depth" or layout is LAYOUT:
+            np.testing.assert_array_equal(a[kept], b[kept])
+    # a refined grid's mesh is Delaunay's, which the moved probes of room A change: a kept probe whose
+    # depth range changed with it is traced again (the full bake's bits), the others keep the base's
+    a, b, c = (np.asarray(v.probe_depth).reshape(len(x), -1) for v in (inc, base_volume, full))
+    as_base = np.all(a == b, axis=1)
+    assert np.all((as_base | np.all(a == c, axis=1))[kept])
+    assert report["reused"]["depth"] == int(as_base[kept].sum())
+    if layout is LAYOUT:  # the grid's own split does not move: every kept probe keeps its depth
+        assert report["reused"]["depth"] == int(kept.sum())
     for name in ("probe_positions", "probe_flags", "tet_vertices", "lookup"):
         np.testing.assert_array_equal(np.asarray(getattr(inc, name)), np.asarray(getattr(full, name)))
 
@@ -147,7 +163,8 @@ def test_incremental_equals_full_rebake_within_the_error_estimate(pool, tmp_path
 
     # progress counts only the traced probes
     totals = {e.stage: e.total for e in events if e.kind == "stage_started"}
-    assert totals["irradiance"] == totals["depth"] == len(x) - int(kept.sum())
+    assert totals["irradiance"] == report["traced"]["irradiance"]
+    assert totals["depth"] == report["traced"]["depth"] <= len(x) - report["reused"]["depth"]
     assert totals["prepare"] == len(x)
     done = [e.done for e in events if e.kind == "progress" and e.stage == "irradiance"]
     assert done and max(done) == totals["irradiance"]

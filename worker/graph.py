@@ -737,7 +737,9 @@ class _Bake:
             self.report["incremental"] = {
                 "base": self.request.base.bake_id,
                 "reused": {s: int((getattr(self.reuse, s) >= 0).sum()) for s in ("irradiance", "depth")},
-                "traced": {s: int((getattr(self.reuse, s) < 0).sum()) for s in ("irradiance", "depth")},
+                # probes inside geometry are neither reused nor traced
+                "traced": {s: int(((getattr(self.reuse, s) < 0) & ((setup.flags & FLAG_VALID) != 0)).sum())
+                           for s in ("irradiance", "depth")},
                 "reason": self.reuse.reason,
                 **self.reuse.counts,
             }
