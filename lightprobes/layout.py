@@ -254,9 +254,14 @@ def refine(layout: Layout, cells: Sequence[int]) -> Layout:
     ids = np.unique(np.asarray(list(cells), np.int64))
     if len(ids) and (ids[0] < 0 or ids[-1] >= np.prod(shape)):
         raise LayoutError("refined", f"cell indices must lie in [0, {int(np.prod(shape))})")
+    step = (layout.grid_max - layout.grid_min) / (2 * shape)
+    for a in range(3):  # the half cells' planes, as `grid` checks its own
+        axis = layout.grid_min[a] + np.arange(2 * shape[a] + 1) * step[a]
+        same = np.flatnonzero(np.diff(axis.astype(np.float32)) == 0)
+        if len(same) and len(ids):
+            raise LayoutError("refined", _float32_reason(axis[same[0] : same[0] + 2], axis=a))
     added = refined_nodes(shape, ids)
     z, y, x = np.nonzero(added)
-    step = (layout.grid_max - layout.grid_min) / (2 * shape)
     fine = layout.grid_min + np.stack([x, y, z], axis=1) * step
     positions = np.concatenate([layout.positions, fine], axis=0)
     return Layout(positions, layout.grid_shape, layout.grid_min, layout.grid_max, list(layout.warnings),

@@ -192,3 +192,11 @@ def test_the_positions_texture_holds_the_fine_lattice_after_the_probes():
                         np.ones((GRID_PROBES, 9, 3)))
     plain.metadata["layout_grid"] = json.dumps(SPEC)
     assert volume_textures(plain, half_float=False)["lpv_t_probe_positions"].width == GRID_PROBES
+
+
+def test_refine_refuses_half_cells_that_float32_cannot_tell_apart():
+    # a grid far from the origin whose planes float32 tells apart, one float32 step (1/128 at 1e5)
+    # apart, but not its half cells'
+    base = layout.grid([1e5, 0, 0], [1e5 + 3 / 128, 1, 1], resolution=(3, 1, 1))
+    with pytest.raises(layout.LayoutError, match="refined.*float32|closer than the volume's float32"):
+        layout.refine(base, [0])
