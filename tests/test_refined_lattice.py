@@ -200,3 +200,17 @@ def test_refine_refuses_half_cells_that_float32_cannot_tell_apart():
     base = layout.grid([1e5, 0, 0], [1e5 + 3 / 128, 1, 1], resolution=(3, 1, 1))
     with pytest.raises(layout.LayoutError, match="refined.*float32|closer than the volume's float32"):
         layout.refine(base, [0])
+
+
+def test_sample_lists_the_cells_eight_probes_then_the_added_ones_that_weigh():
+    from lightprobes.sampler import blended_probes
+
+    volume, _ = refined_volume()
+    points = np.array([[-0.7, 0.3, -0.6],   # in split cell 0, by its added nodes
+                       [2.5, 0.5, -0.5]])   # in cell 3, read on the grid
+    got = sample(volume, points, np.tile([0.0, 1.0, 0.0], (2, 1)), use_depth=False, blend=PLAIN)
+    probes, weights = blended_probes(got)
+    assert len(probes[0]) > 8 and all(k >= GRID_PROBES for k in probes[0][8:])
+    assert len(probes[1]) == 8 and all(k < GRID_PROBES for k in probes[1])
+    assert [len(p) for p in probes] == [len(w) for w in weights]
+    assert np.allclose([sum(w) for w in weights], 1.0) and all(w != 0.0 for w in weights[0][8:])
