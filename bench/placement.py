@@ -185,10 +185,10 @@ def plot(result: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
     for kind, marker in KINDS:
         rows = sorted((r for r in result["rows"] if r["layout"].startswith(kind)), key=lambda r: r["probes"])
-        # a layout without a lattice gets the mesh from either: one line for auto placements
+        # placed layouts with what /sample does: the mesh, or a kept grid's lattice (refined or not)
         for v in MEASURED if kind == "grid" else MEASURED[-1:]:
             ax.plot([r["probes"] for r in rows], [r["figures"][v]["nrms"] for r in rows], marker,
-                    label=f"{kind} ({v} sampler)" if kind == "grid" else f"{kind} (mesh, either sampler)")
+                    label=f"{kind} ({v} sampler)")
     ax.set_xscale("log")
     ax.set_xlabel("probes")
     ax.set_ylabel("normalised RMS luminance error at receivers")
