@@ -23,9 +23,10 @@ traced directly by the bake's integrator; where the volume's E(x, n) (`lightprob
 disagrees with it by more than both estimates' Monte-Carlo noise, probes are inserted just off the
 surface, pass by pass, until the estimated surface error is under the target or the budget is spent.
 Short of the target, layouts on the whole budget are then measured on the same held-out points:
-geometry alone, and the uniform grids the budget allows (`budget_grid`: two alignments, each read on
-its lattice as a whole grid and as points on the mesh); the one estimated lowest is kept. Its random
-numbers come from `seed` (the bake's), so the same inputs give the same positions.
+geometry alone, the uniform grids the budget allows (`budget_grid`: two alignments, each read on its
+lattice as a whole grid and as points on the mesh), and refined grids (`refined_grid`: a smaller grid
+with the cells split where the light changes, docs/refined-lattice.md); the one estimated lowest is
+kept. Its random numbers come from `seed` (the bake's), so the same inputs give the same positions.
 """
 
 from __future__ import annotations
