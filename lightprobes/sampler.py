@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from lightprobes.layout import refined_nodes
 from lightprobes.lookup import locate_by_walk
 from lightprobes.octahedral import encode, texel_of
 from lightprobes.sh import LUMINANCE, irradiance_paired
@@ -214,8 +215,6 @@ class LatticeNodes:
     bool (nz, ny, nx), the cells read on the fine lattice (those with an added node)."""
 
     def __init__(self, res: np.ndarray, cells: np.ndarray):
-        from lightprobes.layout import refined_nodes
-
         added = refined_nodes(res, cells)
         self.probe = np.full(added.shape, -1, np.int64)
         self.probe[::2, ::2, ::2] = np.arange(int(np.prod(res + 1))).reshape(added[::2, ::2, ::2].shape)
