@@ -228,19 +228,28 @@ def combine(*layouts: Layout, remove: Sequence[int] = (), max_probes: int = MAX_
     return Layout(merged, warnings=warnings)
 
 
+def cell_nodes(shape, cells) -> np.ndarray:
+    """int64 (len(cells), 27): the nodes of each of `cells` (linear cell indices, x fastest) on the fine
+    lattice of a grid of `shape` cells split once along each axis, as linear indices of that lattice
+    ((2nx+1)(2ny+1)(2nz+1) nodes, x fastest); the cell's eight corners, grid probes, among them."""
+    nx, ny, nz = (int(c) for c in shape)
+    cells = np.asarray(cells, np.int64).reshape(-1)
+    step = np.arange(3)
+    x = 2 * (cells % nx)[:, None] + step
+    y = 2 * ((cells // nx) % ny)[:, None] + step
+    z = 2 * (cells // (nx * ny))[:, None] + step
+    nodes = x[:, None, None, :] + (2 * nx + 1) * (y[:, None, :, None] + (2 * ny + 1) * z[:, :, None, None])
+    return nodes.reshape(len(cells), 27)
+
+
 def refined_nodes(shape, cells) -> np.ndarray:
     """bool (2nz+1, 2ny+1, 2nx+1) over the lattice of a grid of `shape` cells split once along each
     axis: the nodes a refinement of `cells` (linear cell indices, x fastest) adds. A node is added when
     it is not a grid probe and lies on a split cell (inside it, or on its faces or edges); every other
     node of the fine lattice is the grid's trilinear value there (docs/refined-lattice.md)."""
     nx, ny, nz = (int(c) for c in shape)
-    split = np.zeros((nz, ny, nx), bool)
-    split.ravel()[np.asarray(cells, np.int64)] = True
     touched = np.zeros((2 * nz + 1, 2 * ny + 1, 2 * nx + 1), bool)
-    for dz in (0, 1, 2):
-        for dy in (0, 1, 2):
-            for dx in (0, 1, 2):
-                touched[dz:dz + 2 * nz:2, dy:dy + 2 * ny:2, dx:dx + 2 * nx:2] |= split
+    touched.ravel()[cell_nodes(shape, cells).ravel()] = True
     touched[::2, ::2, ::2] = False
     return touched
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lightprobes.layout import refined_nodes
+from lightprobes.layout import cell_nodes, refined_nodes
 from lightprobes.lookup import locate_by_walk
 from lightprobes.octahedral import encode, texel_of
 from lightprobes.sh import LUMINANCE, irradiance_paired
@@ -220,13 +220,8 @@ class LatticeNodes:
         self.probe[::2, ::2, ::2] = np.arange(int(np.prod(res + 1))).reshape(added[::2, ::2, ::2].shape)
         self.probe[added] = int(np.prod(res + 1)) + np.arange(int(added.sum()))
         self.added = int(added.sum())
-        nz, ny, nx = (int(c) for c in res[::-1])
-        fine = np.zeros((nz, ny, nx), bool)
-        for dz in (0, 1, 2):
-            for dy in (0, 1, 2):
-                for dx in (0, 1, 2):
-                    fine |= added[dz:dz + 2 * nz:2, dy:dy + 2 * ny:2, dx:dx + 2 * nx:2]
-        self.fine = fine
+        cells = int(np.prod(res))
+        self.fine = added.ravel()[cell_nodes(res, np.arange(cells))].any(axis=1).reshape(tuple(res[::-1]))
 
 
 _NODES: dict[int, tuple[weakref.ref, LatticeNodes | None]] = {}
@@ -313,12 +308,25 @@ def lattice_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.
     point's coordinates in its cell, corner (i, j, k) of `CELL_CORNERS` weighs
     (i ? f_x : 1 − f_x)(j ? f_y : 1 − f_y)(k ? f_z : 1 − f_z) inside the box, and `cell_weights`
     extrapolates them linearly beyond it."""
-    lo, hi, res = grid
-    t = np.clip((points - lo) / (hi - lo) * res, -reach, res + reach)
-    cell = np.clip(np.floor(t), 0, res - 1).astype(np.int64)
+    res = grid[2]
+    t, cell = _grid_cells(grid, points, reach)
     ijk = cell[:, None, :] + CELL_CORNERS[None]
     probes = ijk[..., 0] + (res[0] + 1) * (ijk[..., 1] + (res[1] + 1) * ijk[..., 2])
     return probes, cell_weights(t - cell)
+
+
+def _grid_cells(grid, points: np.ndarray, reach: float):
+    """(t, cell) of points (M, 3): their grid coordinates clamped to `reach` cells beyond the box, and
+    the cell int64 (M, 3) whose weights they take (`lattice_weights`)."""
+    lo, hi, res = grid
+    t = np.clip((points - lo) / (hi - lo) * res, -reach, res + reach)
+    return t, np.clip(np.floor(t), 0, res - 1).astype(np.int64)
+
+
+def read_fine(grid, nodes: LatticeNodes, points: np.ndarray, reach: float = 0.0) -> np.ndarray:
+    """bool (M,): the points of a refined grid whose cell is read on the fine lattice."""
+    cell = _grid_cells(grid, points, reach)[1]
+    return nodes.fine[cell[:, 2], cell[:, 1], cell[:, 0]]
 
 
 def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np.ndarray, probes: np.ndarray,
@@ -332,18 +340,27 @@ def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np
     lo, hi, res = grid
     cell = (hi - lo) / res
     slots = _grid_slots(grid, probes)
-    moved = np.linalg.norm(positions[probes] - slots, axis=-1)
-    near = moved <= reach * cell.max()
-    # positions are stored as float32: a probe within their rounding of its slot has not moved
-    still = 1e-6 * cell.max() + float32_rounding(positions)
-    rows = np.flatnonzero(np.any(near & (moved > still), axis=1))
+    x = _where_baked(positions, probes, slots, reach * cell.max())
+    rows = np.flatnonzero(np.any(np.linalg.norm(x - slots, axis=-1) > moved_still(cell, positions), axis=1))
     if not len(rows):
         return weights
-    s, x = slots[rows], np.where(near[rows, :, None], positions[probes[rows]], slots[rows])
-    ok, moved = _moved_cell_weights(s, x, weights[rows], cell)
+    ok, moved = _moved_cell_weights(slots[rows], x[rows], weights[rows], cell)
     out = weights.copy()
     out[rows[ok]] = moved[ok]
     return out
+
+
+def _where_baked(positions: np.ndarray, probes: np.ndarray, slots: np.ndarray, reach: float) -> np.ndarray:
+    """Where a lattice reads probes (..., 3): at their positions where those are within `reach` of their
+    slots (nudged off a surface), else at the slots (moved out of a solid)."""
+    x = positions[probes]
+    return np.where((np.linalg.norm(x - slots, axis=-1) <= reach)[..., None], x, slots)
+
+
+def moved_still(cell: np.ndarray, positions: np.ndarray) -> float:
+    """How near its slot a lattice corner counts as not moved: positions are stored as float32, so a
+    probe within their rounding of its slot has not moved."""
+    return 1e-6 * float(np.max(cell)) + float32_rounding(positions)
 
 
 def _grid_slots(grid, probes: np.ndarray) -> np.ndarray:
@@ -370,8 +387,9 @@ def _moved_cell_weights(s: np.ndarray, x: np.ndarray, weights: np.ndarray, cell:
 def refined_weights(grid, nodes: LatticeNodes, positions: np.ndarray, points: np.ndarray, probes: np.ndarray,
                     weights: np.ndarray, reach: float = 0.0, moved_reach: float = 0.0):
     """Probes int64 (M, 16) and weights float64 (M, 16) of points (M, 3) on a refined grid, from their
-    grid cell's `lattice_weights` (probes, weights (M, 8), moved or not): in a cell read on the fine
-    lattice, the `cell_weights` of the point's half cell, whose corners are grid probes, added probes,
+    grid cell's `lattice_weights` (probes, weights (M, 8), moved or not where the cell is read on the
+    grid; replaced where it is read fine): in a cell read on the fine lattice, the `cell_weights` of
+    the point's half cell, whose corners are grid probes, added probes,
     or the grid's trilinear value (its weight goes to the cell's eight probes by their trilinear
     weights there); columns 0-7 are the cell's probes, 8-15 the half cell's added ones (weight 0 where
     a corner is none). With `moved_reach`, every corner within it of its slot is taken where it is (a
@@ -380,8 +398,7 @@ def refined_weights(grid, nodes: LatticeNodes, positions: np.ndarray, points: np
     lo, hi, res = grid
     out_p = np.concatenate([probes, np.repeat(probes[:, :1], 8, axis=1)], axis=1)
     out_w = np.concatenate([weights, np.zeros_like(weights)], axis=1)
-    t = np.clip((points - lo) / (hi - lo) * res, -reach, res + reach)
-    cell = np.clip(np.floor(t), 0, res - 1).astype(np.int64)
+    t, cell = _grid_cells(grid, points, reach)
     rows = np.flatnonzero(nodes.fine[cell[:, 2], cell[:, 1], cell[:, 0]])
     if not len(rows):
         return out_p, out_w
@@ -397,17 +414,11 @@ def refined_weights(grid, nodes: LatticeNodes, positions: np.ndarray, points: np
     if moved_reach > 0:
         size = (hi - lo) / res
         reach_units = moved_reach * size.max()
-
-        def where_baked(probe, slot):  # a corner within the reach of its slot is read where it is
-            x = positions[probe]
-            return np.where((np.linalg.norm(x - slot, axis=-1) <= reach_units)[..., None], x, slot)
-
-        cslot = _grid_slots(grid, probes[rows])
         fslot = lo + node * (0.5 * size)
-        fx = np.einsum("mfc,mcj->mfj", spread, where_baked(probes[rows], cslot))
-        fx = np.where(added[..., None], where_baked(np.where(added, idx, 0), fslot), fx)
-        still = 1e-6 * size.max() + float32_rounding(positions)
-        moved = np.flatnonzero(np.any(np.linalg.norm(fx - fslot, axis=-1) > still, axis=1))
+        fx = np.einsum("mfc,mcj->mfj", spread, _where_baked(positions, probes[rows], _grid_slots(grid, probes[rows]),
+                                                              reach_units))
+        fx = np.where(added[..., None], _where_baked(positions, np.where(added, idx, 0), fslot, reach_units), fx)
+        moved = np.flatnonzero(np.any(np.linalg.norm(fx - fslot, axis=-1) > moved_still(size, positions), axis=1))
         if len(moved):
             ok, w = _moved_cell_weights(fslot[moved], fx[moved], fw[moved], 0.5 * size)
             fw[moved[ok]] = w[ok]
@@ -584,9 +595,12 @@ def _blend_at(volume: Volume, grid, p: np.ndarray, n: np.ndarray, q: np.ndarray,
     valid = np.ones_like(weights)
     if grid is not None:
         probes, weights = lattice_weights(grid, q, blend.extrapolate)
-        if blend.moved_corners > 0:
-            weights = moved_weights(grid, pos, probes, weights, blend.moved_corners)
         nodes = lattice_nodes(volume)
+        if blend.moved_corners > 0 and nodes is None:
+            weights = moved_weights(grid, pos, probes, weights, blend.moved_corners)
+        elif blend.moved_corners > 0:  # cells read fine take their half cell's weights instead
+            coarse = ~read_fine(grid, nodes, q, blend.extrapolate)
+            weights[coarse] = moved_weights(grid, pos, probes[coarse], weights[coarse], blend.moved_corners)
         if nodes is not None:
             probes, weights = refined_weights(grid, nodes, pos, q, probes, weights, blend.extrapolate,
                                               blend.moved_corners)

@@ -46,9 +46,9 @@ from lightprobes.sampler import (
     MOVED_MIN_VOLUME,
     MOVED_NEWTON_STEPS,
     VARIANCE_FLOOR,
-    float32_rounding,
     lattice_nodes,
     layout_grid,
+    moved_still,
     volume_spacing,
 )
 from lightprobes.sh import A_HAT, LUMINANCE, Y00, Y1, Y2_ABS, Y20, Y22
@@ -134,7 +134,7 @@ def chunk_constants(volume: Volume) -> dict[str, str]:
         "lpv_moved_reach": _f(DEFAULT_BLEND.moved_corners * float(np.max((ghi - glo) / gres)) if grid is not None else 0.0),
         "lpv_moved_min_volume": _f(MOVED_MIN_VOLUME),
         # a node closer than this to its slot has not moved (sampler.refined_weights)
-        "lpv_moved_still": _f(1e-6 * float(np.max((ghi - glo) / gres)) + float32_rounding(pos)),
+        "lpv_moved_still": _f(moved_still((ghi - glo) / gres, pos)),
         "lpv_moved_newton_steps": str(MOVED_NEWTON_STEPS),
         "lpv_normal_extrapolate": _f(DEFAULT_BLEND.normal_extrapolate if two_taps else 0.0),
         # below 0: no limit (`Blend`'s inf, which a GLSL literal cannot spell)
@@ -544,14 +544,15 @@ void lpv_blend_sh(vec3 q, out vec3 c[9]) {{
         vec3 f;
         lpv_lattice_weights(q, cell, cw, f);
         for (int k = 0; k < 8; ++k) ct[k] = lpv_probe_texel(cell[k]);
-        if (lpv_moved_reach > 0.0) lpv_moved_weights(cell, ct, f, cw);
         int added[8];
         float wa[8];
         vec4 ta[8];
         bool fine = lpv_refined && lpv_lattice_node(2 * lpv_grid_coords(cell[0]) + 1) != -1;
-        if (fine) {{
+        if (fine) {{  // the half cell's weights replace the cell's, moved or not
             lpv_refined_weights(cell, ct, f, cw, added, wa, ta);
             count = 16;
+        }} else if (lpv_moved_reach > 0.0) {{
+            lpv_moved_weights(cell, ct, f, cw);
         }}
         for (int k = 0; k < 8; ++k) {{
             probes[k] = cell[k];

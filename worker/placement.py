@@ -607,7 +607,7 @@ def refined_grid(baker, lo, hi, budget: int, min_spacing: float, align: str, poi
     with normals, their squared luminance differences summed per cell, until the budget is spent; or
     None: no base, nothing split, or the base split everywhere fits the budget (the uniform grid then
     is a candidate as such). Both layouts are traced by `baker` (a `_DecisionBake`)."""
-    from lightprobes.layout import refine, refined_nodes
+    from lightprobes.layout import cell_nodes, refine, refined_nodes
     from lightprobes.sampler import sample
     from worker.lighting import LUMINANCE
 
@@ -627,14 +627,19 @@ def refined_grid(baker, lo, hi, budget: int, min_spacing: float, align: str, poi
     ijk = np.clip(np.floor(t), 0, shape - 1).astype(np.int64)
     score = np.bincount(ijk[:, 0] + shape[0] * (ijk[:, 1] + shape[1] * ijk[:, 2]), d2, minlength=cells)
     room = budget - base.probe_count
-    chosen, added = [], np.zeros((2 * shape[2] + 1, 2 * shape[1] + 1, 2 * shape[0] + 1), bool)
-    for c in np.argsort(-score, kind="stable"):
+    order = np.argsort(-score, kind="stable")
+    taken = np.zeros((2 * shape[2] + 1, 2 * shape[1] + 1, 2 * shape[0] + 1), bool)
+    taken[::2, ::2, ::2] = True  # the grid's probes: a split adds none of them
+    taken = taken.ravel()
+    chosen, count = [], 0
+    for c, nodes in zip(order, cell_nodes(shape, order), strict=True):
         if score[c] <= 0.0:
             break
-        more = added | refined_nodes(shape, [c])
-        if more.sum() > room:
+        new = nodes[~taken[nodes]]
+        if count + len(new) > room:
             break
-        added = more
+        taken[new] = True
+        count += len(new)
         chosen.append(int(c))
     return refine(base, chosen) if chosen else None
 
