@@ -1,8 +1,9 @@
 """Automatic placement by geometry and by lighting against uniform grids, on the receiver benchmark
 (bench/receivers.py).
 
-For each probe budget, `layout: {"auto": {"max_probes": N}}` is placed by geometry and
-`{"auto": {"max_probes": N, "target_error": --target}}` by lighting error (worker/placement.py; the
+For each probe budget, `layout: {"auto": {"max_probes": N}}` is placed by geometry (the "auto" rows:
+what a layout of the placed probes alone gets, a whole grid; the "octree" rows: what a layout joined by
+hand points gets) and `{"auto": {"max_probes": N, "target_error": --target}}` by lighting error (worker/placement.py; the
 target is small enough that the budget is spent), baked at the receiver benchmark's quality and scored
 at its receivers against its Mitsuba truth (independent of the placement's own validation points, which
 the engine traces); the uniform grids are the benchmark's own (cached volumes in bench/out/ are
@@ -34,7 +35,7 @@ from receivers import OUT, RESULTS, VARIANTS, admissible, baked, figures, load_s
 from lightprobes.layout import grid, placed_grid, points  # noqa: E402
 from lightprobes.sampler import sample  # noqa: E402
 from lightprobes.volume import FLAG_VALID, read_volume, write_volume  # noqa: E402
-from worker.placement import AutoParams, place_by_geometry, place_by_lighting  # noqa: E402
+from worker.placement import AutoParams, place, place_by_geometry, place_by_lighting  # noqa: E402
 from worker.quality import PRESETS  # noqa: E402
 
 #: "mesh_default": the mesh with its depth test, what every layout without a lattice gets (auto layouts
@@ -51,18 +52,26 @@ def score(volume, data, parts, part_names) -> dict:
     return out
 
 
-def auto_volume(name, scene, budget, quality, target=None):
+def auto_volume(name, scene, budget, quality, kind="auto", target=None):
+    """kind: "auto" (`place`, the placed probes alone), "octree" (`place_by_geometry`) or "lighting"."""
     from worker.api import bake
 
     t0 = time.perf_counter()
-    if target is None:
+    if kind == "lighting":
+        placement = place_by_lighting(scene, AutoParams(max_probes=budget, target_error=target, seed=quality.seed))
+    elif kind == "octree":
         placement = place_by_geometry(scene, AutoParams(max_probes=budget))
     else:
-        placement = place_by_lighting(scene, AutoParams(max_probes=budget, target_error=target, seed=quality.seed))
+        placement = place(scene, AutoParams(max_probes=budget))
     place_s = time.perf_counter() - t0
     # cached by the positions themselves: a change of the placement rules bakes again
     digest = hashlib.sha256(placement.positions.tobytes()).hexdigest()[:12]
-    kind = "auto" if target is None else ("lightgrid" if placement.grid else "light")
+    if kind == "lighting":
+        kind = "lightgrid" if placement.grid else "light"
+    elif placement.grid:
+        kind = "geogrid"
+    else:
+        kind = "auto"  # the octree's (its cache's name from before whole grids)
     path = OUT / f"placement_{name}_{kind}{budget}_{digest}.lpv"
     seconds = path.with_suffix(".seconds")
     if path.exists() and seconds.exists():
@@ -106,11 +115,10 @@ def main() -> None:
                                                                                                 part_names)}
         result["rows"].append(row)
         print(_line(row), flush=True)
-    targets = [None] if args.no_lighting else [None, args.target]
-    for target in targets:
+    kinds = ["auto", "octree"] if args.no_lighting else ["auto", "octree", "lighting"]
+    for kind in kinds:
         for budget in (int(b) for b in args.budgets.split(",")):
-            volume, placement, place_s, bake_s = auto_volume(args.scene, scene, budget, quality, target)
-            kind = "auto" if target is None else "lighting"
+            volume, placement, place_s, bake_s = auto_volume(args.scene, scene, budget, quality, kind, args.target)
             row = {"layout": f"{kind} max_probes={budget}", "probes": len(placement.positions),
                    "valid": int(((volume.probe_flags & FLAG_VALID) != 0).sum()), "place_seconds": round(place_s, 3),
                    "bake_seconds": None if bake_s is None else round(bake_s, 1), "placement": placement.counts,
@@ -127,7 +135,7 @@ def main() -> None:
     print(markdown_table(result))
 
 
-KINDS = (("grid", "o-"), ("auto", "s-"), ("lighting", "^-"))
+KINDS = (("grid", "o-"), ("auto", "s-"), ("octree", "v:"), ("lighting", "^-"))
 
 
 def probes_for_best_grid(result: dict, variant: str) -> dict:

@@ -121,3 +121,43 @@ def test_auto_without_the_scene_and_bad_fields_are_refused_naming_the_field():
         with pytest.raises(LayoutError) as e:
             params_from_spec(auto)
         assert e.value.field == field
+
+
+def slab_scene(y_lo, y_hi):
+    """A closed slab across a 10-unit square at heights [y_lo, y_hi]: the bounds below are the user's."""
+    v, f = box([0, y_lo, 0], [10, y_hi, 10])
+    return Scene(v, f.astype(np.int32), np.zeros(len(f), np.int32), [Material("grey", np.full(3, 0.5), np.zeros(3))])
+
+
+@pytest.mark.parametrize("slab, align, first", [((3.6, 4.0), "over the bounds", 0.1), ((6.5, 6.9), "of cell centres", 1.25)])
+def test_alone_placement_by_geometry_is_the_budget_grid_whose_layers_miss_the_geometry(slab, align, first):
+    # 64 probes over [0, 10]^3: cell centres put layers at 1.25, 3.75, 6.25, 8.75; the grid over the
+    # bounds less 1% at 0.1, 3.37, 6.63, 9.9. Each slab holds one layer of one alignment (16 probes)
+    scene = slab_scene(*slab)
+    spec = {"auto": {"max_probes": 64, "bounds": {"min": [0, 0, 0], "max": [10, 10, 10]}}}
+    layout = layout_from_spec(spec, place=placer(scene))
+    assert layout.grid_shape == (3, 3, 3) and layout.probe_count == 64
+    np.testing.assert_allclose(layout.grid_min, first)
+    assert align in layout.warnings[0] and "read on its lattice" in layout.warnings[0]
+    assert "0 of them inside geometry" in layout.warnings[0]
+    assert not np.any((layout.positions[:, 1] >= slab[0]) & (layout.positions[:, 1] <= slab[1]))
+
+
+def test_placement_by_geometry_joined_by_hand_points_or_parts_is_the_octree():
+    scene = room_scene()
+    auto = {"max_spacing": 2.5, "min_spacing": 0.625, "max_probes": 500}
+    alone = layout_from_spec({"auto": auto}, place=placer(scene))
+    assert alone.grid_shape is not None and alone.probe_count <= 500
+    with_points = layout_from_spec({"auto": auto, "points": [[5.0, 8.0, 5.0]]}, place=placer(scene))
+    with_removal = layout_from_spec({"auto": auto, "remove": [0]}, place=placer(scene))
+    octree = place_by_geometry(scene, params_from_spec(auto))
+    assert with_points.grid_shape is None and with_removal.grid_shape is None
+    np.testing.assert_array_equal(with_removal.positions, octree.positions[1:])
+    assert "octree" in with_points.warnings[0]
+
+
+def test_auto_with_no_geometry_within_its_bounds_is_refused_naming_auto():
+    spec = {"auto": {"bounds": {"min": [20, 20, 20], "max": [30, 30, 30]}}}
+    with pytest.raises(LayoutError) as e:
+        layout_from_spec(spec, place=placer(room_scene()))
+    assert e.value.field == "auto"

@@ -13,6 +13,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from client import Client
+from lightprobes.sampler import layout_grid
 from lightprobes.volume import read_volume
 from tests.client_support import shared_service
 from worker.loaders import load_scene_file
@@ -51,10 +52,12 @@ def test_the_sdk_places_probes_in_a_stored_scene_as_the_engine_does_deterministi
         scene = client.upload_scene(CORNELL)
         layout = client.create_layout(auto=AUTO, scene=scene)
         again = client.create_layout(auto=AUTO, scene=scene)
-    local = place_by_geometry(load_scene_file(CORNELL), params_from_spec(AUTO))
+    # standing alone, placement by geometry is a whole grid
+    local = place(load_scene_file(CORNELL), params_from_spec(AUTO))
+    assert local.grid is not None
     assert layout.id == again.id and layout.probe_count == again.probe_count == len(local.positions)
     assert 0 < layout.probe_count <= AUTO["max_probes"]
-    assert any("auto: placed" in w for w in layout.warnings)
+    assert any("auto: placed" in w and "grid" in w for w in layout.warnings)
 
 
 def test_auto_inline_in_a_bake_is_placed_in_the_bakes_scene_and_bakes(service, tmp_path):
@@ -80,6 +83,8 @@ def test_the_cli_bakes_with_auto_and_a_probe_budget(service, tmp_path):
     assert result.returncode == 0, result.stderr
     volume = read_volume(tmp_path / "auto.lpv")
     assert 0 < len(volume.probe_positions) <= 200
+    # a whole grid: the volume names it, so /sample and the shader read it on its lattice
+    assert layout_grid(volume) is not None and int(np.prod(layout_grid(volume)[2] + 1)) == volume.probe_count
     misuse = subprocess.run(
         [sys.executable, "-m", "client.cli", "bake", str(CORNELL), "--spacing", "1", "--max-probes", "200",
          "-o", "x.lpv"], cwd=tmp_path, capture_output=True, text=True, timeout=60,

@@ -1,7 +1,16 @@
 """Automatic probe placement by geometry and by lighting error (docs/placement.md).
 
+    placement = place(scene, AutoParams(...), hand_points)   # either, by `target_error`
+    placement = grid_by_geometry(scene, AutoParams(...))
     placement = place_by_geometry(scene, AutoParams(...), hand_points)
     placement = place_by_lighting(scene, AutoParams(..., target_error=e, seed=s), hand_points)
+
+By geometry, where the placed probes are the whole layout (`grid_by_geometry`): the uniform grid the
+budget allows, in the alignment whose probes land least in or on geometry, read on its lattice (a
+uniform grid read so has less surface error than the octree below on every benchmark scene and
+budget: docs/placement.md, round 8). Its slots inside solids stay slots, untraced and of weight 0.
+
+By geometry, joined by hand points or other parts of a layout (`place_by_geometry`):
 
 1. A coarse grid of cells no larger than `max_spacing` covers the bounds.
 2. Octree refinement: a cell that a triangle overlaps (exact separating-axis test) is split in eight,
@@ -85,8 +94,8 @@ class AutoParams:
     max_probes: budget of generated probes or None; target_error: placement by lighting error until
     the estimated surface error (relative, luminance) is under it; seed: its random numbers (the
     bake's seed); validation_points (default from the budget) and decision_rays: its cost; whole_grid:
-    placement by lighting may return the budget's uniform grid (False where other parts of the layout
-    join the placed probes, which would leave no whole grid to read on its lattice)."""
+    placement may return a whole grid (False where other parts of the layout join the placed probes,
+    which would leave no whole grid to read on its lattice)."""
 
     bounds_min: np.ndarray | None = None
     bounds_max: np.ndarray | None = None
@@ -105,7 +114,8 @@ class Placement:
     """positions float64 (P, 3) generated probes in lattice order; cell float64 (P,) the size of the
     smallest leaf cell each is a corner of; counts and warnings for the layout's answer; grid the
     `lightprobes.layout.grid` arguments (min, max, resolution) when the positions are that whole grid
-    (placement by lighting kept a `budget_grid` read on its lattice), else None."""
+    (a `budget_grid` read on its lattice), else None; summary the answer's first warning where the
+    placement words its own (`grid_by_geometry`)."""
 
     positions: np.ndarray
     cell: np.ndarray
@@ -113,6 +123,7 @@ class Placement:
     warnings: list[str]
     lighting: dict | None = field(default=None)
     grid: dict | None = field(default=None)
+    summary: str | None = field(default=None)
 
 
 def params_from_spec(auto: dict) -> AutoParams:
@@ -188,10 +199,7 @@ def place_by_geometry(scene, params: AutoParams, hand_points: np.ndarray | None 
     then dropped corners inside solids (or near hand points), refinement runs again on a budget larger
     by what they left, up to FILL_TRIES times, and the fullest placement within the budget is kept.
     """
-    if tracer is None:
-        from worker.tracer import Tracer
-
-        tracer = Tracer(np.asarray(scene.vertices, np.float64), np.asarray(scene.faces))
+    tracer = _tracer(scene, tracer)
     budget = params.max_probes or DEFAULT_MAX_PROBES
     best, trial = None, budget
     for _try in range(FILL_TRIES):
@@ -205,6 +213,59 @@ def place_by_geometry(scene, params: AutoParams, hand_points: np.ndarray | None 
     if best is None:  # every larger trial overshot: the budget as given, which never does
         best = _place_once(scene, params, budget, budget, hand_points, tracer)
     return best
+
+
+def _tracer(scene, tracer=None):
+    if tracer is None:
+        from worker.tracer import Tracer
+
+        tracer = Tracer(np.asarray(scene.vertices, np.float64), np.asarray(scene.faces))
+    return tracer
+
+
+def grid_by_geometry(scene, params: AutoParams, tracer=None) -> Placement | None:
+    """Placement by geometry of a layout that is the placed probes alone: the uniform `budget_grid` of
+    `max_probes` (at least `min_spacing` apart) in the alignment (GRID_ALIGNS) whose probes the bake's
+    classification finds least in or on geometry (inside a solid, or moved off a surface; ties: the
+    first), as a whole grid read on its lattice. None when no triangle meets the bounds or no grid fits
+    (the octree's placement then answers). The grid's slots inside solids stay in it, untraced and of
+    weight 0 (a lattice has no holes); its slots far from every surface light what moves through the
+    air there."""
+    from lightprobes.volume import FLAG_RELOCATED, FLAG_VALID
+    from worker.classify import classify_probes
+
+    tracer = _tracer(scene, tracer)
+    lo, hi, max_spacing, min_spacing = _extent(scene, params)
+    tri = tracer.vertices[tracer.faces]
+    if not np.any(np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)):
+        return None
+    budget = params.max_probes or DEFAULT_MAX_PROBES
+    best = None
+    for align in GRID_ALIGNS:
+        layout = budget_grid(lo, hi, budget, min_spacing, align)
+        if layout is None:
+            continue
+        flags = classify_probes(tracer, layout.positions).flags  # as the bake classifies them
+        valid = (flags & FLAG_VALID) != 0
+        inside, moved = int((~valid).sum()), int(((flags & FLAG_RELOCATED) != 0)[valid].sum())
+        if valid.any() and (best is None or inside + moved < best[0]):
+            best = (inside + moved, align, layout, inside, moved)
+    if best is None:
+        return None
+    _, align, layout, inside, moved = best
+    shape = [int(c) for c in layout.grid_shape]
+    cell = float(np.max((layout.grid_max - layout.grid_min) / np.asarray(shape)))
+    n = len(layout.positions)
+    warnings = []
+    if cell > max_spacing * (1 + 1e-9):
+        warnings.append(f"auto.max_probes: a budget of {budget} probes needs a spacing of {cell:.4g}, "
+                        f"over max_spacing {max_spacing:.4g}")
+    entry = {"align": align, "read": "lattice", "resolution": shape}
+    summary = (f"auto: placed {n} probes by geometry as {describe_grid(entry)}: {inside} of them inside "
+               f"geometry (not traced, weight 0), {moved} moved off a surface")
+    counts = {"generated": n, "placed": n, "levels": 0, "inside": inside, "relocated": moved}
+    spec = {"min": layout.grid_min.tolist(), "max": layout.grid_max.tolist(), "resolution": shape}
+    return Placement(layout.positions, np.full(n, cell), counts, warnings, None, spec, summary)
 
 
 #: Refinement runs at most this many times to fill the budget that dropped corners left, and stops
@@ -848,8 +909,13 @@ _LIGHTING_CACHE_SIZE = 8
 
 
 def place(scene, params: AutoParams, hand_points: np.ndarray | None = None, tracer=None) -> Placement:
-    """Placement by lighting when `params.target_error` is set, else by geometry."""
+    """Placement by lighting when `params.target_error` is set, else by geometry: a whole grid where the
+    placed probes are the layout (`params.whole_grid`, no hand points), else the octree's."""
     if params.target_error is None:
+        if params.whole_grid and (hand_points is None or not len(hand_points)):
+            whole = grid_by_geometry(scene, params, tracer)
+            if whole is not None:
+                return whole
         return place_by_geometry(scene, params, hand_points, tracer)
     hand = b"" if hand_points is None else np.asarray(hand_points, np.float64).tobytes()
     key = (scene.sha256, tuple(v.tobytes() if isinstance(v, np.ndarray) else v for v in vars(params).values()),
@@ -881,7 +947,9 @@ class Placer:
         octree = (f"{c['generated']} octree corners to level {c['levels']}, {c.get('relocated', 0)} moved out of "
                   f"geometry, {c.get('inside', 0)} dropped inside it, {c.get('near_hand_points', 0)} dropped near "
                   f"hand-placed points")
-        if placement.lighting is None:
+        if placement.summary is not None:
+            summary = placement.summary
+        elif placement.lighting is None:
             summary = f"auto: placed {c['placed']} probes by geometry ({octree})"
         elif "kept_grid" in placement.lighting:
             summary = f"auto: placed {c['placed']} probes as {describe_grid(placement.lighting['kept_grid'])}"
