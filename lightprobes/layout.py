@@ -215,7 +215,7 @@ def combine(*layouts: Layout, remove: Sequence[int] = (), max_probes: int = MAX_
     if not keep.any():
         raise LayoutError("remove", "removes every probe; a layout needs at least one")
     kept = np.flatnonzero(keep)
-    merged, dropped = _merge_duplicates(positions[kept])
+    merged, dropped = merge_duplicates(positions[kept])
     for j, first in dropped:
         warnings.append(f"probe {kept[j]} duplicates probe {kept[first]} and was merged into it")
     clash = float32_collision(merged)
@@ -310,7 +310,7 @@ def _float32_reason(pair: np.ndarray, indices=None, axis=None) -> str:
             f"nearer the origin or space the probes wider")
 
 
-def _merge_duplicates(positions: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:
+def merge_duplicates(positions: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """Drop every probe within DUPLICATE_EPSILON × diagonal of an earlier one.
 
     Returns the kept positions and (dropped index, earlier index) pairs, both into `positions`.

@@ -161,3 +161,15 @@ def test_auto_with_no_geometry_within_its_bounds_is_refused_naming_auto():
     with pytest.raises(LayoutError) as e:
         layout_from_spec(spec, place=placer(room_scene()))
     assert e.value.field == "auto"
+
+
+def test_a_flat_scene_gets_one_probe_where_its_two_corner_layers_land_together():
+    # one quad: the bounds are flat, the octree's two corner layers a hair apart, and classification
+    # moves both off the quad's front to the same places
+    quad = Scene(np.array([[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]], float), np.array([[0, 1, 2], [0, 2, 3]], np.int32),
+                 np.zeros(2, np.int32), [Material("grey", np.full(3, 0.5), np.zeros(3))])
+    layout = layout_from_spec({"auto": {"max_probes": 100}}, place=placer(quad))
+    assert 0 < layout.probe_count <= 100
+    assert f"placed {layout.probe_count} probes" in layout.warnings[0] and "merged onto others" in layout.warnings[0]
+    assert not any("duplicates" in w for w in layout.warnings)
+    assert np.all(layout.positions[:, 1] < 0)  # the quad faces down: its front side

@@ -348,6 +348,15 @@ def _place_once(scene, params: AutoParams, budget: int, stated: int, hand_points
         counts["inside"] = int((~valid).sum())
         counts["relocated"] = int(((classified.flags & FLAG_RELOCATED) != 0)[valid].sum())
         positions, cell = classified.positions[valid], cell[valid]
+        # flat bounds (a scene of one plane) give two corner layers a hair apart, which classification
+        # moves off the plane to the same place: one probe each, in lattice order
+        from lightprobes.layout import merge_duplicates
+
+        _, dropped = merge_duplicates(positions)  # the layout's own rule for a duplicate
+        keep = np.ones(len(positions), bool)
+        keep[[j for j, _ in dropped]] = False
+        counts["merged"] = int((~keep).sum())
+        positions, cell = positions[keep], cell[keep]
     if hand_points is not None and len(hand_points) and len(positions):
         from scipy.spatial import cKDTree
 
@@ -946,7 +955,7 @@ class Placer:
         c = placement.counts
         octree = (f"{c['generated']} octree corners to level {c['levels']}, {c.get('relocated', 0)} moved out of "
                   f"geometry, {c.get('inside', 0)} dropped inside it, {c.get('near_hand_points', 0)} dropped near "
-                  f"hand-placed points")
+                  f"hand-placed points" + (f", {c['merged']} merged onto others" if c.get("merged") else ""))
         if placement.summary is not None:
             summary = placement.summary
         elif placement.lighting is None:
