@@ -173,3 +173,22 @@ def test_a_flat_scene_gets_one_probe_where_its_two_corner_layers_land_together()
     assert f"placed {layout.probe_count} probes" in layout.warnings[0] and "merged onto others" in layout.warnings[0]
     assert not any("duplicates" in w for w in layout.warnings)
     assert np.all(layout.positions[:, 1] < 0)  # the quad faces down: its front side
+
+
+def test_a_whole_grid_warns_of_max_spacing_only_where_the_user_gave_it():
+    scene = room_scene()
+    plain = layout_from_spec({"auto": {"max_probes": 27}}, place=placer(scene))
+    asked = layout_from_spec({"auto": {"max_probes": 27, "max_spacing": 2.0}}, place=placer(scene))
+    assert plain.grid_shape is not None and not any("max_spacing" in w for w in plain.warnings)
+    assert any("auto.max_probes" in w and "over max_spacing 2" in w for w in asked.warnings)
+
+
+def test_a_long_corridor_spends_the_budget_unless_the_user_limits_the_spacing():
+    # 100 x 2 x 2: the octree's default finest spacing (100 / 32) would allow 32 x 2 x 2 probes
+    v, f = box([0, 0, 0], [100, 2, 2], inward=True)
+    scene = Scene(v, f.astype(np.int32), np.zeros(len(f), np.int32), [Material("grey", np.full(3, 0.5), np.zeros(3))])
+    spent = layout_from_spec({"auto": {"max_probes": 1000}}, place=placer(scene))
+    assert spent.grid_shape is not None and 800 <= spent.probe_count <= 1000
+    limited = layout_from_spec({"auto": {"max_probes": 1000, "min_spacing": 1.0}}, place=placer(scene))
+    spacing = (limited.grid_max - limited.grid_min) / np.asarray(limited.grid_shape)
+    assert limited.probe_count < spent.probe_count and spacing.min() >= 1.0 - 1e-9

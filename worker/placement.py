@@ -225,7 +225,7 @@ def _tracer(scene, tracer=None):
 
 def grid_by_geometry(scene, params: AutoParams, tracer=None) -> Placement | None:
     """Placement by geometry of a layout that is the placed probes alone: the uniform `budget_grid` of
-    `max_probes` (at least `min_spacing` apart) in the alignment (GRID_ALIGNS) whose probes the bake's
+    `max_probes` (at least a given `min_spacing` apart) in the alignment (GRID_ALIGNS) whose probes the bake's
     classification finds least in or on geometry (inside a solid, or moved off a surface; ties: the
     first), as a whole grid read on its lattice. None when no triangle meets the bounds or no grid fits
     (the octree's placement then answers). The grid's slots inside solids stay in it, untraced and of
@@ -240,9 +240,11 @@ def grid_by_geometry(scene, params: AutoParams, tracer=None) -> Placement | None
     if not np.any(np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)):
         return None
     budget = params.max_probes or DEFAULT_MAX_PROBES
+    # the default min_spacing is the octree's finest level; a grid is limited by a spacing the user gave
+    floor = params.min_spacing if params.min_spacing is not None else 1e-6 * float(np.max(hi - lo))
     best = None
     for align in GRID_ALIGNS:
-        layout = budget_grid(lo, hi, budget, min_spacing, align)
+        layout = budget_grid(lo, hi, budget, floor, align)
         if layout is None:
             continue
         flags = classify_probes(tracer, layout.positions).flags  # as the bake classifies them
@@ -257,7 +259,7 @@ def grid_by_geometry(scene, params: AutoParams, tracer=None) -> Placement | None
     cell = float(np.max((layout.grid_max - layout.grid_min) / np.asarray(shape)))
     n = len(layout.positions)
     warnings = []
-    if cell > max_spacing * (1 + 1e-9):
+    if params.max_spacing is not None and cell > max_spacing * (1 + 1e-9):  # the default has no say in a grid
         warnings.append(f"auto.max_probes: a budget of {budget} probes needs a spacing of {cell:.4g}, "
                         f"over max_spacing {max_spacing:.4g}")
     entry = {"align": align, "read": "lattice", "resolution": shape}
