@@ -3,10 +3,10 @@
 
 For each probe budget, `layout: {"auto": {"max_probes": N}}` is placed by geometry (the "auto" rows:
 what a layout of the placed probes alone gets, a whole grid; the "octree" rows: what a layout joined by
-hand points gets) and `{"auto": {"max_probes": N, "target_error": --target}}` by lighting error (worker/placement.py; the
-target is small enough that the budget is spent), baked at the receiver benchmark's quality and scored
-at its receivers against its Mitsuba truth (independent of the placement's own validation points, which
-the engine traces); the uniform grids are the benchmark's own (cached volumes in bench/out/ are
+hand points gets) and `{"auto": {"max_probes": N, "target_error": --target}}` by lighting error
+(worker/placement.py; the target is small enough that the budget is spent), baked at the receiver
+benchmark's quality and scored at its receivers against its Mitsuba truth (independent of the
+placement's own validation points, which the engine traces); the uniform grids are the benchmark's own (cached volumes in bench/out/ are
 reused). Figures: nrms of luminance (bench/receivers.py `figures`) with the sampler variants that apply
 to any layout ("mesh_default": the mesh with its depth test, what a layout without a lattice gets;
 "default": what `/sample` does, a whole grid's lattice), the probes placed, placement

@@ -225,9 +225,9 @@ def _tracer(scene, tracer=None):
 
 def grid_by_geometry(scene, params: AutoParams, tracer=None) -> Placement | None:
     """Placement by geometry of a layout that is the placed probes alone: the uniform `budget_grid` of
-    `max_probes` (at least a given `min_spacing` apart) in the alignment (GRID_ALIGNS) whose probes the bake's
-    classification finds least in or on geometry (inside a solid, or moved off a surface; ties: the
-    first), as a whole grid read on its lattice. None when no triangle meets the bounds or no grid fits
+    `max_probes` (at least a given `min_spacing` apart) in the alignment (GRID_ALIGNS) whose probes
+    the bake's classification finds least in or on geometry (inside a solid, or moved off a surface;
+    ties: the first), as a whole grid read on its lattice. None when no triangle meets the bounds or no grid fits
     (the octree's placement then answers). The grid's slots inside solids stay in it, untraced and of
     weight 0 (a lattice has no holes); its slots far from every surface light what moves through the
     air there."""
@@ -235,7 +235,7 @@ def grid_by_geometry(scene, params: AutoParams, tracer=None) -> Placement | None
     from worker.classify import classify_probes
 
     tracer = _tracer(scene, tracer)
-    lo, hi, max_spacing, min_spacing = _extent(scene, params)
+    lo, hi, max_spacing, _ = _extent(scene, params)
     tri = tracer.vertices[tracer.faces]
     if not np.any(np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)):
         return None
