@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from probe_scenes import box, room_with_block
 
@@ -172,6 +172,8 @@ def test_splitting_the_rays_into_smaller_embree_calls_changes_nothing(monkeypatc
 
 
 @settings(max_examples=25, deadline=None)
+# a shallow probe whose free neighbours hold it to an exit out of reach (it stays, invalid)
+@example(angles=(0.0, 0.0, 0.0), log_scale=0.0, offset=(0.0, 0.0, 0.0), seed=8102)
 @given(
     angles=st.tuples(*[st.floats(0.0, 2.0 * np.pi)] * 3),
     log_scale=st.floats(-3.0, 4.0),
@@ -199,8 +201,18 @@ def test_any_rotated_scaled_box_keeps_deep_probes_inside_and_clear_ones_untouche
     assert np.all(result.flags[deep] == FLAG_INSIDE)
     assert np.all(result.flags[clear] == FLAG_VALID)
     assert np.array_equal(result.positions[clear], (local @ rot.T * scale + centre)[clear])
-    # a probe just inside a face ends outside the box, within the allowed move
+    # a probe just inside a face ends outside the box, within the allowed move, or (where its free
+    # neighbours hold it to an exit on their side that is out of reach) stays where it was, invalid
+    world = local @ rot.T * scale + centre
     shallow = (depth_inside > 0.0) & (depth_inside < 0.1)
-    assert np.all(result.flags[shallow] & FLAG_RELOCATED)
-    moved_local = (result.positions[shallow] - centre) @ rot / scale
+    moved = (result.flags & FLAG_RELOCATED) != 0
+    assert np.all(moved[shallow] | (result.flags[shallow] == FLAG_INSIDE))
+    moved_local = (result.positions[shallow & moved] - centre) @ rot / scale
     assert np.all(np.abs(moved_local).max(axis=1) > 1.0)
+    assert np.all(np.linalg.norm(result.positions - world, axis=1)[shallow] <= 0.2 * scale * (1 + 1e-9))
+    assert np.array_equal(result.positions[shallow & ~moved], world[shallow & ~moved])
+    # alone, with no neighbours to hold it, each leaves through its nearest face
+    for i in np.flatnonzero(shallow):
+        alone = classify_probes(tracer, world[i : i + 1], spacing[i : i + 1])
+        assert alone.flags[0] & FLAG_RELOCATED
+        assert np.abs((alone.positions[0] - centre) @ rot / scale).max() > 1.0
