@@ -152,9 +152,7 @@ def grid(min, max, resolution=None, spacing=None, max_probes: int = MAX_PROBES) 
     # Exact bounds at the ends, whatever linspace rounds to in between.
     for a in range(3):
         axes[a][0], axes[a][-1] = lo[a], hi[a]
-        same = np.flatnonzero(np.diff(axes[a].astype(np.float32)) == 0)
-        if len(same):
-            raise LayoutError(cells_field, _float32_reason(axes[a][same[0] : same[0] + 2], axis=a))
+        _check_float32_axis(axes[a], a, cells_field)
     z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
     positions = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
     return Layout(positions, grid_shape=(cells[0], cells[1], cells[2]), grid_min=lo, grid_max=hi)
@@ -264,17 +262,21 @@ def refine(layout: Layout, cells: Sequence[int]) -> Layout:
     if len(ids) and (ids[0] < 0 or ids[-1] >= np.prod(shape)):
         raise LayoutError("refined", f"cell indices must lie in [0, {int(np.prod(shape))})")
     step = (layout.grid_max - layout.grid_min) / (2 * shape)
-    for a in range(3):  # the half cells' planes, as `grid` checks its own
-        axis = layout.grid_min[a] + np.arange(2 * shape[a] + 1) * step[a]
-        same = np.flatnonzero(np.diff(axis.astype(np.float32)) == 0)
-        if len(same) and len(ids):
-            raise LayoutError("refined", _float32_reason(axis[same[0] : same[0] + 2], axis=a))
+    for a in range(3) if len(ids) else ():  # the half cells' planes, as `grid` checks its own
+        _check_float32_axis(layout.grid_min[a] + np.arange(2 * shape[a] + 1) * step[a], a, "refined")
     added = refined_nodes(shape, ids)
     z, y, x = np.nonzero(added)
     fine = layout.grid_min + np.stack([x, y, z], axis=1) * step
     positions = np.concatenate([layout.positions, fine], axis=0)
     return Layout(positions, layout.grid_shape, layout.grid_min, layout.grid_max, list(layout.warnings),
                   tuple(int(i) for i in ids))
+
+
+def _check_float32_axis(values: np.ndarray, axis: int, field: str) -> None:
+    """Refuse (LayoutError naming `field`) a grid's planes along `axis` that float32 cannot tell apart."""
+    same = np.flatnonzero(np.diff(values.astype(np.float32)) == 0)
+    if len(same):
+        raise LayoutError(field, _float32_reason(values[same[0] : same[0] + 2], axis=axis))
 
 
 def float32_collision(positions: np.ndarray) -> tuple[int, int] | None:
@@ -332,9 +334,19 @@ def merge_duplicates(positions: np.ndarray) -> tuple[np.ndarray, list[tuple[int,
     return positions[~drop], [(int(j), int(i)) for j, i in zip(later, earlier, strict=True)]
 
 
+def grid_spec(layout: Layout) -> dict:
+    """A whole-grid layout as `grid`'s min, max and resolution, with ``refined`` its split cells where
+    it has any: what `placed_grid` builds again, and a volume's ``layout_grid`` metadata."""
+    spec = {"min": [float(x) for x in layout.grid_min], "max": [float(x) for x in layout.grid_max],
+            "resolution": [int(x) for x in layout.grid_shape]}
+    if layout.grid_refined:
+        spec["refined"] = [int(c) for c in layout.grid_refined]
+    return spec
+
+
 def placed_grid(spec: dict, max_probes: int = MAX_PROBES) -> Layout:
-    """The whole grid a placement returned: `grid`'s min, max and resolution, with the cells it names
-    in ``refined`` split (`refine`)."""
+    """The whole grid a placement returned (`grid_spec`): `grid`'s min, max and resolution, with the
+    cells it names in ``refined`` split (`refine`)."""
     part = grid(spec["min"], spec["max"], spec["resolution"], max_probes=max_probes)
     return refine(part, spec["refined"]) if spec.get("refined") else part
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lightprobes.layout import cell_nodes, refined_nodes
+from lightprobes.layout import cell_nodes, grid_spec, refined_nodes
 from lightprobes.lookup import locate_by_walk
 from lightprobes.octahedral import encode, texel_of
 from lightprobes.sh import LUMINANCE, irradiance_paired
@@ -223,6 +223,10 @@ class LatticeNodes:
         cells = int(np.prod(res))
         self.fine = added.ravel()[cell_nodes(res, np.arange(cells))].any(axis=1).reshape(tuple(res[::-1]))
 
+    def reads_fine(self, cell: np.ndarray) -> np.ndarray:
+        """bool (M,): whether grid cells int64 (M, 3) (x, y, z) are read on the fine lattice."""
+        return self.fine[cell[:, 2], cell[:, 1], cell[:, 0]]
+
 
 _NODES: dict[int, tuple[weakref.ref, LatticeNodes | None]] = {}
 
@@ -251,11 +255,7 @@ def layout_grid_metadata(layout) -> dict[str, str]:
     its grid as JSON where the layout is one whole grid, else nothing (docs/volume-format.md §4)."""
     if layout.grid_shape is None or layout.grid_min is None or layout.grid_max is None:
         return {}
-    spec = {"min": [float(x) for x in layout.grid_min], "max": [float(x) for x in layout.grid_max],
-            "resolution": [int(x) for x in layout.grid_shape]}
-    if layout.grid_refined:
-        spec["refined"] = [int(c) for c in layout.grid_refined]
-    return {"layout_grid": json.dumps(spec)}
+    return {"layout_grid": json.dumps(grid_spec(layout))}
 
 
 #: The eight corners of a lattice cell, in the order of `lattice_weights` (x fastest, then y, then z).
@@ -309,13 +309,13 @@ def lattice_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], points: np.
     (i ? f_x : 1 − f_x)(j ? f_y : 1 − f_y)(k ? f_z : 1 − f_z) inside the box, and `cell_weights`
     extrapolates them linearly beyond it."""
     res = grid[2]
-    t, cell = _grid_cells(grid, points, reach)
+    t, cell = grid_cells(grid, points, reach)
     ijk = cell[:, None, :] + CELL_CORNERS[None]
     probes = ijk[..., 0] + (res[0] + 1) * (ijk[..., 1] + (res[1] + 1) * ijk[..., 2])
     return probes, cell_weights(t - cell)
 
 
-def _grid_cells(grid, points: np.ndarray, reach: float):
+def grid_cells(grid, points: np.ndarray, reach: float = 0.0):
     """(t, cell) of points (M, 3): their grid coordinates clamped to `reach` cells beyond the box, and
     the cell int64 (M, 3) whose weights they take (`lattice_weights`)."""
     lo, hi, res = grid
@@ -325,8 +325,7 @@ def _grid_cells(grid, points: np.ndarray, reach: float):
 
 def read_fine(grid, nodes: LatticeNodes, points: np.ndarray, reach: float = 0.0) -> np.ndarray:
     """bool (M,): the points of a refined grid whose cell is read on the fine lattice."""
-    cell = _grid_cells(grid, points, reach)[1]
-    return nodes.fine[cell[:, 2], cell[:, 1], cell[:, 0]]
+    return nodes.reads_fine(grid_cells(grid, points, reach)[1])
 
 
 def moved_weights(grid: tuple[np.ndarray, np.ndarray, np.ndarray], positions: np.ndarray, probes: np.ndarray,
@@ -398,8 +397,8 @@ def refined_weights(grid, nodes: LatticeNodes, positions: np.ndarray, points: np
     lo, hi, res = grid
     out_p = np.concatenate([probes, np.repeat(probes[:, :1], 8, axis=1)], axis=1)
     out_w = np.concatenate([weights, np.zeros_like(weights)], axis=1)
-    t, cell = _grid_cells(grid, points, reach)
-    rows = np.flatnonzero(nodes.fine[cell[:, 2], cell[:, 1], cell[:, 0]])
+    t, cell = grid_cells(grid, points, reach)
+    rows = np.flatnonzero(nodes.reads_fine(cell))
     if not len(rows):
         return out_p, out_w
     c = cell[rows]

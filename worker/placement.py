@@ -215,6 +215,22 @@ def place_by_geometry(scene, params: AutoParams, hand_points: np.ndarray | None 
     return best
 
 
+def _meets_bounds(tri: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """bool (K,): whether triangles (K, 3, 3) have a bounding box that meets [lo, hi]."""
+    return np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
+
+
+def _whole_grid(layout, counts: dict, warnings: list[str], report: dict | None = None,
+                summary: str | None = None) -> Placement:
+    """The Placement that is `layout`, a whole grid (refined or not): its spec for `placed_grid`."""
+    from lightprobes.layout import grid_spec
+
+    n = len(layout.positions)
+    cell = float(np.max((layout.grid_max - layout.grid_min) / np.asarray(layout.grid_shape)))
+    return Placement(layout.positions, np.full(n, cell), {"generated": n, "placed": n, **counts}, warnings, report,
+                     grid_spec(layout), summary)
+
+
 def _tracer(scene, tracer=None):
     if tracer is None:
         from worker.tracer import Tracer
@@ -237,7 +253,7 @@ def grid_by_geometry(scene, params: AutoParams, tracer=None) -> Placement | None
     tracer = _tracer(scene, tracer)
     lo, hi, max_spacing, _ = _extent(scene, params)
     tri = tracer.vertices[tracer.faces]
-    if not np.any(np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)):
+    if not _meets_bounds(tri, lo, hi).any():
         return None
     budget = params.max_probes or DEFAULT_MAX_PROBES
     # the default min_spacing is the octree's finest level; a grid is limited by a spacing the user gave
@@ -255,19 +271,15 @@ def grid_by_geometry(scene, params: AutoParams, tracer=None) -> Placement | None
     if best is None:
         return None
     _, align, layout, inside, moved = best
-    shape = [int(c) for c in layout.grid_shape]
-    cell = float(np.max((layout.grid_max - layout.grid_min) / np.asarray(shape)))
-    n = len(layout.positions)
-    warnings = []
+    entry = {"align": align, "read": "lattice", "resolution": [int(c) for c in layout.grid_shape]}
+    summary = (f"auto: placed {len(layout.positions)} probes by geometry as {describe_grid(entry)}: {inside} of "
+               f"them inside geometry (not traced, weight 0), {moved} moved off a surface")
+    placement = _whole_grid(layout, {"levels": 0, "inside": inside, "relocated": moved}, [], None, summary)
+    cell = float(placement.cell[0])
     if params.max_spacing is not None and cell > max_spacing * (1 + 1e-9):  # the default has no say in a grid
-        warnings.append(f"auto.max_probes: a budget of {budget} probes needs a spacing of {cell:.4g}, "
-                        f"over max_spacing {max_spacing:.4g}")
-    entry = {"align": align, "read": "lattice", "resolution": shape}
-    summary = (f"auto: placed {n} probes by geometry as {describe_grid(entry)}: {inside} of them inside "
-               f"geometry (not traced, weight 0), {moved} moved off a surface")
-    counts = {"generated": n, "placed": n, "levels": 0, "inside": inside, "relocated": moved}
-    spec = {"min": layout.grid_min.tolist(), "max": layout.grid_max.tolist(), "resolution": shape}
-    return Placement(layout.positions, np.full(n, cell), counts, warnings, None, spec, summary)
+        placement.warnings.append(f"auto.max_probes: a budget of {budget} probes needs a spacing of {cell:.4g}, "
+                                  f"over max_spacing {max_spacing:.4g}")
+    return placement
 
 
 #: Refinement runs at most this many times to fill the budget that dropped corners left, and stops
@@ -286,8 +298,7 @@ def _place_once(scene, params: AutoParams, budget: int, stated: int, hand_points
     warnings = []
 
     # triangles whose box meets the bounds; cells at level L are integer triples at scale 2**L
-    inside = np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
-    tri = tri[inside]
+    tri = tri[_meets_bounds(tri, lo, hi)]
     coarse = np.maximum(1, np.ceil(extent / max_spacing - 1e-9)).astype(np.int64)
     while True:
         size0 = extent / coarse
@@ -589,15 +600,9 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
         if error < kept_error:
             kept_error = error
             keep(error, "grid" if as_grid else "grid points", kept_grid=entry)
-            spec = None
-            if as_grid:
-                spec = {"min": layout.grid_min.tolist(), "max": layout.grid_max.tolist(),
-                        "resolution": entry["resolution"],
-                        **({"refined": list(layout.grid_refined)} if layout.grid_refined else {})}
-            cell = float(np.max((layout.grid_max - layout.grid_min) / np.asarray(layout.grid_shape)))
-            counts = {"generated": len(layout.positions), "placed": len(layout.positions), "inserted": 0,
-                      "levels": 1 if layout.grid_refined else 0}
-            result = Placement(layout.positions, np.full(len(layout.positions), cell), counts, [], report, spec)
+            result = _whole_grid(layout, {"inserted": 0, "levels": 1 if layout.grid_refined else 0}, [], report)
+            if not as_grid:  # its probes as points: no grid for the layout to name
+                result.grid = None
 
     for align in GRID_ALIGNS if alone and not report["met"] else ():
         uniform = budget_grid(lo, hi, budget, min_spacing, align)
@@ -680,7 +685,7 @@ def refined_grid(baker, lo, hi, budget: int, min_spacing: float, align: str, poi
     None: no base, nothing split, or the base split everywhere fits the budget (the uniform grid then
     is a candidate as such). Both layouts are traced by `baker` (a `_DecisionBake`)."""
     from lightprobes.layout import cell_nodes, refine, refined_nodes
-    from lightprobes.sampler import sample
+    from lightprobes.sampler import grid_cells, sample
     from worker.lighting import LUMINANCE
 
     base = budget_grid(lo, hi, int(budget * REFINED_BASE_SHARE), 2.0 * min_spacing, align)
@@ -695,8 +700,7 @@ def refined_grid(baker, lo, hi, budget: int, min_spacing: float, align: str, poi
     except LayoutError:
         return None
     d2 = (sample(coarse, points, normals).irradiance @ LUMINANCE - sample(fine, points, normals).irradiance @ LUMINANCE) ** 2
-    t = (points - base.grid_min) / (base.grid_max - base.grid_min) * shape
-    ijk = np.clip(np.floor(t), 0, shape - 1).astype(np.int64)
+    ijk = grid_cells((base.grid_min, base.grid_max, shape), points)[1]
     score = np.bincount(ijk[:, 0] + shape[0] * (ijk[:, 1] + shape[1] * ijk[:, 2]), d2, minlength=cells)
     room = budget - base.probe_count
     order = np.argsort(-score, kind="stable")
@@ -753,8 +757,7 @@ def validation_points(tracer, scene, viewpoints: np.ndarray, count: int, lo: np.
     emissive = np.asarray(emission, bool)[np.asarray(scene.face_material)] if emission else np.zeros(
         len(tracer.faces), bool)
     tri = tracer.vertices[tracer.faces]
-    in_bounds = np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
-    area = np.where(emissive | ~in_bounds, 0.0, tracer.face_areas)
+    area = np.where(emissive | ~_meets_bounds(tri, lo, hi), 0.0, tracer.face_areas)
     viewpoints = viewpoints[np.all((viewpoints > lo) & (viewpoints < hi), axis=1)]
     if area.sum() <= 0 or not len(viewpoints) or count < 1:
         return empty
