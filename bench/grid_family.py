@@ -21,14 +21,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from receivers import RESULTS, admissible, baked, load_scene, truth  # noqa: E402
+from receivers import RESULTS, admissible, baked, bootstrap_draws, load_scene, resampled_nrms, truth  # noqa: E402
 
 from lightprobes.layout import grid  # noqa: E402
 from lightprobes.sampler import sample  # noqa: E402
 from worker.lighting import LUMINANCE  # noqa: E402
 from worker.quality import PRESETS  # noqa: E402
 
-BOOTSTRAP = 2000
 BASE = 10
 
 
@@ -42,12 +41,12 @@ def main() -> None:
     keep = admissible(scene, data["points"], data["normals"])
     data = {k: v[keep] for k, v in data.items()}
     t = data["irradiance"] @ LUMINANCE
-    draws = np.random.default_rng(0).integers(0, len(t), (BOOTSTRAP, len(t)))
+    draws = bootstrap_draws(len(t))
     lo, hi = scene.bounds
     margin = 0.05 * (hi - lo)  # the inner 90% of the room, as bench/receivers.py lays it
 
-    def nrms(e, i):
-        return np.sqrt(np.mean((e[i] - t[i]) ** 2, axis=-1) / np.mean(t[i] ** 2, axis=-1))
+    def nrms(e, rows):
+        return resampled_nrms(e, t, rows)
 
     every = np.arange(len(t))
     counts = sorted({BASE, *range(args.first, args.last + 1)})

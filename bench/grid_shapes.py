@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from receivers import OUT, RESULTS, admissible, figures, load_scene, truth  # noqa: E402
+from receivers import OUT, RESULTS, admissible, bootstrap_draws, figures, load_scene, resampled_nrms, truth  # noqa: E402
 
 from lightprobes.layout import grid  # noqa: E402
 from lightprobes.sampler import layout_grid_metadata, sample  # noqa: E402
@@ -45,7 +45,6 @@ from worker.lighting import LUMINANCE  # noqa: E402
 
 #: Shapes compared: probes within [FILL, 1] x the budget, spacings within ANISOTROPY of each other.
 FILL, ANISOTROPY = 0.9, 1.5
-BOOTSTRAP = 2000
 
 
 def shapes(lo, hi, budget: int) -> list[tuple[int, int, int]]:
@@ -92,20 +91,18 @@ def main() -> None:
     from worker.integrator import BakeContext
     from worker.placement import (
         GEOMETRY_SHARE,
-        MAX_VALIDATION_POINTS,
-        MIN_VALIDATION_POINTS,
-        VALIDATION_PER_PROBE,
         _DecisionBake,
         _disagreement,
         _estimate,
         _extent,
         _traced_irradiance,
         budget_grid,
+        decision_quality,
+        lighting_validation,
         params_from_spec,
         place_by_geometry,
-        validation_points,
     )
-    from worker.quality import PRESETS, Quality
+    from worker.quality import PRESETS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default="cornell")
@@ -128,14 +125,10 @@ def main() -> None:
         found.append(iso)
 
     # placement by lighting's validation points and truth for this budget, as place_by_lighting draws them
-    production = PRESETS["production"]
-    quality = Quality(rays_per_probe=params.decision_rays, max_bounces=production.max_bounces,
-                      depth_resolution=production.depth_resolution, seed=params.seed)
-    rng = np.random.default_rng([params.seed, 0x706C6163])
+    quality = decision_quality(params)
     start = place_by_geometry(scene, replace(params, max_probes=max(1, int(args.budget * GEOMETRY_SHARE))), None,
                               ctx.tracer)
-    count = int(np.clip(VALIDATION_PER_PROBE * args.budget, MIN_VALIDATION_POINTS, MAX_VALIDATION_POINTS))
-    points, normals, _ = validation_points(ctx.tracer, scene, start.positions, count, lo, hi, min_spacing, rng)
+    points, normals, _ = lighting_validation(ctx, scene, params, args.budget, start.positions)
     reference, reference_sigma = _traced_irradiance(ctx, points, normals, quality)
     held = np.arange(len(points)) % 2 == 1
     baker = _DecisionBake(ctx, quality, scene.sha256)
@@ -146,10 +139,10 @@ def main() -> None:
     parts = np.asarray(scene.face_material)[data["faces"]]
     names = [m.name for m in scene.materials]
     t = data["irradiance"] @ LUMINANCE
-    draws = np.random.default_rng(0).integers(0, len(t), (BOOTSTRAP, len(t)))
+    draws = bootstrap_draws(len(t))
 
-    def nrms(e, i):
-        return np.sqrt(np.mean((e[i] - t[i]) ** 2, axis=-1) / np.mean(t[i] ** 2, axis=-1))
+    def nrms(e, rows):
+        return resampled_nrms(e, t, rows)
 
     baked = {}
     for m in [tuple(int(c) for c in s.split("x")) for s in args.bake.split(",") if s] + [iso]:
@@ -158,7 +151,7 @@ def main() -> None:
         if path.exists():
             volume = read_volume(path)
         else:
-            volume = bake(scene, layout, production, created="2026-01-01T00:00:00Z")
+            volume = bake(scene, layout, PRESETS["production"], created="2026-01-01T00:00:00Z")
             write_volume(path, volume)
         volume.metadata.update(layout_grid_metadata(layout))
         baked[m] = sample(volume, data["points"], data["normals"]).irradiance

@@ -209,6 +209,22 @@ def floor(name: str, scene, points, normals, quality):
     return irradiance_paired(sh, normals)
 
 
+#: Resamples of the receivers for the bootstrap standard errors of `resampled_nrms`.
+BOOTSTRAP = 2000
+
+
+def bootstrap_draws(count: int, seed: int = 0) -> np.ndarray:
+    """int64 (BOOTSTRAP, count): the receivers of each resample, with replacement; one set serves every
+    layout compared, so their differences are paired."""
+    return np.random.default_rng(seed).integers(0, count, (BOOTSTRAP, count))
+
+
+def resampled_nrms(e: np.ndarray, t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The nrms of luminance `e` against `t` (M,) over the receivers `rows`: (M,) indices give one
+    figure, (B, M) one per resample."""
+    return np.sqrt(np.mean((e[rows] - t[rows]) ** 2, axis=-1) / np.mean(t[rows] ** 2, axis=-1))
+
+
 def figures(e: np.ndarray, ref: np.ndarray, parts: np.ndarray, part_names: list[str],
             stderr: np.ndarray | None = None) -> dict:
     """Luminance figures of irradiance e (M, 3) against ref (M, 3) (module docstring). With the truth's

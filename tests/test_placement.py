@@ -12,10 +12,15 @@ from worker.scene import Material, Scene
 BLOCK_LO, BLOCK_HI = np.array([3.5, 0.5, 3.5]), np.array([6.5, 3.5, 6.5])
 
 
+def grey_scene(v, f):
+    """A scene of triangles f over vertices v, all of one grey material."""
+    return Scene(v, f.astype(np.int32), np.zeros(len(f), np.int32), [Material("grey", np.full(3, 0.5), np.zeros(3))])
+
+
 def room_scene():
     """A 10-unit room (normals inward) with a closed block (normals outward) standing clear of the floor."""
     v, f = merge(box([0, 0, 0], [10, 10, 10], inward=True), box(BLOCK_LO, BLOCK_HI))
-    return Scene(v, f.astype(np.int32), np.zeros(len(f), np.int32), [Material("grey", np.full(3, 0.5), np.zeros(3))])
+    return grey_scene(v, f)
 
 
 def surface_samples(scene, per_triangle=400, seed=0):
@@ -126,7 +131,7 @@ def test_auto_without_the_scene_and_bad_fields_are_refused_naming_the_field():
 def slab_scene(y_lo, y_hi):
     """A closed slab across a 10-unit square at heights [y_lo, y_hi]: the bounds below are the user's."""
     v, f = box([0, y_lo, 0], [10, y_hi, 10])
-    return Scene(v, f.astype(np.int32), np.zeros(len(f), np.int32), [Material("grey", np.full(3, 0.5), np.zeros(3))])
+    return grey_scene(v, f)
 
 
 @pytest.mark.parametrize("slab, align, first", [((3.6, 4.0), "over the bounds", 0.1), ((6.5, 6.9), "of cell centres", 1.25)])
@@ -166,8 +171,7 @@ def test_auto_with_no_geometry_within_its_bounds_is_refused_naming_auto():
 def test_a_flat_scene_gets_one_probe_where_its_two_corner_layers_land_together():
     # one quad: the bounds are flat, the octree's two corner layers a hair apart, and classification
     # moves both off the quad's front to the same places
-    quad = Scene(np.array([[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]], float), np.array([[0, 1, 2], [0, 2, 3]], np.int32),
-                 np.zeros(2, np.int32), [Material("grey", np.full(3, 0.5), np.zeros(3))])
+    quad = grey_scene(np.array([[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]], float), np.array([[0, 1, 2], [0, 2, 3]]))
     layout = layout_from_spec({"auto": {"max_probes": 100}}, place=placer(quad))
     assert 0 < layout.probe_count <= 100
     assert f"placed {layout.probe_count} probes" in layout.warnings[0] and "merged onto others" in layout.warnings[0]
@@ -186,7 +190,7 @@ def test_a_whole_grid_warns_of_max_spacing_only_where_the_user_gave_it():
 def test_a_long_corridor_spends_the_budget_unless_the_user_limits_the_spacing():
     # 100 x 2 x 2: the octree's default finest spacing (100 / 32) would allow 32 x 2 x 2 probes
     v, f = box([0, 0, 0], [100, 2, 2], inward=True)
-    scene = Scene(v, f.astype(np.int32), np.zeros(len(f), np.int32), [Material("grey", np.full(3, 0.5), np.zeros(3))])
+    scene = grey_scene(v, f)
     spent = layout_from_spec({"auto": {"max_probes": 1000}}, place=placer(scene))
     assert spent.grid_shape is not None and 800 <= spent.probe_count <= 1000
     limited = layout_from_spec({"auto": {"max_probes": 1000, "min_spacing": 1.0}}, place=placer(scene))

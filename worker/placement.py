@@ -495,7 +495,6 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     """
     from lightprobes.sampler import volume_spacing
     from worker.integrator import BakeContext
-    from worker.quality import PRESETS, Quality
 
     if params.target_error is None:
         raise ValueError("params.target_error: placement by lighting needs a target")
@@ -505,14 +504,9 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
     geometric = place_by_geometry(scene, share, hand_points, ctx.tracer)
     lo, hi, _, min_spacing = _extent(scene, params)
     hand = np.zeros((0, 3)) if hand_points is None else np.asarray(hand_points, np.float64).reshape(-1, 3)
-    production = PRESETS["production"]
-    quality = Quality(rays_per_probe=params.decision_rays, max_bounces=production.max_bounces,
-                      depth_resolution=production.depth_resolution, seed=params.seed)
-    rng = np.random.default_rng([params.seed, 0x706C6163])  # the placement's own stream of the bake seed
-    count = params.validation_points or int(np.clip(VALIDATION_PER_PROBE * budget, MIN_VALIDATION_POINTS,
-                                                    MAX_VALIDATION_POINTS))
+    quality = decision_quality(params)
     known = np.concatenate([hand, geometric.positions])  # decision layouts: hand points first, indices stay
-    points, normals, faces = validation_points(ctx.tracer, scene, known, count, lo, hi, min_spacing, rng)
+    points, normals, faces = lighting_validation(ctx, scene, params, budget, known)
     report = {"target_error": params.target_error, "validation_points": len(points),
               "decision_rays": params.decision_rays, "geometry_probes": len(geometric.positions), "passes": []}
     if not len(points) or not len(known):
@@ -629,6 +623,25 @@ def place_by_lighting(scene, params: AutoParams, hand_points: np.ndarray | None 
             f"{params.target_error:.3g}, {', '.join(why)}), {report['inserted']} probes inserted in "
             f"{sum(1 for s in report['passes'] if s['inserted'])} passes over {len(points)} validation points")
     return replace(result, warnings=[note, *result.warnings])
+
+
+def decision_quality(params: AutoParams):
+    """The deciding bake's `Quality`: `decision_rays` a probe, production's bounces and depth maps."""
+    from worker.quality import PRESETS, Quality
+
+    production = PRESETS["production"]
+    return Quality(rays_per_probe=params.decision_rays, max_bounces=production.max_bounces,
+                   depth_resolution=production.depth_resolution, seed=params.seed)
+
+
+def lighting_validation(ctx, scene, params: AutoParams, budget: int, viewpoints: np.ndarray):
+    """Placement by lighting's validation points for `budget` probes (`validation_points` seen from
+    `viewpoints`, their count from the budget, its own stream of the bake seed): points, normals, faces."""
+    lo, hi, _, min_spacing = _extent(scene, params)
+    rng = np.random.default_rng([params.seed, 0x706C6163])
+    count = params.validation_points or int(np.clip(VALIDATION_PER_PROBE * budget, MIN_VALIDATION_POINTS,
+                                                    MAX_VALIDATION_POINTS))
+    return validation_points(ctx.tracer, scene, viewpoints, count, lo, hi, min_spacing, rng)
 
 
 #: The budget grids placement by lighting measures: probes at the centres of cells that tile the bounds
